@@ -1,0 +1,48 @@
+# mpisph: the two commands of the README.
+#   make run    set up (apt + .venv) and run the default case on 2 ranks
+#   make test   set up and run the whole test suite on 1, 2 and 3 ranks
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+NP ?= 2
+CASE ?= runs/reversed_vortex.toml
+OUT ?= out/$(basename $(notdir $(CASE)))
+APT_PACKAGES := openmpi-bin python3-petsc4py python3-mpi4py python3-h5py-mpi python3-venv python3-pip
+# Open MPI refuses root and more ranks than cores unless told; harmless otherwise.
+MPIRUN := OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1 OMPI_MCA_rmaps_base_oversubscribe=1 mpirun
+PYTEST := $(PY) -m pytest -q -p no:cacheprovider
+
+.PHONY: setup run test test-serial test-mpi2 test-mpi3 bench clean
+setup: $(VENV)/.installed
+
+$(VENV)/.apt-done:
+	@if ! dpkg -s $(APT_PACKAGES) >/dev/null 2>&1; then \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $(APT_PACKAGES); \
+	fi
+	@[ -d $(VENV) ] || /usr/bin/python3 -m venv --system-site-packages $(VENV)
+	@touch $@
+
+$(VENV)/.installed: $(VENV)/.apt-done pyproject.toml
+	$(PY) -m pip install -q --disable-pip-version-check -e '.[test]'
+	@touch $@
+
+run: setup
+	$(MPIRUN) -n $(NP) $(PY) -m mpisph $(CASE) -o $(OUT) --overwrite
+
+test: setup test-serial test-mpi2 test-mpi3
+
+test-serial: setup
+	$(PYTEST) tests
+
+test-mpi2: setup
+	$(MPIRUN) -n 2 $(PY) -m pytest -q -p no:cacheprovider -m "not serial" tests
+
+test-mpi3: setup
+	$(MPIRUN) -n 3 $(PY) -m pytest -q -p no:cacheprovider -m "mpi3" tests
+
+bench: setup
+	$(PY) -m mpisph.bench
+
+clean:
+	rm -rf $(VENV) out

@@ -1,0 +1,67 @@
+"""Import the Debian-packaged parallel stack (PETSc, MPI, parallel HDF5).
+
+petsc4py, mpi4py and h5py come from Debian's packages, not from PyPI (pip would
+build PETSc and a second MPI from source).  Two quirks are handled here so that
+users never set variables by hand:
+
+* petsc4py needs ``PETSC_DIR`` when the ``petsc-dev`` link ``/usr/lib/petsc``
+  is absent (a no-recommends install);
+* Debian's ``h5py`` picks its serial build unless MPI is detected in the
+  environment, so ``H5PY_ALWAYS_USE_MPI`` asks for the ``mpio`` build.
+"""
+from __future__ import annotations
+
+import glob
+import os
+import sys
+
+_INSTALL_HINT = "install it with 'make setup' (apt package {pkg})"
+
+
+class MissingDependency(ImportError):
+    """A Debian package mpisph needs is not installed."""
+
+
+def _set_petsc_dir() -> None:
+    if os.environ.get("PETSC_DIR") or os.path.exists("/usr/lib/petsc/lib"):
+        return
+    found = sorted(glob.glob("/usr/lib/petscdir/petsc*/x86_64-linux-gnu-real")
+                   + glob.glob("/usr/lib/petscdir/petsc*/*-linux-gnu-real"))
+    if found:
+        os.environ["PETSC_DIR"] = found[-1]
+
+
+def _require(module: str, pkg: str):
+    try:
+        return __import__(module)
+    except ImportError as exc:
+        raise MissingDependency(
+            f"mpisph needs {module} ({exc}); " + _INSTALL_HINT.format(pkg=pkg)) from None
+
+
+def init_petsc(argv: list[str] | None = None):
+    """Initialise petsc4py with ``argv`` (PETSc options) and return ``PETSc``.
+
+    Must run before the first ``from petsc4py import PETSc`` for command-line
+    options to reach PETSc's options database.
+    """
+    _set_petsc_dir()
+    petsc4py = _require("petsc4py", "python3-petsc4py")
+    if "petsc4py.PETSc" not in sys.modules:
+        petsc4py.init([sys.argv[0] if sys.argv else "mpisph"] + list(argv or []))
+    from petsc4py import PETSc
+    return PETSc
+
+
+def mpi():
+    """Return mpi4py's ``MPI`` module."""
+    _require("mpi4py", "python3-mpi4py")
+    from mpi4py import MPI
+    return MPI
+
+
+def h5py():
+    """Return the MPI-enabled h5py build (``mpio`` driver)."""
+    os.environ.setdefault("H5PY_ALWAYS_USE_MPI", "1")
+    mod = _require("h5py", "python3-h5py-mpi")
+    return mod

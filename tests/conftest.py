@@ -1,0 +1,52 @@
+"""Shared fixtures: one suite for every rank count (pytest and mpirun -n N pytest)."""
+from __future__ import annotations
+
+import gc
+import os
+import shutil
+import sys
+import tempfile
+
+import pytest
+
+from mpisph._deps import init_petsc, mpi
+
+PETSc = init_petsc([])
+MPI = mpi()
+COMM = MPI.COMM_WORLD
+
+
+def pytest_collection_modifyitems(config, items):
+    if COMM.size > 1:
+        skip = pytest.mark.skip(reason="needs exactly one rank")
+        for item in items:
+            if "serial" in item.keywords:
+                item.add_marker(skip)
+
+
+@pytest.fixture
+def comm():
+    return COMM
+
+
+@pytest.fixture
+def mpi_tmp_path():
+    """A temporary directory shared by every rank (made on rank 0, broadcast)."""
+    path = tempfile.mkdtemp(prefix="mpisph-") if COMM.rank == 0 else None
+    path = COMM.bcast(path, root=0)
+    yield path
+    COMM.barrier()
+    if COMM.rank == 0:
+        shutil.rmtree(path, ignore_errors=True)
+
+
+@pytest.fixture(autouse=True)
+def _collect_petsc_objects():
+    # PETSc objects are collective: destroy leftovers on every rank together.
+    yield
+    gc.collect()
+    COMM.barrier()
+
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PYTHON = sys.executable
