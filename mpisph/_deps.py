@@ -25,10 +25,14 @@ class MissingDependency(ImportError):
 def _set_petsc_dir() -> None:
     if os.environ.get("PETSC_DIR") or os.path.exists("/usr/lib/petsc/lib"):
         return
-    found = sorted(glob.glob("/usr/lib/petscdir/petsc*/x86_64-linux-gnu-real")
-                   + glob.glob("/usr/lib/petscdir/petsc*/*-linux-gnu-real"))
+    found = sorted(glob.glob("/usr/lib/petscdir/petsc*/*-linux-gnu-real"))
     if found:
         os.environ["PETSC_DIR"] = found[-1]
+        # Debian's petsc4py.pth reads PETSC_DIR when Python starts, before us:
+        # add the path it would have added.
+        site = os.path.join(found[-1], "lib", "python3", "dist-packages")
+        if site not in sys.path:
+            sys.path.append(site)
 
 
 def _require(module: str, pkg: str):

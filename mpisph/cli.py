@@ -1,0 +1,197 @@
+"""Command line: ``python -m mpisph CASE.toml [-o OUTDIR] [--set KEY=VALUE ...] [PETSc options]``.
+
+Options mpisph does not know that start with '-' go to PETSc's options
+database (with their value, when the next word is not an option), so
+``-ksp_monitor``, ``-ksp_rtol 1e-12`` or ``-log_view`` act on the pressure
+solve and override the case file's [solver] table.
+
+Errors end the run with one line on rank 0 and an exit code by kind
+(errors.py): collective errors (raised on every rank alike) exit normally;
+an error on some ranks only prints that rank's line and calls MPI_Abort, so no
+rank is left waiting in a collective.
+"""
+from __future__ import annotations
+
+import difflib
+import os
+import shlex
+import sys
+import traceback
+
+from .errors import CaseError, MpisphError
+
+USAGE = """usage: python -m mpisph CASE.toml [-o OUTDIR] [--set KEY=VALUE ...] [--overwrite] [PETSc options]
+       mpirun -n N python -m mpisph CASE.toml ...
+
+Run an incompressible SPH (ISPH) case described by a TOML case file.
+
+arguments:
+  CASE.toml             the case file (see the README, "Case file reference")
+
+options:
+  -o, --output OUTDIR   output directory (default: out/<case name>)
+  --set KEY=VALUE       override a case key, VALUE parsed as TOML (repeatable),
+                        e.g. --set time.end=0.1 --set shifting.enabled=false
+  --overwrite           replace the run files of an existing output directory
+  -h, --help            show this help and exit
+  --version             print the mpisph version and exit
+
+PETSc options: any other option starting with '-' goes to PETSc and acts on the
+pressure solve, overriding the case file's [solver] table (the command line
+wins), e.g. -ksp_monitor, -ksp_type cg, -ksp_rtol 1e-12,
+-pc_hypre_boomeramg_strong_threshold 0.5, -log_view.
+
+exit codes: 0 done, 1 internal error, 2 bad case file or command line,
+3 numerical failure (NaN, diverging solver), 4 output error, 5 unusable rank count.
+"""
+
+MPISPH_OPTIONS = ["--output", "--set", "--overwrite", "--help", "--version"]
+
+
+class Arguments:
+    def __init__(self):
+        self.case: str | None = None
+        self.output: str | None = None
+        self.overrides: list[str] = []
+        self.overwrite = False
+        self.help = False
+        self.version = False
+        self.petsc: list[str] = []
+
+
+def _takes_value(word: str | None) -> bool:
+    """Whether the word after a PETSc option is its value (not an option, not the case)."""
+    if word is None or word.endswith(".toml"):
+        return False
+    if word.startswith("-"):
+        try:
+            float(word)          # a negative number is a value
+            return True
+        except ValueError:
+            return False
+    return True
+
+
+def parse_arguments(argv: list[str]) -> Arguments:
+    """Split argv into mpisph's options and PETSc's; raise CaseError on misuse."""
+    args = Arguments()
+    k = 0
+    while k < len(argv):
+        word = argv[k]
+        nxt = argv[k + 1] if k + 1 < len(argv) else None
+        name, _, inline = word.partition("=") if word.startswith("--") else (word, "", "")
+        if word in ("-h", "--help"):
+            args.help = True
+        elif word == "--version":
+            args.version = True
+        elif word == "--overwrite":
+            args.overwrite = True
+        elif name in ("-o", "--output") or word == "-o":
+            value = inline or nxt
+            if not value or (not inline and value.startswith("-")):
+                raise CaseError(f"{name} needs a directory")
+            args.output = value
+            k += 0 if inline else 1
+        elif name == "--set":
+            value = inline or nxt
+            if value is None:
+                raise CaseError("--set needs KEY=VALUE")
+            args.overrides.append(value)
+            k += 0 if inline else 1
+        elif word.startswith("--"):
+            close = difflib.get_close_matches(name, MPISPH_OPTIONS, n=1)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            raise CaseError(f"unknown option {name}{hint}; PETSc options take one dash")
+        elif word.startswith("-") and len(word) > 1:
+            args.petsc.append(word)
+            if _takes_value(nxt):
+                args.petsc.append(nxt)
+                k += 1
+        elif args.case is None:
+            args.case = word
+        else:
+            raise CaseError(f"unexpected argument {word!r}: one case file only")
+        k += 1
+    if args.case is None and not (args.help or args.version):
+        raise CaseError("no case file given (usage: python -m mpisph CASE.toml; --help for more)")
+    return args
+
+
+def _print_error(message: str) -> None:
+    print(f"mpisph: error: {message}", file=sys.stderr, flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = parse_arguments(argv)
+    except CaseError as err:
+        # every rank parses the same argv: print once, from rank 0
+        if os.environ.get("OMPI_COMM_WORLD_RANK", os.environ.get("PMI_RANK", "0")) == "0":
+            _print_error(str(err))
+        return err.exit_code
+    if args.help:
+        print(USAGE)
+        return 0
+    if args.version:
+        from . import __version__
+        print(f"mpisph {__version__}")
+        return 0
+
+    from ._deps import MissingDependency, init_petsc, mpi
+    try:
+        PETSc = init_petsc(args.petsc)
+        MPI = mpi()
+    except MissingDependency as err:
+        _print_error(str(err))
+        return 1
+    comm = MPI.COMM_WORLD
+    try:
+        return _run(comm, PETSc, args, argv)
+    except MpisphError as err:
+        if getattr(err, "collective", True):
+            if comm.rank == 0:
+                _print_error(str(err))
+            return err.exit_code
+        _print_error(f"rank {comm.rank}: {err}")
+        comm.Abort(err.exit_code)
+    except KeyboardInterrupt:
+        _print_error(f"rank {comm.rank}: interrupted")
+        comm.Abort(130)
+    except Exception as err:  # a bug or an unforeseen fault on this rank only
+        if os.environ.get("MPISPH_DEBUG"):
+            traceback.print_exc()
+        first = str(err).splitlines()[0] if str(err) else ""
+        _print_error(f"rank {comm.rank}: internal error: {type(err).__name__}: {first} "
+                     f"(set MPISPH_DEBUG=1 for the traceback)")
+        comm.Abort(1)
+    return 1
+
+
+def _run(comm, PETSc, args: Arguments, argv: list[str]) -> int:
+    from .case import load_case
+    from .simulation import Simulation
+
+    # rank 0 validates, so that a broken case gives one message; then all load it
+    error = None
+    if comm.rank == 0:
+        try:
+            load_case(args.case, args.overrides)
+        except CaseError as err:
+            error = str(err)
+    error = comm.bcast(error, root=0)
+    if error is not None:
+        raise CaseError(error)
+    case = load_case(args.case, args.overrides)
+    outdir = args.output or os.path.join("out", case.name)
+    command_line = " ".join(shlex.quote(a) for a in ["python", "-m", "mpisph", *argv])
+    with Simulation(comm, case, outdir, PETSc, overwrite=args.overwrite,
+                    command_line=command_line) as sim:
+        summary = sim.run()
+    if comm.rank == 0:
+        figures = ", ".join(f"{k} = {v:.4g}" for k, v in summary["metrics"].items()
+                            if isinstance(v, float))
+        print(f"mpisph: {case.name} done: {summary['steps']} steps, {summary['particles']} particles, "
+              f"{summary['wall_seconds']:.1f} s on {comm.size} rank(s); outputs in {outdir}"
+              + (f"\n  {figures}" if figures else ""), flush=True)
+    return 0

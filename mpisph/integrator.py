@@ -1,0 +1,126 @@
+"""Time stepping: the projection method of Cummins & Rudman (1999), eqs. (10)-(14),
+followed by the Xu particle shifting, eqs. (15)-(17).
+
+The step orchestrates pure-numpy operators over owned + halo arrays; the only
+communication is the halo refresh (``Neighbourhood``) and the pressure solve.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import operators as ops
+from . import shifting
+from .kernel import SUPPORT
+from .neighbours import find_pairs
+from .parallel import global_count, global_max
+from .ppe import PressureSolver, assemble_csr
+
+
+class Neighbourhood:
+    """The halo pattern and pair list of one step, reused by every stage.
+
+    The search radius is the kernel support plus a skin, so one search serves
+    the positions x^n, x* and x^{n+1}; if particles moved so far that a pair
+    could be missed, the halo and pairs are rebuilt at the current positions.
+    """
+
+    def __init__(self, decomposition, h: float, skin: float):
+        self.decomposition = decomposition
+        self.comm = decomposition.comm
+        self.h = h
+        self.skin = skin
+        self.rebuilds = 0
+        self.halo = None
+
+    def build(self, x_owned: np.ndarray, constants: dict[str, np.ndarray]) -> None:
+        """Collective: halo pattern, halo copies of the step's constant fields, pairs."""
+        self.halo = self.decomposition.build_halo(x_owned)
+        self.constants = {name: np.concatenate((a, self.halo.exchange(a)))
+                          for name, a in constants.items()}
+        self._search_x = np.concatenate((x_owned, self.halo.exchange_positions(x_owned)))
+        self.pairs = find_pairs(self._search_x, len(x_owned), SUPPORT * self.h + self.skin)
+        self.n_global = global_count(self.comm, len(x_owned))
+
+    def with_halo(self, owned: np.ndarray) -> np.ndarray:
+        """Owned values followed by their halo copies (collective)."""
+        return np.concatenate((owned, self.halo.exchange(owned)))
+
+    def geometry(self, x_owned: np.ndarray) -> ops.PairGeometry:
+        """Pair geometry at new owned positions (collective: refreshes halo positions)."""
+        x_all = np.concatenate((x_owned, self.halo.exchange_positions(x_owned)))
+        moved = np.sqrt(np.max(np.sum((x_all - self._search_x) ** 2, axis=1), initial=0.0))
+        # two particles approach by at most twice the largest displacement
+        if global_max(self.comm, 2.0 * moved) >= self.skin:
+            self.rebuilds += 1
+            constants_owned = {k: a[:len(x_owned)] for k, a in self.constants.items()}
+            self.build(x_owned, constants_owned)
+            x_all = self._search_x
+        return ops.PairGeometry.from_pairs(self.pairs, x_all, self.h)
+
+
+@dataclass
+class StepReport:
+    """What one step measured, for diagnostics."""
+
+    ksp_iterations: int
+    max_shift: float
+
+
+def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
+                    body_force: np.ndarray, step: int,
+                    shift_coefficient: float | None) -> StepReport:
+    """Advance ``state`` (a ParticleSet of owned particles) by one step of size dt.
+
+    (10) x* = x^n + dt v^n
+    (11) v* = v^n + dt [(mu/rho) lap v^n + F]
+    (12) div((1/rho) grad p^{n+1}) = (1/dt) div v*      at x*
+    (13) v^{n+1} = v* - dt (1/rho) grad p^{n+1}          at x*
+    (14) x^{n+1} = x^n + dt/2 (v^{n+1} + v^n)
+    then, if enabled, the Xu shift (15)-(17) at x^{n+1}.
+    """
+    x_n = state["x"]
+    v_n = state["v"]
+    n = len(state)
+    mass, rho, mu, row = (nb.constants[k] for k in ("mass", "rho", "mu", "row"))
+    volume = mass / rho
+
+    # (11): viscous term at x^n
+    g = nb.geometry(x_n)
+    v_all = nb.with_halo(v_n)
+    v_star = v_n + dt * (ops.viscous_acceleration(g, mass, rho, mu, v_all) + body_force)
+
+    # (10), (12): the pressure Poisson equation at x*
+    x_star = x_n + dt * v_n
+    g = nb.geometry(x_star)
+    coefficients = ops.pressure_laplacian_coefficients(g, volume, rho)
+    first_row = int(row[0]) if n else 0
+    indptr, indices, values = assemble_csr(g, coefficients, row, first_row)
+    solver.set_matrix(indptr, indices, values, n_global=nb.n_global)
+    div_v_star = ops.divergence(g, volume, nb.with_halo(v_star))
+    # A = -L, so A p = -(1/dt) div v*
+    p_new, iterations = solver.solve(-div_v_star / dt, state["p"], step)
+
+    # (13): project the velocity
+    grad_p = ops.gradient(g, volume, nb.with_halo(p_new))
+    v_new = v_star - dt * grad_p / rho[:n, None]
+
+    # (14)
+    x_new = x_n + 0.5 * dt * (v_new + v_n)
+    max_shift = 0.0
+    if shift_coefficient is not None:
+        g = nb.geometry(x_new)
+        max_speed = global_max(nb.comm, np.sqrt(np.max(np.sum(v_new ** 2, axis=1), initial=0.0)))
+        delta = shifting.xu_displacement(g, shift_coefficient, max_speed, dt)
+        grad_v = ops.gradient(g, volume, nb.with_halo(v_new))
+        grad_p = ops.gradient(g, volume, nb.with_halo(p_new))
+        v_new = shifting.taylor_correct(v_new, grad_v, delta)
+        p_new = shifting.taylor_correct(p_new, grad_p, delta)
+        x_new = x_new + delta
+        max_shift = global_max(nb.comm, np.sqrt(np.max(np.sum(delta ** 2, axis=1), initial=0.0)))
+
+    state["x"] = x_new
+    state["v"] = v_new
+    state["p"] = p_new
+    return StepReport(iterations, max_shift)

@@ -1,0 +1,431 @@
+"""Run output: the output directory, HDF5 snapshots, the diagnostics CSV, JSON.
+
+Layout of an output directory::
+
+    OUTDIR/
+      snapshots/step_0000000.h5   one file per snapshot, written by all ranks
+      diagnostics.csv             one row per diagnostics step (rank 0)
+      summary.json                end-of-run summary (rank 0)
+      particles.xdmf, checkpoints/
+
+Every function that takes ``comm`` is collective: every rank must call it,
+with the same arguments where they are not rank-local data.  Work done on
+rank 0 alone broadcasts its outcome, so an error is raised on every rank and
+no rank is left waiting in a later collective.  Files appear under their final
+name only once complete (written to ``name + ".tmp"``, then renamed), so a run
+killed mid-write never leaves a truncated snapshot or JSON file behind.
+"""
+from __future__ import annotations
+
+import csv
+import glob
+import json
+import os
+import shutil
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from mpisph._deps import h5py as _import_h5py
+from mpisph.errors import MpisphError, OutputError
+
+# Files and directories a run writes into OUTDIR; --overwrite removes these only.
+RUN_FILES = ("diagnostics.csv", "summary.json", "particles.xdmf")
+RUN_DIRS = ("snapshots", "checkpoints")
+
+# Attribute listing which snapshot attributes hold JSON-encoded values.
+_JSON_ATTRS = "_json_attrs"
+
+
+def _reason(exc: OSError) -> str:
+    """The OS's one-line reason for ``exc`` (``strerror`` when it has one)."""
+    return exc.strerror if exc.strerror else str(exc)
+
+
+def _on_root(comm, action: Callable[[], Any], what: str) -> None:
+    """Run ``action`` on rank 0 and raise its error, if any, on every rank.
+
+    An ``OSError`` becomes ``OutputError("WHAT: reason")``; ``MpisphError``,
+    ``ValueError`` and ``TypeError`` are re-raised as they are.  Collective.
+    """
+    error: Exception | None = None
+    if comm.rank == 0:
+        try:
+            action()
+        except OSError as exc:
+            error = OutputError(f"{what}: {_reason(exc)}")
+        except (MpisphError, ValueError, TypeError) as exc:
+            error = exc
+    error = comm.bcast(error, root=0)
+    if error is not None:
+        raise error
+
+
+def _agree(comm, message: str | None) -> None:
+    """Raise ``OutputError`` on every rank if any rank's ``message`` is not None.
+
+    The message of the lowest failing rank is the one raised.  Collective.
+    """
+    messages = comm.allgather(message)
+    for msg in messages:
+        if msg is not None:
+            raise OutputError(msg)
+
+
+# -- output directory --------------------------------------------------------
+
+def _holds_run(outdir: str) -> bool:
+    if any(os.path.exists(os.path.join(outdir, name))
+           for name in ("diagnostics.csv", "summary.json")):
+        return True
+    return bool(glob.glob(os.path.join(outdir, "snapshots", "step_*.h5")))
+
+
+def _remove_run(outdir: str) -> None:
+    for name in RUN_FILES:
+        path = os.path.join(outdir, name)
+        if os.path.lexists(path):
+            os.remove(path)
+    for name in RUN_DIRS:
+        path = os.path.join(outdir, name)
+        if os.path.islink(path) or os.path.isfile(path):
+            os.remove(path)
+        elif os.path.isdir(path):
+            shutil.rmtree(path)
+
+
+def prepare_output_dir(comm, outdir: str, overwrite: bool) -> None:
+    """Create ``outdir`` and ``outdir/snapshots`` for a new run.  Collective.
+
+    Raises ``OutputError`` on every rank if ``outdir`` already holds a run
+    (a ``diagnostics.csv``, ``summary.json`` or ``snapshots/step_*.h5``) and
+    ``overwrite`` is false, or if the directory cannot be created or written.
+    With ``overwrite`` the previous run's files (``RUN_FILES``, ``RUN_DIRS``)
+    are removed first; any other file in ``outdir`` is left alone.
+    """
+    def prepare() -> None:
+        if os.path.isdir(outdir) and _holds_run(outdir):
+            if not overwrite:
+                raise OutputError(
+                    f"{outdir}: already holds a run; pass --overwrite to replace it "
+                    "or --restart to continue it")
+            _remove_run(outdir)
+        os.makedirs(os.path.join(outdir, "snapshots"), exist_ok=True)
+        # Permission bits say nothing for root or on read-only mounts: try it.
+        probe = os.path.join(outdir, f".mpisph-write-test-{os.getpid()}")
+        with open(probe, "w"):
+            pass
+        os.remove(probe)
+
+    _on_root(comm, prepare, f"{outdir}: cannot use as output directory")
+
+
+def snapshot_path(outdir: str, step: int) -> str:
+    """``OUTDIR/snapshots/step_NNNNNNN.h5`` for time step ``step``."""
+    return os.path.join(outdir, "snapshots", f"step_{int(step):07d}.h5")
+
+
+# -- HDF5 snapshots ----------------------------------------------------------
+
+def _encode_attrs(attrs: Mapping[str, Any]) -> dict[str, Any]:
+    """HDF5-storable attribute values; dicts, lists and None JSON-encoded."""
+    encoded: dict[str, Any] = {}
+    json_names: list[str] = []
+    for name, value in attrs.items():
+        if name == _JSON_ATTRS:
+            raise ValueError(f"snapshot attribute name {name!r} is reserved")
+        if isinstance(value, (bool, np.bool_, int, float, str, np.number)):
+            encoded[name] = value
+        elif isinstance(value, np.ndarray) and value.dtype.kind in "biuf":
+            encoded[name] = value
+        else:
+            try:
+                encoded[name] = json.dumps(value, default=_json_default)
+            except TypeError as exc:
+                raise TypeError(f"snapshot attribute {name!r}: {exc}") from None
+            json_names.append(name)
+    if json_names:
+        encoded[_JSON_ATTRS] = json.dumps(json_names)
+    return encoded
+
+
+def _decode_attr(value: Any) -> Any:
+    if isinstance(value, bytes):
+        return value.decode()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _field_layout(comm, fields: Mapping[str, np.ndarray]) -> tuple[list, int, int]:
+    """Check that every rank has the same fields; return layout, offset, total.
+
+    The layout is rank 0's list of ``(name, dtype, trailing shape)``.  Raises
+    ``ValueError`` on every rank if the ranks disagree or a field is unusable.
+    """
+    problem = None
+    local_n = 0
+    layout = [(name, np.asarray(a).dtype.str, np.asarray(a).shape[1:])
+              for name, a in fields.items()]
+    lengths = {len(np.asarray(a)) if np.ndim(a) else -1 for a in fields.values()}
+    if len(lengths) > 1 or -1 in lengths:
+        problem = f"rank {comm.rank}: fields differ in length or are scalars: {sorted(lengths)}"
+    elif "attrs" in fields:
+        problem = "a snapshot field may not be called 'attrs'"
+    elif any(np.dtype(dt).kind not in "biuf" for _, dt, _ in layout):
+        problem = "snapshot fields must have a numeric or boolean dtype"
+    else:
+        local_n = lengths.pop() if lengths else 0
+    everyone = comm.allgather((problem, sorted(layout)))
+    for rank, (prob, lay) in enumerate(everyone):
+        if prob is not None:
+            raise ValueError(prob)
+        if lay != everyone[0][1]:
+            raise ValueError(
+                f"snapshot fields differ between rank 0 and rank {rank} "
+                "(names, dtypes or trailing shapes)")
+    layout = comm.bcast(layout, root=0)
+    offset = comm.exscan(local_n)
+    offset = 0 if comm.rank == 0 or offset is None else offset
+    total = comm.allreduce(local_n)
+    return layout, offset, total
+
+
+def write_snapshot(comm, path: str, fields: Mapping[str, np.ndarray],
+                   attrs: Mapping[str, Any]) -> None:
+    """Write one HDF5 snapshot of the particles of every rank.  Collective.
+
+    ``fields[name]`` holds this rank's particles (shape ``(n_local, ...)``,
+    possibly ``n_local == 0``); dataset ``name`` of the file has global shape
+    ``(N, ...)`` and the field's dtype, and holds the ranks' slices in rank
+    order.  ``attrs`` (rank 0's are used) become file attributes: numbers and
+    strings as they are, anything else (dicts, lists) JSON-encoded.
+
+    The file is written to ``path + ".tmp"`` and renamed to ``path`` once
+    closed.  Raises ``OutputError`` on every rank if any rank fails to write
+    (the partial ``.tmp`` file is removed), ``ValueError`` if the ranks'
+    fields disagree in names, dtypes or trailing shapes.
+    """
+    h5py = _import_h5py()
+    layout, offset, total = _field_layout(comm, fields)
+    attrs_encoded: dict[str, Any] = {}
+
+    def encode() -> None:
+        attrs_encoded.update(_encode_attrs(attrs))
+    _on_root(comm, encode, f"{path}: cannot encode snapshot attributes")
+    attrs_encoded = comm.bcast(attrs_encoded, root=0)
+    tmp = path + ".tmp"
+
+    # Rank 0 first finds out whether the file can be created at all, so that
+    # the collective open below is only entered when it can be expected to work.
+    def probe() -> None:
+        with open(tmp, "wb"):
+            pass
+    _on_root(comm, probe, f"{path}: cannot write snapshot")
+
+    def cleanup() -> None:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+    parallel = comm.size > 1
+    try:
+        if parallel:
+            h5file = h5py.File(tmp, "w", driver="mpio", comm=comm)
+        else:
+            h5file = h5py.File(tmp, "w")
+    except (OSError, RuntimeError, ValueError) as exc:
+        # MPI_File_open is collective and fails on every rank alike.
+        message = f"{path}: cannot write snapshot: {exc}"
+        comm.barrier()
+        _on_root(comm, cleanup, f"{tmp}: cannot remove")
+        raise OutputError(message) from None
+
+    failure: str | None = None
+    try:
+        # Metadata (datasets, attributes) is collective: same calls on every rank.
+        datasets = {}
+        for name, dtype, trailing in layout:
+            datasets[name] = h5file.create_dataset(
+                name, shape=(total, *trailing), dtype=np.dtype(dtype))
+        for name, value in attrs_encoded.items():
+            h5file.attrs[name] = value
+    except (OSError, RuntimeError, ValueError) as exc:
+        failure = f"{path}: cannot write snapshot: {exc}"
+    try:
+        _agree(comm, failure)
+        # Data: each rank writes its own contiguous slice, independently.
+        try:
+            for name, _, _ in layout:
+                local = np.ascontiguousarray(fields[name])
+                if len(local):
+                    datasets[name][offset:offset + len(local)] = local
+        except (OSError, RuntimeError, ValueError) as exc:
+            failure = f"{path}: cannot write snapshot: {exc}"
+        _agree(comm, failure)
+    except OutputError:
+        try:
+            h5file.close()
+        except (OSError, RuntimeError, ValueError):
+            pass
+        comm.barrier()
+        _on_root(comm, cleanup, f"{tmp}: cannot remove")
+        raise
+    try:
+        h5file.close()  # flushes: collective under mpio
+    except (OSError, RuntimeError, ValueError) as exc:
+        failure = f"{path}: cannot write snapshot: {exc}"
+    comm.barrier()  # every rank has closed: the file is complete on disk
+    try:
+        _agree(comm, failure)
+    except OutputError:
+        _on_root(comm, cleanup, f"{tmp}: cannot remove")
+        raise
+    _on_root(comm, lambda: os.replace(tmp, path), f"{path}: cannot write snapshot")
+
+
+def read_snapshot(path: str) -> dict[str, Any]:
+    """All datasets of snapshot ``path`` as arrays, plus its ``attrs`` dict.
+
+    Serial: any one process may call it.  JSON-encoded attributes come back
+    decoded.  Raises ``OutputError`` if the file cannot be read.
+    """
+    h5py = _import_h5py()
+    try:
+        with h5py.File(path, "r") as h5file:
+            data: dict[str, Any] = {name: h5file[name][()] for name in h5file.keys()
+                                    if isinstance(h5file[name], h5py.Dataset)}
+            raw = {name: _decode_attr(value) for name, value in h5file.attrs.items()}
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot read snapshot: {exc}") from None
+    json_names = json.loads(raw.pop(_JSON_ATTRS, "[]"))
+    for name in json_names:
+        raw[name] = json.loads(raw[name])
+    data["attrs"] = raw
+    return data
+
+
+# -- diagnostics CSV -----------------------------------------------------------
+
+def _format_value(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, (bool, np.bool_)):
+        return str(bool(value))
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        return "%.17g" % float(value)
+    return str(value)
+
+
+class DiagnosticsWriter:
+    """One CSV row per diagnostics step, written by rank 0.
+
+    Construction and ``write_row`` are collective (rank 0 writes, the others
+    only learn whether it succeeded, so an error is raised on every rank);
+    ``close`` is not.  Each row is flushed as it is written, so a crash loses
+    no completed row.  Floats are written with 17 significant digits and read
+    back exactly.  With ``append`` an existing file keeps its rows and must
+    have the same header; a missing file is started afresh.
+    """
+
+    def __init__(self, comm, path: str, columns: list[str], append: bool = False):
+        self.comm = comm
+        self.path = path
+        self.columns = list(columns)
+        self._file = None
+        self._writer = None
+        if len(set(self.columns)) != len(self.columns):
+            raise ValueError(f"diagnostics columns repeat a name: {self.columns}")
+
+        def open_file() -> None:
+            header_needed = True
+            if append and os.path.exists(path) and os.path.getsize(path) > 0:
+                with open(path, newline="") as existing:
+                    old_header = next(csv.reader(existing), [])
+                    existing.seek(0, os.SEEK_END)
+                    existing.seek(existing.tell() - 1)
+                    ends_with_newline = existing.read(1) == "\n"
+                if old_header != self.columns:
+                    raise OutputError(
+                        f"{path}: has columns {old_header}, not {self.columns}; "
+                        "cannot append")
+                header_needed = False
+            self._file = open(path, "a" if append else "w", newline="")
+            self._writer = csv.writer(self._file, lineterminator="\n")
+            if header_needed:
+                self._writer.writerow(self.columns)
+            elif not ends_with_newline:
+                self._file.write("\n")  # a row cut short by a crash stays on its own line
+            self._file.flush()
+
+        _on_root(comm, open_file, f"{path}: cannot write diagnostics")
+
+    def write_row(self, values: Mapping[str, Any]) -> None:
+        """Append one row; ``values`` maps column names to numbers.  Collective.
+
+        A column missing from ``values`` is left empty; an unknown name is a
+        ``ValueError``.
+        """
+        def write() -> None:
+            unknown = set(values) - set(self.columns)
+            if unknown:
+                raise ValueError(f"unknown diagnostics columns: {sorted(unknown)}")
+            if self._writer is None:
+                raise OutputError(f"{self.path}: diagnostics writer is closed")
+            self._writer.writerow([_format_value(values.get(c)) for c in self.columns])
+            self._file.flush()
+
+        _on_root(self.comm, write, f"{self.path}: cannot write diagnostics")
+
+    def close(self) -> None:
+        """Close the file (rank 0); later ``write_row`` calls raise."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+            self._writer = None
+
+    def __enter__(self) -> "DiagnosticsWriter":
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+
+# -- JSON --------------------------------------------------------------------
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, (set, frozenset)):
+        return sorted(obj)
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def write_json(comm, path: str, obj: Any) -> None:
+    """Write ``obj`` as pretty-printed JSON to ``path`` on rank 0.  Collective.
+
+    Numpy scalars and arrays are converted to Python numbers and lists.  The
+    file is written to ``path + ".tmp"`` and renamed, so ``path`` is always
+    either absent, the previous version or complete.  Raises ``OutputError``
+    (``TypeError`` for an unserialisable object) on every rank.
+    """
+    def write() -> None:
+        text = json.dumps(obj, indent=2, default=_json_default) + "\n"
+        tmp = path + ".tmp"
+        try:
+            with open(tmp, "w") as out:
+                out.write(text)
+                out.flush()
+                os.fsync(out.fileno())
+            os.replace(tmp, path)
+        except OSError:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise
+
+    _on_root(comm, write, f"{path}: cannot write JSON")

@@ -1,0 +1,123 @@
+"""SPH operators on pair arrays (paper eqs. 6-8), pure numpy, no MPI.
+
+Every operator sums over the pairs (i owned, j owned or halo) of a
+``PairGeometry``; per-particle inputs are arrays over owned + halo particles
+(length ``n_total``), outputs are over owned particles (length ``n_owned``).
+Notation (METHOD.md): x_ij = x_i - x_j, V_j = m_j / rho_j, eta^2 = 0.01 h^2.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import kernel
+from .neighbours import PairList
+
+ETA2_FACTOR = 0.01  # eta^2 = 0.01 h^2, the regularisation of eqs. (7)-(8)
+
+
+@dataclass
+class PairGeometry:
+    """Separations and kernel gradients of the pairs inside the kernel support.
+
+    Built from a ``PairList`` (which may carry a skin) and the current positions;
+    pairs beyond 3h are dropped, so one neighbour search serves every stage of
+    a step.
+    """
+
+    i: np.ndarray          # owned index
+    j: np.ndarray          # owned + halo index
+    dx: np.ndarray         # x_i - x_j, (npairs, dim)
+    r: np.ndarray          # |x_ij|
+    grad_w: np.ndarray     # grad_i W_ij, (npairs, dim)
+    n_owned: int
+    h: float
+    dim: int
+
+    @classmethod
+    def from_pairs(cls, pairs: PairList, x: np.ndarray, h: float) -> "PairGeometry":
+        dim = x.shape[1]
+        dx = x[pairs.i] - x[pairs.j]
+        r = np.sqrt(np.einsum("ij,ij->i", dx, dx))
+        inside = r < kernel.SUPPORT * h
+        if not inside.all():
+            dx, r = dx[inside], r[inside]
+            i, j = pairs.i[inside], pairs.j[inside]
+        else:
+            i, j = pairs.i, pairs.j
+        return cls(i, j, dx, r, kernel.gradient(dx, r, h, dim), pairs.n_owned, h, dim)
+
+    @property
+    def eta2(self) -> float:
+        return ETA2_FACTOR * self.h * self.h
+
+    def sum_over_j(self, pair_values: np.ndarray) -> np.ndarray:
+        """Sum per-pair values (npairs,) or (npairs, k...) into owned particles i."""
+        if pair_values.ndim == 1:
+            return np.bincount(self.i, weights=pair_values, minlength=self.n_owned)
+        flat = pair_values.reshape(len(pair_values), -1)
+        out = np.empty((self.n_owned, flat.shape[1]))
+        for c in range(flat.shape[1]):
+            out[:, c] = np.bincount(self.i, weights=flat[:, c], minlength=self.n_owned)
+        return out.reshape((self.n_owned,) + pair_values.shape[1:])
+
+    def x_dot_grad_w(self) -> np.ndarray:
+        """x_ij . grad_i W_ij (= r dW/dr <= 0), shared by eqs. (7) and (8)."""
+        return np.einsum("ij,ij->i", self.dx, self.grad_w)
+
+
+def kernel_sum(g: PairGeometry) -> np.ndarray:
+    """sum_j W_ij + W(0): the SPH number density of each owned particle."""
+    return g.sum_over_j(kernel.value(g.r, g.h, g.dim)) + kernel.value(np.zeros(1), g.h, g.dim)[0]
+
+
+def gradient(g: PairGeometry, volume: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Difference-form gradient, eq. (6): (grad f)_i = sum_j V_j (f_j - f_i) grad_i W_ij.
+
+    ``f`` is a scalar (n_total,) -> result (n_owned, dim); or a vector
+    (n_total, k) -> the Jacobian (n_owned, k, dim), entry [a, b] = d f_a / d x_b.
+    """
+    df = f[g.j] - f[g.i]
+    vw = volume[g.j][:, None] * g.grad_w
+    if f.ndim == 1:
+        return g.sum_over_j(df[:, None] * vw)
+    return g.sum_over_j(df[:, :, None] * vw[:, None, :])
+
+
+def divergence(g: PairGeometry, volume: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(div v)_i = sum_j V_j (v_j - v_i) . grad_i W_ij, the divergence in form (6)."""
+    dv = v[g.j] - v[g.i]
+    return g.sum_over_j(volume[g.j] * np.einsum("ij,ij->i", dv, g.grad_w))
+
+
+def viscous_acceleration(g: PairGeometry, mass: np.ndarray, rho: np.ndarray,
+                         mu: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Morris et al. (1997) viscous term, eq. (7), with rho_i rho_j (METHOD.md §3):
+
+    ((1/rho) div(mu grad v))_i = sum_j m_j (mu_i + mu_j) (x_ij . grad_i W_ij)
+                                 / (rho_i rho_j (r_ij^2 + eta^2)) v_ij.
+    """
+    i, j = g.i, g.j
+    coeff = (mass[j] * (mu[i] + mu[j]) * g.x_dot_grad_w()
+             / (rho[i] * rho[j] * (g.r * g.r + g.eta2)))
+    return g.sum_over_j(coeff[:, None] * (v[i] - v[j]))
+
+
+def pressure_laplacian_coefficients(g: PairGeometry, volume: np.ndarray,
+                                    rho: np.ndarray) -> np.ndarray:
+    """Per-pair weights c_ij >= 0 of the Cleary & Monaghan (1999) Laplacian, eq. (8).
+
+    (div((1/rho) grad p))_i = sum_j V_j 4/(rho_i + rho_j) p_ij (x_ij . grad_i W_ij)
+                              / (r_ij^2 + eta^2)  =  sum_j c_ij (p_j - p_i).
+    Rows of the matrix (c_ij off the diagonal, -sum_j c_ij on it) sum to zero.
+    """
+    i, j = g.i, g.j
+    return (-4.0 * volume[j] / (rho[i] + rho[j])) * g.x_dot_grad_w() / (g.r * g.r + g.eta2)
+
+
+def pressure_laplacian(g: PairGeometry, volume: np.ndarray, rho: np.ndarray,
+                       p: np.ndarray) -> np.ndarray:
+    """Apply eq. (8) to a pressure field (for tests and diagnostics)."""
+    c = pressure_laplacian_coefficients(g, volume, rho)
+    return g.sum_over_j(c * (p[g.j] - p[g.i]))

@@ -1,0 +1,45 @@
+"""Reductions over the communicator and the collective error discipline.
+
+Every global quantity (dt, max speed, energies, counts) goes through these
+helpers; ``any_rank`` lets a check that fails on one rank become an error on
+every rank, so that no rank waits forever in a collective.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def global_sum(comm, value):
+    """Sum of a scalar or array over all ranks."""
+    from mpi4py import MPI
+    arr = np.asarray(value, dtype=np.float64)
+    out = np.empty_like(arr)
+    comm.Allreduce(arr, out, op=MPI.SUM)
+    return out if out.ndim else float(out)
+
+
+def global_max(comm, value: float) -> float:
+    from mpi4py import MPI
+    return float(comm.allreduce(float(value), op=MPI.MAX))
+
+
+def global_min(comm, value: float) -> float:
+    from mpi4py import MPI
+    return float(comm.allreduce(float(value), op=MPI.MIN))
+
+
+def global_count(comm, n: int) -> int:
+    from mpi4py import MPI
+    return int(comm.allreduce(int(n), op=MPI.SUM))
+
+
+def first_failure(comm, message: str | None) -> str | None:
+    """The message of the lowest rank whose local check failed, on every rank.
+
+    Collective: every rank passes its own message (None when its check passed).
+    """
+    messages = comm.allgather(message)
+    for m in messages:
+        if m is not None:
+            return m
+    return None

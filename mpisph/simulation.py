@@ -1,0 +1,312 @@
+"""The run loop: a ``Simulation`` owns the particles, the decomposition, the
+pressure solver and the writers, and advances to the stop time.
+
+Modelled on Oceananigans' ``Simulation(model; Δt, stop_time, stop_iteration,
+wall_time_limit)``: the case is data, this is the code that runs it.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time as wallclock
+
+import numpy as np
+
+from . import io
+from . import metrics
+from .decomposition import Decomposition, global_rows
+from .errors import CaseError, SolverError
+from .integrator import Neighbourhood, projection_step
+from .kernel import SUPPORT
+from .parallel import first_failure, global_count, global_max, global_sum
+from .particles import ParticleSet
+from .ppe import PressureSolver
+
+DIAGNOSTIC_COLUMNS = ["step", "time", "dt", "ksp_iterations", "max_speed",
+                      "kinetic_energy", "max_shift", "neighbour_rebuilds"]
+
+
+def lattice_chunk(comm, box, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """This rank's share of the initial lattice: positions and flat lattice ids.
+
+    The lattice has round(L/dx) cells per axis (the spacing is adjusted to tile
+    the box exactly) with particles at the cell centres; ranks take contiguous
+    chunks of the flat index, then ``migrate`` sends them to their owners.
+    """
+    counts = np.maximum(1, np.rint(box.length / spacing)).astype(np.int64)
+    n_total = int(np.prod(counts))
+    begin = n_total * comm.rank // comm.size
+    end = n_total * (comm.rank + 1) // comm.size
+    ids = np.arange(begin, end, dtype=np.int64)
+    index = np.stack(np.unravel_index(ids, tuple(counts)), axis=1)
+    x = box.lower + (index + 0.5) * (box.length / counts)
+    return x, ids
+
+
+def _expression_inputs(x: np.ndarray):
+    c = metrics.coordinates(x)
+    return c["x"], c["y"], c["z"]
+
+
+def evaluate(expr, x: np.ndarray, t: float = 0.0) -> np.ndarray:
+    xs, ys, zs = _expression_inputs(x)
+    return np.broadcast_to(np.asarray(expr(xs, ys, zs, t), dtype=np.float64), (len(x),)).copy()
+
+
+def initial_particles(comm, case) -> ParticleSet:
+    """The initial lattice with the case's phases, velocity and pressure (before migration)."""
+    x, ids = lattice_chunk(comm, case.box, case.particles.spacing)
+    n, dim = x.shape
+    phase = np.zeros(n, dtype=np.int32)
+    density = np.array([ph.density for ph in case.phases])
+    viscosity = np.array([ph.viscosity for ph in case.phases])
+    cell_volume = float(np.prod(case.box.length / np.maximum(1, np.rint(case.box.length / case.particles.spacing))))
+    v = np.stack([evaluate(e, x) for e in case.initial.velocity], axis=1) if n else np.zeros((0, dim))
+    fields = {
+        "x": x,
+        "v": v,
+        "p": evaluate(case.initial.pressure, x),
+        "rho": density[phase],
+        "mu": viscosity[phase],
+        "mass": density[phase] * cell_volume,
+        "phase": phase,
+        "phi": np.zeros(n),
+        "id": ids,
+    }
+    return ParticleSet(fields)
+
+
+class Simulation:
+    """One run of a case on a communicator: set up, step to the end, summarise."""
+
+    def __init__(self, comm, case, outdir: str, PETSc, *, overwrite: bool = False,
+                 command_line: str = "", out=sys.stdout):
+        self.comm = comm
+        self.case = case
+        self.outdir = outdir
+        self.PETSc = PETSc
+        self.command_line = command_line
+        self.out = out
+        self.h = case.h
+        self.dim = case.dimension
+        self.body_force = np.asarray(case.forces.acceleration, dtype=np.float64)
+        self.box = case.box
+        self.time = 0.0
+        self.step = 0
+        self.history_time: list[float] = []
+        self.history_ke: list[float] = []
+        self.ksp_iterations: list[int] = []
+
+        halo_width = SUPPORT * self.h + self._max_skin()
+        self.decomposition = Decomposition(comm, self.box, halo_width,
+                                           min_width=case.particles.spacing)
+        particles = initial_particles(comm, case)
+        self.decomposition.partition(particles["x"])
+        self.particles = self.decomposition.migrate(particles)
+        self.n_global = global_count(comm, len(self.particles))
+
+        io.prepare_output_dir(comm, outdir, overwrite)
+        self.diagnostics = io.DiagnosticsWriter(comm, f"{outdir}/diagnostics.csv", DIAGNOSTIC_COLUMNS)
+        solver_options = {
+            "ksp_type": case.solver.ksp_type,
+            "pc_type": case.solver.pc_type,
+            "ksp_rtol": case.solver.rtol,
+            "ksp_atol": case.solver.atol,
+            "ksp_max_it": case.solver.max_it,
+            **case.solver.options,
+        }
+        self.solver = PressureSolver(comm, PETSc, solver_options, null_space=self._null_space())
+        self.neighbourhood = Neighbourhood(self.decomposition, self.h, skin=self._max_skin())
+
+    # -- set-up helpers -------------------------------------------------------
+    def _null_space(self) -> bool:
+        choice = self.case.solver.null_space
+        if choice == "auto":
+            return all(self.box.periodic)
+        return choice == "constant"
+
+    def _max_skin(self) -> float:
+        # the halo is as wide as the pair search: support + the largest skin used
+        return 0.5 * self.h
+
+    # -- time step --------------------------------------------------------------
+    def n_fixed_steps(self) -> int | None:
+        if self.case.time.dt is None:
+            return None
+        return max(1, round(self.case.time.end / self.case.time.dt))
+
+    def stable_dt(self, max_speed: float) -> float:
+        """min(C_cfl h / v_max, 0.125 h^2 / nu_max, 0.25 sqrt(h / |F|)), METHOD.md §4."""
+        t = self.case.time
+        nu_max = max(ph.viscosity / ph.density for ph in self.case.phases)
+        limits = []
+        if max_speed > 0:
+            limits.append(t.cfl * self.h / max_speed)
+        if nu_max > 0:
+            limits.append(t.viscous_factor * self.h ** 2 / nu_max)
+        force = float(np.linalg.norm(self.body_force))
+        if force > 0:
+            limits.append(t.force_factor * math.sqrt(self.h / force))
+        if not limits:
+            raise CaseError(f"{self.case.path}: cannot choose a time step (no flow, viscosity or force): set time.dt")
+        return min(limits)
+
+    def next_dt(self, max_speed: float) -> float:
+        if self.case.time.dt is not None:
+            return self.case.time.dt
+        dt = self.stable_dt(max_speed)
+        remaining = self.case.time.end - self.time
+        if dt >= remaining * (1 - 1e-12):
+            return remaining
+        if dt > 0.5 * remaining:
+            return 0.5 * remaining     # two equal steps, never a sliver at the end
+        return dt
+
+    def finished(self) -> bool:
+        t = self.case.time
+        if t.max_steps and self.step >= t.max_steps:
+            return True
+        n = self.n_fixed_steps()
+        if n is not None:
+            return self.step >= n
+        return self.time >= t.end * (1 - 1e-12)
+
+    # -- measurements -----------------------------------------------------------
+    def max_speed(self) -> float:
+        v = self.particles["v"]
+        return global_max(self.comm, np.sqrt(np.max(np.sum(v * v, axis=1), initial=0.0)))
+
+    def kinetic_energy(self) -> float:
+        v, m = self.particles["v"], self.particles["mass"]
+        return global_sum(self.comm, 0.5 * np.sum(m * np.sum(v * v, axis=1)))
+
+    def check_finite(self) -> None:
+        """Collective: stop at the first NaN/inf in any field, naming particle and step."""
+        message = None
+        for name in ("x", "v", "p"):
+            a = self.particles[name]
+            bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1)
+            if bad.any():
+                k = int(np.flatnonzero(bad)[0])
+                pos = ", ".join(f"{c:.6g}" for c in self.particles["x"][k])
+                message = (f"non-finite {name} at step {self.step} (t = {self.time:.6g}): "
+                           f"particle id {int(self.particles['id'][k])} at ({pos})")
+                break
+        message = first_failure(self.comm, message)
+        if message:
+            raise SolverError(message)
+
+    # -- output -----------------------------------------------------------------
+    def write_snapshot(self) -> None:
+        fields = {k: self.particles[k] for k in ("x", "v", "p", "rho", "mass", "id", "phase", "phi")}
+        attrs = {"time": self.time, "step": self.step, "dim": self.dim, "case": self.case.name}
+        io.write_snapshot(self.comm, io.snapshot_path(self.outdir, self.step), fields, attrs)
+
+    def progress(self, dt: float, iterations: int, started: float) -> None:
+        if self.comm.rank != 0:
+            return
+        elapsed = wallclock.perf_counter() - started
+        n = self.n_fixed_steps()
+        fraction = self.step / n if n else self.time / self.case.time.end
+        eta = elapsed * (1 - fraction) / fraction if fraction > 0 else float("nan")
+        print(f"step {self.step:7d}  t = {self.time:.6g}  dt = {dt:.3e}  ksp = {iterations:3d}  "
+              f"ETA {_hms(eta)}", file=self.out, flush=True)
+
+    # -- the loop ---------------------------------------------------------------
+    def run(self) -> dict:
+        """Step to the end of the case; returns the summary written to summary.json."""
+        started = wallclock.perf_counter()
+        last_progress = started
+        shift = self.case.shifting.coefficient if self.case.shifting.enabled else None
+        self.write_snapshot()
+        self.history_time.append(self.time)
+        self.history_ke.append(self.kinetic_energy())
+        n_fixed = self.n_fixed_steps()
+        while not self.finished():
+            dt = self.next_dt(self.max_speed())
+            if self.decomposition.needs_rebalance(len(self.particles)):
+                self.particles = self.decomposition.rebalance(self.particles)
+            else:
+                self.particles = self.decomposition.migrate(self.particles)
+            p = self.particles
+            self.neighbourhood.build(p["x"], {
+                "mass": p["mass"], "rho": p["rho"], "mu": p["mu"],
+                "row": global_rows(self.comm, len(p)),
+            })
+            report = projection_step(p, self.neighbourhood, self.solver, dt, self.body_force,
+                                     self.step + 1, shift)
+            self.step += 1
+            self.time = self.step * dt if n_fixed is not None else self.time + dt
+            self.check_finite()
+            self.ksp_iterations.append(report.ksp_iterations)
+            ke = self.kinetic_energy()
+            self.history_time.append(self.time)
+            self.history_ke.append(ke)
+            self.diagnostics.write_row({
+                "step": self.step, "time": self.time, "dt": dt,
+                "ksp_iterations": report.ksp_iterations, "max_speed": self.max_speed(),
+                "kinetic_energy": ke, "max_shift": report.max_shift,
+                "neighbour_rebuilds": self.neighbourhood.rebuilds,
+            })
+            every = self.case.output.every
+            if (every and self.step % every == 0) or self.finished():
+                self.write_snapshot()
+            now = wallclock.perf_counter()
+            if now - last_progress >= self.case.output.progress_seconds or self.finished():
+                self.progress(dt, report.ksp_iterations, started)
+                last_progress = now
+        wall = wallclock.perf_counter() - started
+        summary = self.summary(wall)
+        io.write_json(self.comm, f"{self.outdir}/summary.json", summary)
+        return summary
+
+    def summary(self, wall: float) -> dict:
+        its = np.array(self.ksp_iterations or [0])
+        return {
+            "case": self.case.name,
+            "ranks": self.comm.size,
+            "particles": self.n_global,
+            "steps": self.step,
+            "time": self.time,
+            "wall_seconds": wall,
+            "particle_steps_per_second": self.n_global * self.step / wall if wall > 0 else 0.0,
+            "ksp_iterations_mean": float(its.mean()),
+            "ksp_iterations_max": int(its.max()),
+            "metrics": self.metrics(),
+            "command_line": self.command_line,
+            "case_settings": self.case.raw,
+        }
+
+    def metrics(self) -> dict:
+        analytic = self.case.analytic
+        out: dict = {}
+        if analytic is None:
+            return out
+        if analytic.velocity is not None:
+            out.update(metrics.velocity_errors(self.comm, self.particles["x"], self.particles["v"],
+                                               analytic.velocity, self.time))
+        if analytic.decay_rate is not None:
+            exact = float(evaluate(analytic.decay_rate, np.zeros((1, self.dim)))[0])
+            measured = metrics.decay_rate(np.array(self.history_time), np.array(self.history_ke))
+            out["decay_rate_measured"] = measured
+            out["decay_rate_exact"] = exact
+            out["decay_rate_relative_error"] = abs(measured - exact) / abs(exact) if exact else float("nan")
+        return out
+
+    def close(self) -> None:
+        """Destroy PETSc objects and close writers (collective)."""
+        self.solver.close()
+        self.diagnostics.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _hms(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "--:--:--"
+    s = int(round(seconds))
+    return f"{s // 3600:d}:{s % 3600 // 60:02d}:{s % 60:02d}"
