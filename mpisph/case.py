@@ -1,0 +1,994 @@
+"""Case files: the TOML schema, loading, validation and ``--set`` overrides.
+
+A case is data.  :data:`SCHEMA` declares every section and key once (type,
+default or required, allowed range or choices, a one-line meaning); the same
+table drives validation and the README's reference (``python -m mpisph.case
+--reference``).  A later feature adds a section by adding an entry (see
+:func:`register_section`) and a key by adding a :class:`Key` to a section.
+
+Every problem is a :class:`~mpisph.errors.CaseError` with a one-line message
+that names where it comes from (the file, or ``--set``) and the dotted key, e.g.
+``case.toml: unknown key 'time.ned' (did you mean 'time.end'?)``.
+
+Usage::
+
+    case = load_case("taylor_green.toml", ["time.end=0.5"])
+    case.time.end, case.particles.spacing, case.domain.lower, case.phases[0].density
+"""
+from __future__ import annotations
+
+import argparse
+import difflib
+import json
+import keyword
+import math
+import re
+import sys
+import textwrap
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from mpisph.errors import CaseError
+from mpisph.expressions import (
+    CONSTANTS, COORDINATES, FUNCTIONS, RESERVED_NAMES, Expression, compile_expression)
+
+MAX_PARTICLES = 2e9
+"""Largest particle count a case may ask for (box volume / spacing**dimension)."""
+
+MAX_FILE_BYTES = 1_000_000
+"""Largest case file read: a case is a page of text, not data."""
+
+MIN_CELLS_PER_BOX = 4
+"""Every box length must hold at least this many particle spacings."""
+
+OVERRIDE_SOURCE = "--set"
+"""How error messages name a value that came from the command line."""
+
+
+# ---------------------------------------------------------------------------
+# Schema building blocks
+# ---------------------------------------------------------------------------
+
+class _Required:
+    """Marker default of a key that must be given."""
+
+    def __repr__(self) -> str:
+        return "REQUIRED"
+
+
+REQUIRED = _Required()
+"""Default of a key the case file must set."""
+
+
+@dataclass(frozen=True)
+class Range:
+    """An interval of allowed numbers; ``None`` bounds are unbounded."""
+
+    low: float | None = None
+    high: float | None = None
+    low_inclusive: bool = True
+    high_inclusive: bool = True
+
+    def contains(self, value: float) -> bool:
+        if self.low is not None:
+            if value < self.low or (value == self.low and not self.low_inclusive):
+                return False
+        if self.high is not None:
+            if value > self.high or (value == self.high and not self.high_inclusive):
+                return False
+        return True
+
+    def __str__(self) -> str:
+        if self.low is not None and self.high is not None:
+            left = "[" if self.low_inclusive else "("
+            right = "]" if self.high_inclusive else ")"
+            return f"{left}{_number(self.low)}, {_number(self.high)}{right}"
+        if self.low is not None:
+            return f"{'>=' if self.low_inclusive else '>'} {_number(self.low)}"
+        if self.high is not None:
+            return f"{'<=' if self.high_inclusive else '<'} {_number(self.high)}"
+        return "any"
+
+    def phrase(self) -> str:
+        """The range as it reads after 'must be': 'in (0, 1]' or '> 0'."""
+        if self.low is not None and self.high is not None:
+            return f"in {self}"
+        return str(self)
+
+
+def _number(value: float) -> str:
+    """A bound written the way a user would write it (1 not 1.0, 1e-08)."""
+    if isinstance(value, float) and value.is_integer() and abs(value) < 1e15:
+        return str(int(value))
+    return repr(value)
+
+
+POSITIVE = Range(0.0, None, low_inclusive=False)
+NON_NEGATIVE = Range(0.0, None)
+UNIT_INTERVAL = Range(0.0, 1.0, low_inclusive=False)  # (0, 1]
+
+SCALAR_TYPES = ("float", "int", "bool", "str", "expression")
+
+# Which variables an expression key may use.
+EXPRESSION_VARIABLES = {
+    "space": "x, y[, z]",
+    "spacetime": "x, y[, z], t",
+    "constant": "no variables",
+}
+
+
+@dataclass(frozen=True)
+class Key:
+    """One key of a section.
+
+    ``type`` is one of :data:`SCALAR_TYPES`; ``per_axis`` makes it an array of
+    ``dimension`` such values (a scalar default is repeated on every axis).
+    ``default`` is a value, :data:`REQUIRED`, ``None`` (optional: absent means
+    ``None``), or a callable ``default(context)`` for computed defaults.
+    ``fixed`` marks the names other tools rely on (★ in the reference).
+    """
+
+    type: str
+    doc: str
+    default: Any = REQUIRED
+    per_axis: bool = False
+    range: Range | None = None
+    choices: tuple | None = None
+    fixed: bool = False
+    variables: str = "space"
+    default_doc: str | None = None
+
+    def __post_init__(self):
+        if self.type not in SCALAR_TYPES:
+            raise ValueError(f"unknown key type {self.type!r}")
+        if self.type == "expression" and self.variables not in EXPRESSION_VARIABLES:
+            raise ValueError(f"unknown expression variables {self.variables!r}")
+
+
+@dataclass(frozen=True)
+class FreeTable:
+    """A table of user-chosen names, each holding a scalar of ``value_types``.
+
+    ``check_name(name)`` returns a problem (text) or ``None`` if the name is fine.
+    """
+
+    doc: str
+    value_types: tuple[str, ...]
+    check_name: Callable[[str], str | None]
+    name_doc: str = ""
+    fixed: bool = False
+
+
+@dataclass(frozen=True)
+class Section:
+    """One top-level table of the case file.
+
+    * plain: ``keys`` maps names to :class:`Key` (or :class:`FreeTable` for a
+      free-form sub-table such as ``[solver.options]``);
+    * ``named``: ``[section.<name>]`` tables, each validated against ``keys``
+      and built into ``record(name=..., **values)``; kept in file order;
+    * ``free``: the whole section is a :class:`FreeTable` (``[parameters]``).
+
+    ``required`` sections must appear; ``optional`` ones are ``None`` when
+    absent (others are filled with defaults).  ``checks`` run after every
+    section is validated, as ``check(sections, fail)`` where ``fail(path,
+    problem)`` builds the CaseError (naming ``--set`` if that path came from it).
+    """
+
+    doc: str
+    keys: dict[str, Key | FreeTable] = field(default_factory=dict)
+    named: bool = False
+    free: FreeTable | None = None
+    required: bool = False
+    optional: bool = False
+    record: type | None = None
+    checks: tuple[Callable[[dict[str, Any], Callable[[str, str], CaseError]], None], ...] = ()
+
+
+# ---------------------------------------------------------------------------
+# Typed values handed to the solver
+# ---------------------------------------------------------------------------
+
+class Settings:
+    """Read-only attribute view of one validated section: ``case.time.end``."""
+
+    __slots__ = ("_section", "_values")
+
+    def __init__(self, section: str, values: Mapping[str, Any]):
+        object.__setattr__(self, "_section", section)
+        object.__setattr__(self, "_values", dict(values))
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("_"):  # slots not yet set (unpickling)
+            raise AttributeError(name)
+        try:
+            return self._values[name]
+        except KeyError:
+            raise AttributeError(f"[{self._section}] has no key {name!r}") from None
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError(f"[{self._section}] settings are read-only")
+
+    def __getstate__(self):
+        return (self._section, self._values)
+
+    def __setstate__(self, state) -> None:
+        object.__setattr__(self, "_section", state[0])
+        object.__setattr__(self, "_values", state[1])
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self._values)
+
+    def __repr__(self) -> str:
+        items = ", ".join(f"{k}={v!r}" for k, v in self._values.items())
+        return f"Settings[{self._section}]({items})"
+
+
+@dataclass(frozen=True)
+class Phase:
+    """One fluid: its name and constant properties (phase index = list position)."""
+
+    name: str
+    density: float
+    viscosity: float
+
+
+@dataclass(frozen=True, repr=False, eq=False)
+class Case:
+    """A validated case.  Sections are attributes: ``case.time.end``.
+
+    ``raw`` is the validated table with defaults filled (JSON-serialisable, for
+    ``summary.json``); ``text`` the file as read; ``overrides`` the ``--set``
+    items applied.  Do not mutate ``raw``.
+    """
+
+    path: str
+    text: str
+    raw: dict[str, Any]
+    overrides: tuple[str, ...]
+    sections: Mapping[str, Any]
+
+    def __getattr__(self, name: str) -> Any:
+        if name != "sections" and name in self.sections:
+            return self.sections[name]
+        raise AttributeError(f"case has no section or attribute {name!r}")
+
+    def __reduce__(self):
+        # Section objects hold compiled expressions: rebuild from the text.
+        return (parse_case, (self.text, self.path, self.overrides))
+
+    @property
+    def name(self) -> str:
+        return self.sections["case"].name
+
+    @property
+    def dimension(self) -> int:
+        return self.sections["case"].dimension
+
+    @property
+    def h(self) -> float:
+        """Smoothing length h = h_over_dx * spacing."""
+        return self.sections["particles"].h_over_dx * self.sections["particles"].spacing
+
+    @property
+    def box(self):
+        """The computational box as :class:`mpisph.domain.Box`."""
+        from mpisph.domain import Box
+
+        domain = self.sections["domain"]
+        return Box(domain.lower, domain.upper, domain.periodic)
+
+    def __repr__(self) -> str:
+        return f"Case(name={self.name!r}, path={self.path!r}, dimension={self.dimension})"
+
+
+# ---------------------------------------------------------------------------
+# Name checks of free-form tables and cross-key checks
+# ---------------------------------------------------------------------------
+
+_PETSC_OPTION_NAME = re.compile(r"^[A-Za-z0-9_]+$")
+_PHASE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*$")
+_CASE_NAME = re.compile(r"^[A-Za-z0-9_.+-]+$")
+
+
+def _check_parameter_name(name: str) -> str | None:
+    if not name.isidentifier() or keyword.iskeyword(name):
+        return "is not a valid name (letters, digits and '_', not starting with a digit)"
+    if name in RESERVED_NAMES:
+        return ("shadows a built-in name (x, y, z, t, pi, e and the function names "
+                "are reserved)")
+    return None
+
+
+def _check_petsc_option_name(name: str) -> str | None:
+    if name.startswith("-"):
+        return "must be written without the leading '-'"
+    if not _PETSC_OPTION_NAME.match(name):
+        return "is not a PETSc option name (letters, digits and '_' only)"
+    return None
+
+
+def _default_case_name(context: "_Validator") -> str:
+    stem = re.sub(r"[^A-Za-z0-9_.+-]+", "_", context.stem) or "case"
+    return stem
+
+
+def _check_case_name(sections, fail) -> None:
+    name = sections["case"].name
+    if not _CASE_NAME.match(name):
+        raise fail("case.name",
+                   f"must use letters, digits, '_', '.', '+', '-' only, got {_describe(name)}")
+
+
+def _check_domain(sections, fail) -> None:
+    domain = sections["domain"]
+    for axis, (low, high) in enumerate(zip(domain.lower, domain.upper)):
+        if not high > low:
+            raise fail("domain.upper",
+                       f"must be greater than domain.lower on every axis (empty domain): "
+                       f"upper[{axis}] = {_number(float(high))} "
+                       f"<= lower[{axis}] = {_number(float(low))}")
+        if not math.isfinite(high - low):
+            raise fail("domain.upper", f"box length along {COORDINATES[axis]} is not finite")
+
+
+def _check_particles(sections, fail) -> None:
+    spacing = sections["particles"].spacing
+    lengths = sections["domain"].upper - sections["domain"].lower
+    for axis, length in enumerate(lengths):
+        if length < MIN_CELLS_PER_BOX * spacing:
+            minimum = MIN_CELLS_PER_BOX * spacing
+            raise fail("particles.spacing",
+                       f"= {_number(spacing)} is too large for the box: every box length must be "
+                       f"at least {MIN_CELLS_PER_BOX} * spacing = {_number(minimum)}, "
+                       f"got {_number(float(length))} along {COORDINATES[axis]}")
+    count = float(np.prod(lengths / spacing))
+    if not count <= MAX_PARTICLES:
+        raise fail("particles.spacing",
+                   f"= {_number(spacing)} gives about {count:.3g} particles "
+                   f"(box volume / spacing^{len(lengths)}), "
+                   f"more than the limit of {MAX_PARTICLES:.0e}")
+
+
+def _check_time(sections, fail) -> None:
+    time = sections["time"]
+    if time.dt is not None and time.dt > time.end:
+        raise fail("time.dt", f"must be <= time.end ({_number(time.end)}), got {_number(time.dt)}")
+
+
+def _check_phases(sections, fail) -> None:
+    if not sections["phases"]:
+        raise fail("phases", "needs at least one [phases.<name>] table")
+
+
+# ---------------------------------------------------------------------------
+# The schema
+# ---------------------------------------------------------------------------
+
+SCHEMA: dict[str, Section] = {
+    "case": Section(
+        "Identity and dimension of the case.",
+        {
+            "name": Key("str", "name used in output files", default=_default_case_name,
+                        default_doc="the file's stem"),
+            "dimension": Key("int", "number of space dimensions", choices=(2, 3)),
+        },
+        checks=(_check_case_name,)),
+    "parameters": Section(
+        "Named constants usable in every expression.",
+        free=FreeTable("a named constant, usable in every expression", ("float",),
+                       _check_parameter_name,
+                       name_doc="an identifier; not x, y, z, t, pi, e or a function name")),
+    "domain": Section(
+        "The box [lower, upper) and its periodic axes.",
+        {
+            "lower": Key("float", "lower corner of the box", per_axis=True),
+            "upper": Key("float", "upper corner of the box, > lower on every axis", per_axis=True),
+            "periodic": Key("bool", "periodic axes", default=True, per_axis=True,
+                            default_doc="all `true`"),
+        },
+        checks=(_check_domain,)),
+    "particles": Section(
+        "Initial lattice and smoothing length.",
+        {
+            "spacing": Key("float", "initial lattice spacing dx; every box length must be "
+                           f">= {MIN_CELLS_PER_BOX} * spacing", range=POSITIVE, fixed=True),
+            "h_over_dx": Key("float", "smoothing length h = h_over_dx * spacing", default=1.0,
+                             range=Range(0.5, 3.0)),
+        },
+        checks=(_check_particles,)),
+    "phases": Section(
+        "One [phases.<name>] table per fluid, in order (the first is phase 0).",
+        {
+            "density": Key("float", "density", range=POSITIVE),
+            "viscosity": Key("float", "dynamic viscosity", range=NON_NEGATIVE),
+        },
+        named=True, required=True, record=Phase, checks=(_check_phases,)),
+    "initial": Section(
+        "Initial fields, as expressions of x, y[, z].",
+        {
+            "velocity": Key("expression", "initial velocity components", default="0",
+                            per_axis=True, default_doc='all `"0"`'),
+            "pressure": Key("expression", "initial pressure", default="0"),
+        }),
+    "forces": Section(
+        "Body forces.",
+        {
+            "acceleration": Key("float", "body force per unit mass (gravity)", default=0.0,
+                                per_axis=True, default_doc="all `0.0`"),
+        }),
+    "time": Section(
+        "Time stepping.",
+        {
+            "end": Key("float", "final time", range=POSITIVE, fixed=True),
+            "dt": Key("float", "fixed time step (<= end); unset: from the CFL, viscous and "
+                      "force limits", default=None, range=POSITIVE, fixed=True,
+                      default_doc="unset"),
+            "cfl": Key("float", "CFL factor of the adaptive step", default=0.25,
+                       range=UNIT_INTERVAL),
+            "viscous_factor": Key("float", "viscous factor of the adaptive step", default=0.125,
+                                  range=UNIT_INTERVAL),
+            "force_factor": Key("float", "body-force factor of the adaptive step", default=0.25,
+                                range=UNIT_INTERVAL),
+            "max_steps": Key("int", "stop after this many steps (0: no limit)", default=0,
+                             range=NON_NEGATIVE),
+        },
+        checks=(_check_time,)),
+    "shifting": Section(
+        "Particle shifting (Xu et al.).",
+        {
+            "enabled": Key("bool", "shift particles after each step", default=True, fixed=True),
+            "coefficient": Key("float", "shifting coefficient C", default=0.1,
+                               range=Range(0.0, 0.5, low_inclusive=False), fixed=True),
+        }),
+    "solver": Section(
+        "The pressure Poisson solve (PETSc KSP).",
+        {
+            "ksp_type": Key("str", "PETSc Krylov method", default="cg"),
+            "pc_type": Key("str", "PETSc preconditioner", default="hypre"),
+            "rtol": Key("float", "relative residual tolerance", default=1e-8,
+                        range=Range(0.0, 1.0, low_inclusive=False, high_inclusive=False)),
+            "atol": Key("float", "absolute residual tolerance", default=1e-50,
+                        range=NON_NEGATIVE),
+            "max_it": Key("int", "iteration limit", default=1000,
+                          range=Range(0, None, low_inclusive=False)),
+            "null_space": Key("str", "constant null space of the pressure: auto = when every "
+                              "axis is periodic", default="auto",
+                              choices=("auto", "constant", "none")),
+            "options": FreeTable("extra PETSc options, fed to PETSc's options database",
+                                 ("str", "int", "float", "bool"), _check_petsc_option_name,
+                                 name_doc="letters, digits and '_' (no leading '-')"),
+        }),
+    "output": Section(
+        "Snapshots and progress.",
+        {
+            "every": Key("int", "snapshot interval in steps (0: last step only)", default=0,
+                         range=NON_NEGATIVE, fixed=True),
+            "progress_seconds": Key("float", "wall-clock interval of the progress line",
+                                    default=5.0, range=NON_NEGATIVE),
+        }),
+    "analytic": Section(
+        "Optional reference solution for the summary metrics.",
+        {
+            "velocity": Key("expression", "exact velocity components", default=None,
+                            per_axis=True, variables="spacetime", default_doc="unset"),
+            "pressure": Key("expression", "exact pressure", default=None, variables="spacetime",
+                            default_doc="unset"),
+            "decay_rate": Key("expression", "exact decay rate of the velocity amplitude",
+                              default=None, variables="constant", default_doc="unset"),
+        },
+        optional=True),
+}
+"""Every section of a case file, validated in this order (so a section may
+rely on earlier ones: expressions use ``[parameters]``)."""
+
+
+def register_section(name: str, section: Section) -> None:
+    """Add a section to :data:`SCHEMA` (validated after the existing ones)."""
+    if name in SCHEMA:
+        raise ValueError(f"section {name!r} is already registered")
+    if not name.isidentifier():
+        raise ValueError(f"section name {name!r} is not an identifier")
+    SCHEMA[name] = section
+
+
+# ---------------------------------------------------------------------------
+# Messages
+# ---------------------------------------------------------------------------
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def _describe(value: Any) -> str:
+    """A value as 'got ...' names it: 'string "1"', 'boolean true', 'integer 3'."""
+    if isinstance(value, bool):
+        return f"boolean {'true' if value else 'false'}"
+    if isinstance(value, str):
+        shown = value if len(value) <= 40 else value[:40] + "..."
+        return f"string {json.dumps(shown)}"
+    if isinstance(value, int):
+        return f"integer {value}" if abs(value) < 10**20 else "a huge integer"
+    if isinstance(value, float):
+        return f"float {value!r}"
+    if isinstance(value, list):
+        return f"array of {len(value)}"
+    if isinstance(value, dict):
+        return "table"
+    return f"{type(value).__name__} {_one_line(str(value))[:40]}"
+
+
+_TYPE_PHRASES = {
+    "float": ("a number", "numbers"),
+    "int": ("an integer", "integers"),
+    "bool": ("a boolean (true or false)", "booleans"),
+    "str": ("a string", "strings"),
+    "expression": ("an expression (a string)", "expressions"),
+}
+
+
+def _dotted(path: Sequence[str | int]) -> str:
+    """('initial', 'velocity', 0) -> 'initial.velocity[0]'."""
+    text = ""
+    for part in path:
+        text += f"[{part}]" if isinstance(part, int) else (f".{part}" if text else part)
+    return text
+
+
+def _suggest(name: str, candidates: Iterable[str], prefix: str = "") -> str:
+    candidates = list(candidates)
+    close = difflib.get_close_matches(name, candidates, n=1, cutoff=0.6)
+    if close:
+        return f" (did you mean '{prefix}{close[0]}'?)"
+    if candidates:
+        return f" (valid: {', '.join(candidates)})"
+    return ""
+
+
+# ---------------------------------------------------------------------------
+# Validation
+# ---------------------------------------------------------------------------
+
+class _Validator:
+    """Validates one raw case table, section by section, in SCHEMA order."""
+
+    def __init__(self, source: str, stem: str, override_paths: Iterable[tuple[str, ...]]):
+        self.source = source
+        self.stem = stem
+        self.override_paths = [tuple(p) for p in override_paths]
+        self.dimension = 0
+        self.parameters: dict[str, float] = {}
+
+    # -- messages ----------------------------------------------------------
+
+    def label(self, path: Sequence[str | int]) -> str:
+        """'--set' if ``path`` lies in, or leads to, a value given by --set, else the file."""
+        path = tuple(path)
+        for given in self.override_paths:
+            shorter = min(len(path), len(given))
+            if path[:shorter] == given[:shorter]:
+                return OVERRIDE_SOURCE
+        return self.source
+
+    def error(self, path: Sequence[str | int], problem: str) -> CaseError:
+        return CaseError(_one_line(f"{self.label(path)}: {problem}"))
+
+    def key_error(self, path: Sequence[str | int], problem: str) -> CaseError:
+        return self.error(path, f"key '{_dotted(path)}' {problem}")
+
+    def fail(self, dotted: str, problem: str) -> CaseError:
+        """For checks: ``fail('time.dt', 'must be ...')``."""
+        return self.key_error(tuple(dotted.split(".")), problem)
+
+    # -- the whole table -----------------------------------------------------
+
+    def validate(self, raw: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Returns (typed sections, validated raw table with defaults)."""
+        for name, value in raw.items():
+            if name not in SCHEMA:
+                raise self.error((name,), self._unknown_section(name, value))
+        typed: dict[str, Any] = {}
+        validated: dict[str, Any] = {}
+        for name, section in SCHEMA.items():
+            value = raw.get(name)
+            if value is None:
+                if section.required:
+                    hint = f" (at least one [{name}.<name>] table)" if section.named else ""
+                    raise self.error((name,), f"missing required section [{name}]{hint}")
+                if section.optional:
+                    typed[name] = None
+                    continue
+                value = {}
+            elif not isinstance(value, dict):
+                raise self.error((name,), f"'{name}' must be a table ([{name}]), "
+                                 f"got {_describe(value)}")
+            typed[name], validated[name] = self.section(name, section, value)
+        for section in SCHEMA.values():
+            for check in section.checks:
+                check(typed, self.fail)
+        return typed, validated
+
+    @staticmethod
+    def _unknown_section(name: str, value: Any) -> str:
+        if isinstance(value, dict):
+            return f"unknown section '{name}'" + _suggest(name, SCHEMA)
+        # A key written before any [section] header: point at its section.
+        owners = [f"{s}.{name}" for s, spec in SCHEMA.items() if name in spec.keys]
+        hint = f" (did you mean '{owners[0]}'?)" if owners else _suggest(name, SCHEMA)
+        return f"unknown top-level key '{name}'{hint}"
+
+    # -- one section -----------------------------------------------------------
+
+    def section(self, name: str, section: Section, table: dict[str, Any]):
+        if section.free is not None:
+            values = self.free_table((name,), section.free, table)
+            if name == "parameters":  # every later expression may use them
+                self.parameters = dict(values)
+            return values, dict(values)
+        if section.named:
+            records, validated = [], {}
+            for entry, entry_table in table.items():
+                path = (name, entry)
+                if not isinstance(entry_table, dict):
+                    raise self.error(path, f"'{_dotted(path)}' must be a table "
+                                     f"([{_dotted(path)}]), got {_describe(entry_table)}")
+                if not _PHASE_NAME.match(entry):
+                    raise self.error(path, f"name {json.dumps(entry)} of [{name}.<name>] must be "
+                                     "letters, digits, '_' or '-', starting with a letter or '_'")
+                values, validated[entry] = self.keys(path, section.keys, entry_table)
+                record = section.record or (lambda name, **kw: Settings(_dotted(path), kw))
+                records.append(record(name=entry, **values))
+            return records, validated
+        values, validated = self.keys((name,), section.keys, table)
+        if name == "case":  # every later per-axis key has this many entries
+            self.dimension = values["dimension"]
+        return Settings(name, values), validated
+
+    def keys(self, path: tuple[str, ...], keys: Mapping[str, Key | FreeTable],
+             table: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+        for key in table:
+            if key not in keys:
+                prefix = _dotted(path) + "."
+                raise self.error(path + (key,), f"unknown key '{prefix}{key}'"
+                                 + _suggest(key, keys, prefix))
+        typed: dict[str, Any] = {}
+        validated: dict[str, Any] = {}
+        for key, spec in keys.items():
+            key_path = path + (key,)
+            if isinstance(spec, FreeTable):
+                value = table.get(key, {})
+                if not isinstance(value, dict):
+                    raise self.key_error(key_path, f"must be a table ([{_dotted(key_path)}]), "
+                                         f"got {_describe(value)}")
+                typed[key] = self.free_table(key_path, spec, value)
+                validated[key] = dict(typed[key])
+                continue
+            if key in table:
+                value = table[key]
+            elif spec.default is REQUIRED:
+                raise self.error(key_path, f"missing required key '{_dotted(key_path)}'")
+            elif spec.default is None:
+                typed[key] = None  # optional and unset: left out of the raw table
+                continue
+            else:
+                value = spec.default(self) if callable(spec.default) else spec.default
+                if spec.per_axis and not isinstance(value, list):
+                    value = [value] * self.dimension
+            typed[key], validated[key] = self.value(key_path, spec, value)
+        return typed, validated
+
+    def free_table(self, path: tuple[str, ...], spec: FreeTable,
+                   table: dict[str, Any]) -> dict[str, Any]:
+        values = {}
+        for name, value in table.items():
+            name_path = path + (name,)
+            problem = spec.check_name(name)
+            if problem:
+                raise self.error(name_path, f"name '{_dotted(name_path)}' {problem}")
+            for value_type in spec.value_types:
+                if _matches_type(value, value_type):
+                    values[name] = self.scalar(name_path, Key(value_type, spec.doc), value)[1]
+                    break
+            else:
+                wanted = " or ".join(_TYPE_PHRASES[t][0] for t in spec.value_types)
+                raise self.key_error(name_path, f"must be {wanted}, got {_describe(value)}")
+        return values
+
+    # -- one value -------------------------------------------------------------
+
+    def value(self, path: tuple, spec: Key, value: Any) -> tuple[Any, Any]:
+        """(typed value, JSON value) of one key."""
+        if not spec.per_axis:
+            return self.scalar(path, spec, value)
+        dimension = self.dimension
+        if not isinstance(value, list):
+            raise self.key_error(path, f"must be an array of {dimension} "
+                                 f"{_TYPE_PHRASES[spec.type][1]}, got {_describe(value)}")
+        if len(value) != dimension:
+            raise self.key_error(path, f"must have {dimension} entries (dimension = {dimension}), "
+                                 f"got {len(value)}")
+        pairs = [self.scalar(path + (i,), spec, item) for i, item in enumerate(value)]
+        typed = [p[0] for p in pairs]
+        plain = [p[1] for p in pairs]
+        if spec.type in ("float", "int"):
+            array = np.array(typed, dtype=np.float64 if spec.type == "float" else np.int64)
+            array.setflags(write=False)
+            return array, plain
+        if spec.type == "bool":
+            return tuple(typed), plain
+        return typed, plain
+
+    def scalar(self, path: tuple, spec: Key, value: Any) -> tuple[Any, Any]:
+        kind = spec.type
+        if not _matches_type(value, kind):
+            raise self.key_error(path, f"must be {_TYPE_PHRASES[kind][0]}, got {_describe(value)}")
+        if kind == "float":
+            try:
+                number = float(value)
+            except OverflowError:
+                number = math.inf
+            if not math.isfinite(number):
+                raise self.key_error(path, f"must be finite, got {value!r}")
+            self.check_allowed(path, spec, number, value)
+            return number, number
+        if kind == "int":
+            if abs(value) >= 2**63:
+                raise self.key_error(path, f"is too large, got {_describe(value)}")
+            self.check_allowed(path, spec, value, value)
+            return value, value
+        if kind == "expression":
+            text = value if isinstance(value, str) else repr(value)
+            expression = self.expression(path, spec, text)
+            return expression, text
+        self.check_allowed(path, spec, value, value)
+        return value, value
+
+    def check_allowed(self, path: tuple, spec: Key, value: Any, given: Any) -> None:
+        if spec.range is not None and not spec.range.contains(value):
+            raise self.key_error(path, f"must be {spec.range.phrase()}, got {given!r}")
+        if spec.choices is not None and value not in spec.choices:
+            allowed = ", ".join(json.dumps(c) for c in spec.choices)
+            shown = json.dumps(given) if isinstance(given, str) else repr(given)
+            raise self.key_error(path, f"must be one of {allowed}, got {shown}")
+
+    def expression(self, path: tuple, spec: Key, text: str) -> Expression:
+        space = COORDINATES[:self.dimension]
+        variables = {"space": space, "spacetime": (*space, "t"), "constant": ()}[spec.variables]
+        where = f"{self.label(path)}: {_dotted(path)}"
+        expression = compile_expression(text, variables=variables, parameters=self.parameters,
+                                        where=where)
+        if expression.is_constant:
+            expression.evaluate_finite()
+        return expression
+
+
+def _matches_type(value: Any, kind: str) -> bool:
+    """Whether a TOML value has the right type (bool is not a number; int is a float)."""
+    if isinstance(value, bool):
+        return kind == "bool"
+    if kind == "float":
+        return isinstance(value, (int, float))
+    if kind == "int":
+        return isinstance(value, int)
+    if kind == "bool":
+        return False
+    if kind == "str":
+        return isinstance(value, str)
+    if kind == "expression":
+        return isinstance(value, (str, int, float))
+    raise ValueError(f"unknown type {kind!r}")
+
+
+# ---------------------------------------------------------------------------
+# Overrides
+# ---------------------------------------------------------------------------
+
+def parse_override(item: str) -> tuple[tuple[str, ...], Any]:
+    """``"time.end=0.5"`` -> ``(("time", "end"), 0.5)``.
+
+    The value is read as a TOML value; if it is not one, it is the plain
+    string (so ``initial.pressure=sin(x)`` needs no quotes).
+    """
+    malformed = CaseError(_one_line(f"{OVERRIDE_SOURCE} '{item}': expected KEY=VALUE"))
+    key, equals, text = item.partition("=")
+    parts = tuple(part.strip() for part in key.split("."))
+    if not equals or not key.strip() or not all(parts):
+        raise malformed
+    text = text.strip()
+    try:
+        parsed = tomllib.loads("v = " + text)
+    except tomllib.TOMLDecodeError:
+        parsed = None
+    if parsed is not None and list(parsed) == ["v"]:
+        return parts, parsed["v"]
+    return parts, text
+
+
+def apply_overrides(raw: dict[str, Any], overrides: Iterable[str]) -> list[tuple[str, ...]]:
+    """Set each ``KEY=VALUE`` in ``raw`` (in place); returns the key paths set."""
+    paths = []
+    for item in overrides:
+        path, value = parse_override(item)
+        table = raw
+        for depth, part in enumerate(path[:-1]):
+            child = table.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise CaseError(_one_line(f"{OVERRIDE_SOURCE} '{item}': "
+                                          f"'{'.'.join(path[:depth + 1])}' is not a table"))
+            table = child
+        table[path[-1]] = value
+        paths.append(path)
+    return paths
+
+
+# ---------------------------------------------------------------------------
+# Loading
+# ---------------------------------------------------------------------------
+
+def parse_case(text: str, path: str = "<case>", overrides: Sequence[str] = ()) -> Case:
+    """Validate case-file ``text`` (named ``path`` in messages) with ``overrides``."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise CaseError(_one_line(f"{path}: invalid TOML: {exc}")) from None
+    overrides = tuple(overrides)
+    override_paths = apply_overrides(raw, overrides)
+    validator = _Validator(path, Path(path).stem, override_paths)
+    sections, validated = validator.validate(raw)
+    return Case(path=path, text=text, raw=validated, overrides=overrides, sections=sections)
+
+
+def load_case(path: str, overrides: Sequence[str] = ()) -> Case:
+    """Read, override and validate the case file at ``path``.
+
+    Raises CaseError (one line, naming the file or ``--set``) for any problem.
+    """
+    path = str(path)
+    try:
+        with open(path, "rb") as stream:
+            data = stream.read(MAX_FILE_BYTES + 1)
+    except OSError as exc:
+        reason = exc.strerror or exc
+        raise CaseError(_one_line(f"{path}: cannot read case file: {reason}")) from None
+    if len(data) > MAX_FILE_BYTES:
+        raise CaseError(f"{path}: cannot read case file: larger than {MAX_FILE_BYTES} bytes")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise CaseError(f"{path}: cannot read case file: not UTF-8 text ({exc.reason} "
+                        f"at byte {exc.start})") from None
+    return parse_case(text, path, overrides)
+
+
+# ---------------------------------------------------------------------------
+# Reference
+# ---------------------------------------------------------------------------
+
+def _type_doc(spec: Key | FreeTable) -> str:
+    if isinstance(spec, FreeTable):
+        return "table of " + " / ".join(spec.value_types)
+    if spec.type == "expression":
+        kind = f"expression ({EXPRESSION_VARIABLES[spec.variables]})"
+    else:
+        kind = spec.type
+    return f"{kind} × dimension" if spec.per_axis else kind
+
+
+def _default_doc(spec: Key | FreeTable) -> str:
+    if isinstance(spec, FreeTable):
+        return "empty"
+    if spec.default_doc is not None:
+        return spec.default_doc
+    if spec.default is REQUIRED:
+        return "**required**"
+    if spec.default is None:
+        return "unset"
+    return f"`{_toml_value(spec.default)}`"
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    return repr(value)
+
+
+def _allowed_doc(spec: Key | FreeTable) -> str:
+    if isinstance(spec, FreeTable):
+        return f"names: {spec.name_doc}" if spec.name_doc else ""
+    if spec.choices is not None:
+        return ", ".join(f"`{_toml_value(c)}`" for c in spec.choices)
+    if spec.range is not None:
+        return f"{spec.range}"
+    return ""
+
+
+def _row(cells: Iterable[str]) -> str:
+    return "| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |"
+
+
+def reference_markdown() -> str:
+    """The README's "Case file reference" section, generated from :data:`SCHEMA`."""
+    functions = textwrap.wrap(f"{', '.join(FUNCTIONS)} (numpy's, called by name).", 88)
+    lines = [
+        "## Case file reference",
+        "",
+        "<!-- Generated by `python -m mpisph.case --reference`; edit mpisph/case.py, not this. -->",
+        "",
+        "A case is a TOML file.  Unknown sections and keys are errors (with a suggestion),",
+        "as are wrong types (`true` is not a number; `1` is accepted for a float), NaN/inf,",
+        "values out of range and arrays whose length is not the `dimension`.",
+        "Keys marked ★ have fixed names that other tools rely on.",
+        "",
+        "Any key can be changed from the command line with `--set KEY=VALUE`, e.g.",
+        "`--set time.end=0.5`, `--set phases.water.density=1000`,",
+        "`--set initial.pressure=sin(x)`: VALUE is read as a TOML value, or else as a string,",
+        "and checked exactly like the file's keys.",
+        "",
+        "**Expressions** are strings of numbers, the variables of the key (x, y, z, t),",
+        f"`{'`, `'.join(CONSTANTS)}`, the `[parameters]`, `+ - * / ** % //`, comparisons",
+        "(`< <= > >= == !=`, giving 1 or 0), `a if condition else b`, and the functions",
+        *functions,
+        "Nothing else is accepted (no attribute access, subscripts, strings or keyword",
+        "arguments).",
+        "",
+    ]
+    for name, section in SCHEMA.items():
+        heading = f"[{name}.<name>]" if section.named else f"[{name}]"
+        notes = []
+        if section.required:
+            notes.append("required")
+        if section.optional:
+            notes.append("optional")
+        lines.append(f"### `{heading}`" + (f" ({', '.join(notes)})" if notes else ""))
+        lines.append("")
+        lines.append(section.doc)
+        lines.append("")
+        if section.free is not None:
+            lines.append(f"Free-form: `name = value`, {section.free.doc}; value: "
+                         f"{' / '.join(section.free.value_types)}; names: {section.free.name_doc}.")
+            lines.append("")
+            continue
+        lines.append(_row(["Key", "Type", "Default", "Allowed", "Meaning"]))
+        lines.append(_row(["---"] * 5))
+        for key, spec in section.keys.items():
+            star = "★ " if spec.fixed else ""
+            shown = f"[{name}.{key}]" if isinstance(spec, FreeTable) else key
+            lines.append(_row([f"{star}`{shown}`", _type_doc(spec), _default_doc(spec),
+                               _allowed_doc(spec), spec.doc]))
+        lines.append("")
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m mpisph.case --reference`` | ``python -m mpisph.case CASE [--set K=V]``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m mpisph.case",
+        description="Print the case-file reference, or check a case file.")
+    parser.add_argument("case", nargs="?", help="case file to validate (prints its table as JSON)")
+    parser.add_argument("--reference", action="store_true",
+                        help="print the markdown reference of the case-file schema")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="override a key (repeatable)")
+    args = parser.parse_args(argv)
+    if args.reference:
+        sys.stdout.write(reference_markdown())
+        return 0
+    if args.case is None:
+        parser.error("give a case file or --reference")
+    try:
+        case = load_case(args.case, args.overrides)
+    except CaseError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    print(json.dumps(case.raw, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,163 @@
+"""SPH operators (eqs. 6-8) on analytic fields, on every rank count.
+
+Fields are evaluated at owned and halo positions directly (halo images carry
+shifted positions), so linear and quadratic fields need not be periodic.
+"""
+import numpy as np
+import pytest
+
+from mpisph import operators as ops
+from sph_setup import periodic_cloud, relative_l2
+
+TWO_PI = 2.0 * np.pi
+
+
+def sinusoid(x):
+    return np.sin(TWO_PI * x[:, 0]) * np.cos(TWO_PI * x[:, 1])
+
+
+def sinusoid_gradient(x):
+    return np.stack([TWO_PI * np.cos(TWO_PI * x[:, 0]) * np.cos(TWO_PI * x[:, 1]),
+                     -TWO_PI * np.sin(TWO_PI * x[:, 0]) * np.sin(TWO_PI * x[:, 1])], axis=1)
+
+
+def observed_order(errors, resolutions):
+    e, n = np.log(errors), np.log(resolutions)
+    return -np.polyfit(n, e, 1)[0]
+
+
+RESOLUTIONS = [16, 32, 64]
+
+
+@pytest.mark.mpi3
+def test_gradient_of_linear_field_on_lattice(comm):
+    c = periodic_cloud(comm, 2, 32)
+    a = np.array([0.7, -1.3])
+    f = c.x @ a
+    grad = ops.gradient(c.geometry, c.volume, f)
+    # lattice quadrature of sum_j V_j x_ji (x) grad W_ij at h = dx: 0.1% (measured 1.0e-3)
+    assert np.abs(grad - a).max() < 1.2e-3 * np.abs(a).max()
+
+
+@pytest.mark.mpi3
+def test_laplacian_of_quadratic_field(comm):
+    c = periodic_cloud(comm, 2, 32)
+    f = c.x[:, 0] ** 2 + 3.0 * c.x[:, 1] ** 2      # Laplacian 8
+    rho = np.ones(len(c.x))
+    lap = ops.pressure_laplacian(c.geometry, c.volume, rho, f)
+    # the eta^2 = 0.01 h^2 regularisation biases eq. (8) by 0.60% at h = dx;
+    # without it the lattice error is 0.08%
+    assert np.abs(lap - 8.0).max() < 0.0065 * 8.0
+    eta2 = ops.ETA2_FACTOR
+    try:
+        ops.ETA2_FACTOR = 0.0
+        lap = ops.pressure_laplacian(c.geometry, c.volume, rho, f)
+    finally:
+        ops.ETA2_FACTOR = eta2
+    assert np.abs(lap - 8.0).max() < 0.001 * 8.0
+
+
+@pytest.mark.mpi3
+def test_gradient_converges_second_order(comm):
+    errors = []
+    for n in RESOLUTIONS:
+        c = periodic_cloud(comm, 2, n)
+        grad = ops.gradient(c.geometry, c.volume, sinusoid(c.x))
+        exact = sinusoid_gradient(c.x[:c.n_owned])
+        errors.append(relative_l2(comm, grad - exact, exact))
+    assert observed_order(errors, RESOLUTIONS) > 1.9
+    assert errors[-1] < 5e-3
+
+
+@pytest.mark.mpi3
+def test_divergence_converges_second_order(comm):
+    errors = []
+    for n in RESOLUTIONS:
+        c = periodic_cloud(comm, 2, n)
+        x = c.x
+        v = np.stack([np.sin(TWO_PI * x[:, 0]) * np.cos(TWO_PI * x[:, 1]),
+                      np.sin(TWO_PI * x[:, 1])], axis=1)
+        o = x[:c.n_owned]
+        exact = TWO_PI * (np.cos(TWO_PI * o[:, 0]) * np.cos(TWO_PI * o[:, 1]) + np.cos(TWO_PI * o[:, 1]))
+        div = ops.divergence(c.geometry, c.volume, v)
+        errors.append(relative_l2(comm, div - exact, exact))
+    assert observed_order(errors, RESOLUTIONS) > 1.9
+    assert errors[-1] < 5e-3
+
+
+def viscous_errors(comm, resolutions):
+    nu = 0.05
+    errors = []
+    for n in resolutions:
+        c = periodic_cloud(comm, 2, n)
+        x = c.x
+        v = np.stack([sinusoid(x), np.cos(TWO_PI * x[:, 0])], axis=1)
+        rho = np.full(len(x), 2.0)
+        o = x[:c.n_owned]
+        exact = nu * np.stack([-2 * TWO_PI ** 2 * sinusoid(o), -TWO_PI ** 2 * np.cos(TWO_PI * o[:, 0])], axis=1)
+        got = ops.viscous_acceleration(c.geometry, rho * c.volume, rho, nu * rho, v)
+        errors.append(relative_l2(comm, got - exact, exact))
+    return errors
+
+
+def laplacian_errors(comm, resolutions):
+    errors = []
+    for n in resolutions:
+        c = periodic_cloud(comm, 2, n)
+        p = np.sin(TWO_PI * c.x[:, 0]) * np.sin(TWO_PI * c.x[:, 1])
+        rho = np.full(len(c.x), 1.5)
+        exact = -2 * TWO_PI ** 2 * p[:c.n_owned] / 1.5
+        got = ops.pressure_laplacian(c.geometry, c.volume, rho, p)
+        errors.append(relative_l2(comm, got - exact, exact))
+    return errors
+
+
+@pytest.fixture
+def no_regularisation():
+    eta2 = ops.ETA2_FACTOR
+    ops.ETA2_FACTOR = 0.0
+    yield
+    ops.ETA2_FACTOR = eta2
+
+
+@pytest.mark.mpi3
+@pytest.mark.parametrize("errors_of", [viscous_errors, laplacian_errors])
+def test_second_derivative_operators_converge_without_regularisation(comm, errors_of, no_regularisation):
+    """Eqs. (7) and (8) are consistent: with eta = 0 the error falls at second order."""
+    resolutions = [16, 32, 64, 128]
+    errors = errors_of(comm, resolutions)
+    assert observed_order(errors, resolutions) > 2.0
+    assert errors[-1] < 5e-4
+
+
+@pytest.mark.mpi3
+@pytest.mark.parametrize("errors_of", [viscous_errors, laplacian_errors])
+def test_second_derivative_operators_reach_regularisation_floor(comm, errors_of):
+    """With the paper's eta^2 = 0.01 h^2 the error falls to a floor of about 0.6%."""
+    resolutions = [16, 32, 64, 128]
+    errors = errors_of(comm, resolutions)
+    assert all(a > b for a, b in zip(errors, errors[1:]))
+    assert observed_order(errors[:2], resolutions[:2]) > 1.4
+    assert 0.005 < errors[-1] < 0.007
+
+
+@pytest.mark.mpi3
+def test_operators_in_3d(comm):
+    c = periodic_cloud(comm, 3, 12)
+    a = np.array([0.5, -1.0, 2.0])
+    # measured at h = dx: 1.0e-3 (gradient, divergence), 0.46% (Laplacian), 2e-5 (kernel sum)
+    grad = ops.gradient(c.geometry, c.volume, c.x @ a)
+    assert np.abs(grad - a).max() < 1.2e-3 * 2.0
+    v = c.x * np.array([1.0, 2.0, -0.5])
+    assert np.abs(ops.divergence(c.geometry, c.volume, v) - 2.5).max() < 1.2e-3 * 2.5
+    f = np.sum(c.x ** 2, axis=1)
+    lap = ops.pressure_laplacian(c.geometry, c.volume, np.ones(len(c.x)), f)
+    assert np.abs(lap - 6.0).max() < 0.005 * 6.0
+    assert np.abs(ops.kernel_sum(c.geometry) * c.dx ** 3 - 1.0).max() < 3e-5
+
+
+@pytest.mark.mpi3
+def test_number_density_on_lattice(comm):
+    c = periodic_cloud(comm, 2, 32)
+    density = ops.kernel_sum(c.geometry)
+    assert np.abs(density * c.dx ** 2 - 1.0).max() < 1e-4     # measured 6.3e-5 at h = dx
