@@ -143,7 +143,8 @@ class Halo:
         x = np.asarray(x_owned, dtype=np.float64)
         return self._send([x[self.send_index] + self.send_shift])[0]
 
-    def exchange_fields(self, particles: ParticleSet, names: Iterable[str]) -> dict[str, np.ndarray]:
+    def exchange_fields(self, particles: ParticleSet,
+                        names: Iterable[str]) -> dict[str, np.ndarray]:
         """Halo values of several fields in one message (collective).
 
         Field ``"x"``, if named, is sent like ``exchange`` (without shift); use

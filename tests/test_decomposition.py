@@ -1,0 +1,323 @@
+"""Decomposition: RCB partition, migration, halos, rebalancing and its errors.
+
+Every test runs on 1, 2 and 3 ranks and checks rank-count independent facts
+against a serial reference built from gathered data.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mpisph.decomposition import Decomposition, global_rows
+from mpisph.domain import Box
+from mpisph.errors import DecompositionError
+from mpisph.particles import ParticleSet
+
+
+# ----------------------------------------------------------------- helpers
+def lattice(box: Box, n: tuple[int, ...], jitter: float = 0.0, seed: int = 0):
+    """Cell-centred lattice points of ``box`` (global order) and the spacing."""
+    spacing = box.length / np.asarray(n)
+    axes = [box.lower[a] + (np.arange(n[a]) + 0.5) * spacing[a] for a in range(box.dim)]
+    x = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
+    if jitter:
+        x += jitter * spacing * np.random.default_rng(seed).uniform(-1.0, 1.0, x.shape)
+    return x, spacing
+
+
+def corner_blob(box: Box, n: int, seed: int = 1) -> np.ndarray:
+    """Random points crowded into the lower corner of ``box``."""
+    u = np.random.default_rng(seed).uniform(0.0, 1.0, (n, box.dim))
+    return box.lower + box.length * u ** 3
+
+
+def distribute(comm, x: np.ndarray, start: str = "scattered") -> ParticleSet:
+    """Global points split among ranks: index % size == rank, or all on rank 0."""
+    ids = np.arange(len(x), dtype=np.int64)
+    if start == "scattered":
+        mine = ids % comm.size == comm.rank
+    else:
+        mine = np.full(len(x), comm.rank == 0)
+    return ParticleSet({"x": x[mine].copy(), "id": ids[mine]})
+
+
+def gathered(comm, ids: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``values`` of all ranks, indexed by id (ids must be 0..N-1)."""
+    all_ids = np.concatenate(comm.allgather(ids))
+    all_values = np.concatenate(comm.allgather(values))
+    out = np.empty_like(all_values)
+    out[all_ids] = all_values
+    return out
+
+
+def imbalance(comm, n_owned: int) -> float:
+    counts = np.asarray(comm.allgather(n_owned), dtype=float)
+    return counts.max() / counts.mean() - 1.0
+
+
+def kernel(r: np.ndarray, support: float) -> np.ndarray:
+    """A compact test kernel: (1 - r/R)^4 for r < R."""
+    q = np.clip(1.0 - r / support, 0.0, None)
+    return q ** 4
+
+
+def partitioned(comm, box, x, halo_width, min_width=0.0, start="scattered"):
+    d = Decomposition(comm, box, halo_width=halo_width, min_width=min_width)
+    p = distribute(comm, x, start)
+    d.partition(p["x"])
+    return d, d.migrate(p)
+
+
+def image_index(box: Box, shift: np.ndarray) -> np.ndarray:
+    """Integer periodic image (shift / L) of each row; asserts it is one."""
+    k = np.round(shift / box.length)
+    np.testing.assert_allclose(shift, k * box.length, rtol=0, atol=1e-12)
+    assert np.all(k[:, ~np.array(box.periodic)] == 0)
+    return k.astype(np.int64)
+
+
+PARTITION_CASES = {
+    "2d-lattice": (Box([0, 0], [1.25, 1.0], (True, True)), (25, 20)),
+    "3d-lattice": (Box([0, 0, 0], [1.0, 0.8, 0.6], (True, False, False)), (10, 8, 6)),
+    "2d-blob": (Box([0, 0], [1.0, 1.0], (False, False)), 1500),
+    "3d-blob": (Box([-1, 0, 0], [1.0, 1.0, 0.5], (True, True, True)), 1500),
+}
+
+HALO_CASES = {
+    # box, lattice, jitter (fraction of spacing), halo width (in spacings)
+    "2d-periodic": (Box([0, 0], [1.0, 1.0], (True, True)), (16, 16), 0.0, 2.5),
+    "3d-periodic-x": (Box([0, 0, 0], [1.0, 0.75, 0.75], (True, False, False)), (8, 6, 6), 0.0, 2.2),
+    "2d-perturbed": (Box([0, 0], [1.2, 1.0], (True, True)), (18, 15), 0.3, 2.1),
+    "3d-perturbed": (Box([0, 0, 0], [1.0, 1.0, 1.0], (True, True, True)), (7, 7, 7), 0.25, 2.0),
+    # sub-boxes thinner than the halo width on 3 ranks: second neighbours needed
+    "2d-thin": (Box([0, 0], [1.0, 0.25], (True, False)), (24, 6), 0.2, 9.6),
+}
+
+
+def halo_case(comm, name):
+    box, n, jitter, width = HALO_CASES[name]
+    x, spacing = lattice(box, n, jitter, seed=3)
+    h = width * spacing.max()
+    d, p = partitioned(comm, box, x, halo_width=h, min_width=spacing.min())
+    return box, x, h, d, p
+
+
+# ------------------------------------------------------ partition, migrate
+@pytest.mark.mpi3
+@pytest.mark.parametrize("start", ["scattered", "rank0"])
+@pytest.mark.parametrize("case", sorted(PARTITION_CASES))
+def test_partition_and_migrate_balance_and_ownership(comm, case, start):
+    box, n = PARTITION_CASES[case]
+    if isinstance(n, tuple):
+        x, spacing = lattice(box, n)
+        min_width = spacing.min()
+    else:
+        x, min_width = corner_blob(box, n), 0.0
+    d, p = partitioned(comm, box, x, halo_width=0.05, min_width=min_width, start=start)
+    all_ids = np.sort(np.concatenate(comm.allgather(p["id"])))
+    spread, rebalance = imbalance(comm, len(p)), d.needs_rebalance(len(p))
+    # (collectives above, assertions below: a failure on one rank cannot hang)
+
+    # every particle lives on the rank whose sub-box contains it
+    assert np.all(d.owner_of(p["x"]) == comm.rank)
+    assert np.all((p["x"] >= d.lower) & (p["x"] < d.upper))
+    # nothing lost, nothing duplicated, owned set sorted by id
+    np.testing.assert_array_equal(all_ids, np.arange(len(x)))
+    assert np.all(np.diff(p["id"]) > 0)
+    # balanced, and the counts the partition reports are the real ones
+    assert spread <= 0.1
+    assert not rebalance
+    assert d.counts[comm.rank] == len(p)
+    # the sub-boxes tile the box and owner_of names the one containing a point
+    assert np.isclose(np.prod(d.uppers - d.lowers, axis=1).sum(), box.volume, rtol=1e-12)
+    probe = box.lower + box.length * np.random.default_rng(7).uniform(0, 1, (400, box.dim))
+    inside = np.all((probe[:, None] >= d.lowers) & (probe[:, None] < d.uppers), axis=2)
+    assert np.all(inside.sum(axis=1) == 1)
+    np.testing.assert_array_equal(d.owner_of(probe), np.argmax(inside, axis=1))
+
+
+@pytest.mark.mpi3
+def test_migrate_carries_every_field(comm):
+    box = Box([0, 0, 0], [1.0, 1.0, 0.5], (True, True, False))
+    x, spacing = lattice(box, (8, 8, 4))
+    d = Decomposition(comm, box, halo_width=0.1, min_width=spacing.min())
+    p = distribute(comm, x)
+    ids = p["id"]
+    p["tag"] = np.stack([ids % 7, -(ids % 11), ids // 3], axis=1).astype(np.int16)
+    p["w"] = np.sqrt(ids.astype(np.float64))
+    p["flag"] = ids % 3 == 0
+    p["x"] = p["x"] + np.array([1.0, -2.0, 0.0])      # migrate wraps periodic axes
+    d.partition(p["x"])
+    q = d.migrate(p)
+    r = d.migrate(q)
+    total = sum(comm.allgather(len(q)))
+
+    ids = q["id"]
+    assert q["tag"].dtype == np.int16 and q["tag"].shape == (len(q), 3)
+    np.testing.assert_array_equal(q["tag"], np.stack([ids % 7, -(ids % 11), ids // 3], axis=1))
+    np.testing.assert_array_equal(q["w"], np.sqrt(ids.astype(np.float64)))
+    np.testing.assert_array_equal(q["flag"], ids % 3 == 0)
+    np.testing.assert_allclose(q["x"], x[ids], rtol=0, atol=1e-12)
+    assert np.all(d.owner_of(q["x"]) == comm.rank)
+    # a second migration moves nothing and keeps the order
+    for name in q.fields:
+        np.testing.assert_array_equal(r[name], q[name])
+    assert total == len(x)
+
+
+# -------------------------------------------------------------------- halo
+@pytest.mark.mpi3
+@pytest.mark.parametrize("case", sorted(HALO_CASES))
+def test_halo_kernel_sum_matches_serial_reference(comm, case):
+    box, x, h, d, p = halo_case(comm, case)
+    halo = d.build_halo(p["x"])
+    halo_ids = halo.exchange(p["id"])
+    halo_x = halo.exchange_positions(p["x"])
+    xs = gathered(comm, p["id"], p["x"])
+    assert halo.n == len(halo.source) == halo.recv_counts.sum() == len(halo_ids)
+
+    # parallel: brute force over owned + halo
+    y = np.concatenate((p["x"], halo_x))
+    r = np.linalg.norm(p["x"][:, None] - y[None], axis=2)
+    density = kernel(r, h).sum(axis=1)
+    # serial: minimum-image distances over all particles
+    r_ref = np.linalg.norm(box.minimum_image(xs[p["id"], None] - xs[None]), axis=2)
+    reference = kernel(r_ref, h).sum(axis=1)
+    np.testing.assert_allclose(density, reference, rtol=0, atol=1e-12)
+    assert reference.min() > 1.0        # neighbours exist, so the check can fail
+
+    # the halo is exactly the specified set of (particle, image) pairs
+    k = image_index(box, halo_x - xs[halo_ids])
+    got = sorted(map(tuple, np.column_stack((halo_ids, k)).tolist()))
+    periodic = np.array(box.periodic)
+    images = np.array(np.meshgrid(*[[-1, 0, 1] if per else [0] for per in periodic],
+                                  indexing="ij")).reshape(box.dim, -1).T
+    owned_here = np.zeros(len(xs), dtype=bool)
+    owned_here[p["id"]] = True
+    expected = []
+    for image in images:
+        z = xs + image * box.length
+        hit = np.all((z >= d.lower - h) & (z <= d.upper + h), axis=1)
+        if not image.any():
+            hit &= ~owned_here
+        expected += [(int(i),) + tuple(image.tolist()) for i in np.flatnonzero(hit)]
+    assert got == sorted(expected)
+    assert len(set(got)) == len(got)
+
+
+@pytest.mark.mpi3
+@pytest.mark.parametrize("case", ["2d-periodic", "3d-periodic-x", "2d-thin"])
+def test_halo_refresh_after_particles_move(comm, case):
+    box, x, h, d, p = halo_case(comm, case)
+    halo = d.build_halo(p["x"])
+    ids = p["id"]
+    p["tag"] = np.stack([ids, 2 * ids, -ids], axis=1).astype(np.int16)
+    xs = gathered(comm, ids, p["x"])
+    halo_ids = halo.exchange(ids)
+    halo_x = halo.exchange_positions(p["x"])
+    # move a little (across sub-box and periodic faces too) and refresh
+    step = 0.3 * h * np.sin(np.outer(ids + 1.0, np.arange(1, box.dim + 1)))
+    moved = p["x"] + step
+    xs_moved = gathered(comm, ids, moved)
+    halo_moved = halo.exchange_positions(moved)
+    fields = halo.exchange_fields(p, ["id", "tag"])
+
+    k = image_index(box, halo_x - xs[halo_ids])
+    np.testing.assert_allclose(halo_moved, xs_moved[halo_ids] + k * box.length, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(fields["id"], halo_ids)
+    assert fields["tag"].dtype == np.int16
+    np.testing.assert_array_equal(fields["tag"],
+                                  np.stack([halo_ids, 2 * halo_ids, -halo_ids], axis=1))
+
+
+@pytest.mark.mpi3
+def test_global_rows_are_contiguous_and_travel_with_the_halo(comm):
+    box, x, h, d, p = halo_case(comm, "2d-perturbed")
+    rows = global_rows(comm, len(p))
+    counts = comm.allgather(len(p))
+    all_rows = np.concatenate(comm.allgather(rows))
+    halo = d.build_halo(p["x"])
+    row_of_id = gathered(comm, p["id"], rows)
+    halo_rows, halo_ids = halo.exchange(rows), halo.exchange(p["id"])
+
+    np.testing.assert_array_equal(rows, sum(counts[:comm.rank]) + np.arange(len(p)))
+    np.testing.assert_array_equal(np.sort(all_rows), np.arange(len(x)))
+    np.testing.assert_array_equal(halo_rows, row_of_id[halo_ids])
+    assert halo.n > 0
+
+
+# --------------------------------------------------------------- rebalance
+@pytest.mark.mpi3
+def test_rebalance_after_compression(comm):
+    box = Box([0, 0], [1.5, 1.0], (True, True))
+    x, spacing = lattice(box, (30, 20))
+    d, p = partitioned(comm, box, x, halo_width=0.1)
+    balanced_before = not d.needs_rebalance(len(p))
+
+    # crowd everything towards x = 0, keep the old tree
+    compressed = p["x"].copy()
+    compressed[:, 0] = box.length[0] * (compressed[:, 0] / box.length[0]) ** 2
+    p["x"] = compressed
+    p = d.migrate(p)
+    crowded_spread, crowded = imbalance(comm, len(p)), d.needs_rebalance(len(p))
+    count_before = d.rebalance_count
+    p = d.rebalance(p)
+    spread, still = imbalance(comm, len(p)), d.needs_rebalance(len(p))
+    all_ids = np.sort(np.concatenate(comm.allgather(p["id"])))
+
+    assert balanced_before
+    # one rank is balanced by definition; on more, the old cuts are far off
+    assert crowded == (comm.size > 1) == (crowded_spread > 0.1)
+    assert (count_before, d.rebalance_count) == (0, 1)
+    assert spread <= 0.1 and not still
+    assert np.all(d.owner_of(p["x"]) == comm.rank)
+    np.testing.assert_array_equal(all_ids, np.arange(len(x)))
+
+
+# ------------------------------------------------------------------ errors
+def raises_everywhere(comm, make) -> list[str]:
+    """Run ``make`` on every rank; the DecompositionError message of each rank."""
+    try:
+        make()
+        message = None
+    except DecompositionError as exc:
+        message = str(exc)
+    return comm.allgather(message)
+
+
+@pytest.mark.mpi3
+def test_periodic_box_must_hold_two_halo_widths(comm):
+    box = Box([0, 0], [1.0, 1.0], (True, False))
+    with pytest.raises(DecompositionError, match="periodic axis 0"):
+        Decomposition(comm, box, halo_width=0.6)
+    Decomposition(comm, Box([0, 0], [1.0, 1.0], (False, False)), halo_width=0.6)
+    Decomposition(comm, box, halo_width=0.5)
+
+
+@pytest.mark.mpi3
+def test_unusable_rank_count_raises_on_every_rank(comm):
+    box = Box([0, 0], [1.0, 1.0], (True, True))
+    if comm.size == 1:
+        # one rank can always be used; its error is a box too small for the halo
+        messages = raises_everywhere(comm, lambda: Decomposition(comm, box, halo_width=0.51))
+        assert "twice the halo width" in messages[0]
+        return
+    x, spacing = lattice(box, (12, 12))
+    prefix = f"cannot use {comm.size} ranks: "
+
+    # sub-boxes would be narrower than the lattice spacing asks
+    wide = Decomposition(comm, box, halo_width=0.1, min_width=0.6)
+    messages = raises_everywhere(comm, lambda: wide.partition(distribute(comm, x)["x"]))
+    assert all(m is not None and m.startswith(prefix) and "min_width" in m for m in messages)
+
+    # fewer particles than ranks
+    d = Decomposition(comm, box, halo_width=0.1)
+    few = x[:1] if comm.rank == 0 else x[:0]
+    messages = raises_everywhere(comm, lambda: d.partition(few))
+    assert all(m is not None and m.startswith(prefix) and "holds only 1" in m for m in messages)
+
+    # particles that no cut can separate (all at one point)
+    same = np.repeat([[0.3, 0.7]], 10, axis=0)
+    messages = raises_everywhere(comm, lambda: d.partition(same))
+    assert all(m is not None and m.startswith(prefix) and "cannot be split" in m for m in messages)
+    assert len(set(messages)) == 1
