@@ -399,8 +399,18 @@ SCHEMA: dict[str, Section] = {
                            f">= {MIN_CELLS_PER_BOX} * spacing", range=POSITIVE, fixed=True),
             "h_over_dx": Key("float", "smoothing length h = h_over_dx * spacing", default=1.0,
                              range=Range(0.5, 3.0)),
+            "lattice_offset": Key("float", "where the lattice sits in its cells, as a fraction "
+                                  "of dx: 0.5 = cell centres, 0 = on the lower cell faces",
+                                  default=0.5, range=Range(0.0, 1.0, high_inclusive=False)),
         },
         checks=(_check_particles,)),
+    "decomposition": Section(
+        "Domain decomposition over MPI ranks.",
+        {
+            "imbalance": Key("float", "recompute the split when max/mean - 1 of the owned "
+                             "particle counts exceeds this", default=0.1,
+                             range=Range(0.0, 10.0, low_inclusive=False)),
+        }),
     "phases": Section(
         "One [phases.<name>] table per fluid, in order (the first is phase 0).",
         {

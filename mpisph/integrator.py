@@ -83,17 +83,19 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     x_n = state["x"]
     v_n = state["v"]
     n = len(state)
-    mass, rho, mu, row = (nb.constants[k] for k in ("mass", "rho", "mu", "row"))
-    volume = mass / rho
 
     # (11): viscous term at x^n
     g = nb.geometry(x_n)
+    mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
     v_all = nb.with_halo(v_n)
     v_star = v_n + dt * (ops.viscous_acceleration(g, mass, rho, mu, v_all) + body_force)
 
     # (10), (12): the pressure Poisson equation at x*
     x_star = x_n + dt * v_n
     g = nb.geometry(x_star)
+    # a rebuild of the halo changes the halo part of every array: fetch after geometry()
+    mass, rho, row = (nb.constants[k] for k in ("mass", "rho", "row"))
+    volume = mass / rho
     coefficients = ops.pressure_laplacian_coefficients(g, volume, rho)
     first_row = int(row[0]) if n else 0
     indptr, indices, values = assemble_csr(g, coefficients, row, first_row)
@@ -111,6 +113,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     max_shift = 0.0
     if shift_coefficient is not None:
         g = nb.geometry(x_new)
+        volume = nb.constants["mass"] / nb.constants["rho"]
         max_speed = global_max(nb.comm, np.sqrt(np.max(np.sum(v_new ** 2, axis=1), initial=0.0)))
         delta = shifting.xu_displacement(g, shift_coefficient, max_speed, dt)
         grad_v = ops.gradient(g, volume, nb.with_halo(v_new))

@@ -84,7 +84,12 @@ class PressureSolver:
         if self.null_space is not None:
             A.setNullSpace(self.null_space)
         self.matrix = A
-        if self.rhs is None or self.rhs.getLocalSize() != n_local:
+        resized = self.rhs is None or self.rhs.getLocalSize() != n_local
+        if self.comm.allreduce(resized, op=_mpi_lor()):
+            # migration changed some rank's row count: PETSc's PC cannot change
+            # sizes, so every rank resets the KSP (type and options are kept)
+            if self.rhs is not None:
+                self.ksp.reset()
             for vec in (self.rhs, self.solution):
                 if vec is not None:
                     vec.destroy()
@@ -119,6 +124,11 @@ class PressureSolver:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _mpi_lor():
+    from mpi4py import MPI
+    return MPI.LOR
 
 
 def _option_string(value: object) -> str:

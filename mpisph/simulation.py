@@ -7,6 +7,7 @@ wall_time_limit)``: the case is data, this is the code that runs it.
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time as wallclock
 
@@ -26,7 +27,7 @@ DIAGNOSTIC_COLUMNS = ["step", "time", "dt", "ksp_iterations", "max_speed",
                       "kinetic_energy", "max_shift", "neighbour_rebuilds"]
 
 
-def lattice_chunk(comm, box, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+def lattice_chunk(comm, box, spacing: float, offset: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """This rank's share of the initial lattice: positions and flat lattice ids.
 
     The lattice has round(L/dx) cells per axis (the spacing is adjusted to tile
@@ -39,7 +40,7 @@ def lattice_chunk(comm, box, spacing: float) -> tuple[np.ndarray, np.ndarray]:
     end = n_total * (comm.rank + 1) // comm.size
     ids = np.arange(begin, end, dtype=np.int64)
     index = np.stack(np.unravel_index(ids, tuple(counts)), axis=1)
-    x = box.lower + (index + 0.5) * (box.length / counts)
+    x = box.lower + (index + offset) * (box.length / counts)
     return x, ids
 
 
@@ -55,7 +56,7 @@ def evaluate(expr, x: np.ndarray, t: float = 0.0) -> np.ndarray:
 
 def initial_particles(comm, case) -> ParticleSet:
     """The initial lattice with the case's phases, velocity and pressure (before migration)."""
-    x, ids = lattice_chunk(comm, case.box, case.particles.spacing)
+    x, ids = lattice_chunk(comm, case.box, case.particles.spacing, case.particles.lattice_offset)
     n, dim = x.shape
     phase = np.zeros(n, dtype=np.int32)
     density = np.array([ph.density for ph in case.phases])
@@ -74,6 +75,18 @@ def initial_particles(comm, case) -> ParticleSet:
         "id": ids,
     }
     return ParticleSet(fields)
+
+
+class InjectedFault(RuntimeError):
+    """Raised on one rank by MPISPH_INJECT_FAULT=RANK:STEP (fault-injection tests)."""
+
+
+def _injected_fault() -> tuple[int, int] | None:
+    spec = os.environ.get("MPISPH_INJECT_FAULT")
+    if not spec:
+        return None
+    rank, _, step = spec.partition(":")
+    return int(rank), int(step or 1)
 
 
 class Simulation:
@@ -99,6 +112,7 @@ class Simulation:
 
         halo_width = SUPPORT * self.h + self._max_skin()
         self.decomposition = Decomposition(comm, self.box, halo_width,
+                                           imbalance=case.decomposition.imbalance,
                                            min_width=case.particles.spacing)
         particles = initial_particles(comm, case)
         self.decomposition.partition(particles["x"])
@@ -115,6 +129,11 @@ class Simulation:
             "ksp_max_it": case.solver.max_it,
             **case.solver.options,
         }
+        if case.solver.pc_type == "hypre":
+            # the periodic PPE is singular: a direct solve on BoomerAMG's coarsest
+            # level makes the preconditioner indefinite at tight tolerances
+            # (CG stops with DIVERGED_INDEFINITE_PC); relaxation there does not.
+            solver_options.setdefault("pc_hypre_boomeramg_relax_type_coarse", "symmetric-SOR/Jacobi")
         self.solver = PressureSolver(comm, PETSc, solver_options, null_space=self._null_space())
         self.neighbourhood = Neighbourhood(self.decomposition, self.h, skin=self._max_skin())
 
@@ -222,7 +241,10 @@ class Simulation:
         self.history_time.append(self.time)
         self.history_ke.append(self.kinetic_energy())
         n_fixed = self.n_fixed_steps()
+        fault = _injected_fault()
         while not self.finished():
+            if fault and fault == (self.comm.rank, self.step + 1):
+                raise InjectedFault(f"fault injected at step {self.step + 1}")
             dt = self.next_dt(self.max_speed())
             if self.decomposition.needs_rebalance(len(self.particles)):
                 self.particles = self.decomposition.rebalance(self.particles)
