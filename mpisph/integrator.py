@@ -16,6 +16,7 @@ from .kernel import SUPPORT
 from .neighbours import find_pairs
 from .parallel import global_count, global_max
 from .ppe import PressureSolver, assemble_csr
+from .timing import Timers
 
 
 class Neighbourhood:
@@ -26,38 +27,46 @@ class Neighbourhood:
     could be missed, the halo and pairs are rebuilt at the current positions.
     """
 
-    def __init__(self, decomposition, h: float, skin: float):
+    def __init__(self, decomposition, h: float, skin: float, timers: Timers | None = None):
         self.decomposition = decomposition
         self.comm = decomposition.comm
         self.h = h
         self.skin = skin
         self.rebuilds = 0
         self.halo = None
+        self.timers = timers if timers is not None else Timers(self.comm)
 
     def build(self, x_owned: np.ndarray, constants: dict[str, np.ndarray]) -> None:
         """Collective: halo pattern, halo copies of the step's constant fields, pairs."""
-        self.halo = self.decomposition.build_halo(x_owned)
-        self.constants = {name: np.concatenate((a, self.halo.exchange(a)))
-                          for name, a in constants.items()}
-        self._search_x = np.concatenate((x_owned, self.halo.exchange_positions(x_owned)))
-        self.pairs = find_pairs(self._search_x, len(x_owned), SUPPORT * self.h + self.skin)
+        with self.timers.phase("halo_exchange"):
+            self.halo = self.decomposition.build_halo(x_owned)
+            self.constants = {name: np.concatenate((a, self.halo.exchange(a)))
+                              for name, a in constants.items()}
+            self._search_x = np.concatenate((x_owned, self.halo.exchange_positions(x_owned)))
+        with self.timers.phase("neighbour_search"):
+            self.pairs = find_pairs(self._search_x, len(x_owned), SUPPORT * self.h + self.skin)
         self.n_global = global_count(self.comm, len(x_owned))
 
     def with_halo(self, owned: np.ndarray) -> np.ndarray:
         """Owned values followed by their halo copies (collective)."""
-        return np.concatenate((owned, self.halo.exchange(owned)))
+        with self.timers.phase("halo_exchange"):
+            return np.concatenate((owned, self.halo.exchange(owned)))
 
     def geometry(self, x_owned: np.ndarray) -> ops.PairGeometry:
         """Pair geometry at new owned positions (collective: refreshes halo positions)."""
-        x_all = np.concatenate((x_owned, self.halo.exchange_positions(x_owned)))
-        moved = np.sqrt(np.max(np.sum((x_all - self._search_x) ** 2, axis=1), initial=0.0))
-        # two particles approach by at most twice the largest displacement
-        if global_max(self.comm, 2.0 * moved) >= self.skin:
+        with self.timers.phase("halo_exchange"):
+            x_all = np.concatenate((x_owned, self.halo.exchange_positions(x_owned)))
+        with self.timers.phase("neighbour_search"):
+            moved = np.sqrt(np.max(np.sum((x_all - self._search_x) ** 2, axis=1), initial=0.0))
+            # two particles approach by at most twice the largest displacement
+            rebuild = global_max(self.comm, 2.0 * moved) >= self.skin
+        if rebuild:
             self.rebuilds += 1
             constants_owned = {k: a[:len(x_owned)] for k, a in self.constants.items()}
             self.build(x_owned, constants_owned)
             x_all = self._search_x
-        return ops.PairGeometry.from_pairs(self.pairs, x_all, self.h)
+        with self.timers.phase("operators"):
+            return ops.PairGeometry.from_pairs(self.pairs, x_all, self.h)
 
 
 @dataclass

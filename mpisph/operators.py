@@ -15,6 +15,11 @@ from . import kernel
 from .neighbours import PairList
 
 ETA2_FACTOR = 0.01  # eta^2 = 0.01 h^2, the regularisation of eqs. (7)-(8)
+# Pairs at the edge of the support, where W and grad W vanish, are dropped with
+# a relative margin: round-off in r would otherwise keep one of two symmetric
+# lattice neighbours at r = 3h and not the other, and Xu's shifting sum (15),
+# whose weight does not vanish at 3h, would push particles of a perfect lattice.
+SUPPORT_EDGE_TOLERANCE = 1e-9
 
 
 @dataclass
@@ -40,7 +45,7 @@ class PairGeometry:
         dim = x.shape[1]
         dx = x[pairs.i] - x[pairs.j]
         r = np.sqrt(np.einsum("ij,ij->i", dx, dx))
-        inside = r < kernel.SUPPORT * h
+        inside = r < kernel.SUPPORT * h * (1.0 - SUPPORT_EDGE_TOLERANCE)
         if not inside.all():
             dx, r = dx[inside], r[inside]
             i, j = pairs.i[inside], pairs.j[inside]

@@ -56,12 +56,18 @@ class PressureSolver:
         self.comm = comm
         self.PETSc = PETSc
         db = PETSc.Options()
+        inserted = []
         for name, value in options.items():
             if not db.hasName(name):
                 db.setValue(name, _option_string(value))
+                inserted.append(name)
         self.ksp = PETSc.KSP().create(comm=comm)
         self.ksp.setInitialGuessNonzero(True)   # previous pressure as the guess
         self.ksp.setFromOptions()
+        # the options database is global: take the case's options out again so
+        # that they neither outlive this solver nor pose as command-line options
+        for name in inserted:
+            db.delValue(name)
         self.pc_type = self.ksp.getPC().getType()
         self.use_null_space = null_space
         self.null_space = PETSc.NullSpace().create(constant=True, comm=comm) if null_space else None

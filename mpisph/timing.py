@@ -1,0 +1,146 @@
+"""Wall-clock time per phase of the step, mirrored as PETSc log events.
+
+``with timers.phase("ksp_solve"):`` adds the block's wall time to that phase
+on this rank and, when a PETSc module is given, brackets it with the PETSc
+event ``"mpisph: KSP solve"``, so ``-log_view`` lists the mpisph phases next
+to PETSc's own events.  Phases nest and the Python accumulator is exclusive:
+a phase opened inside another (a halo refresh inside the operators) stops the
+outer one's clock, so the phases never count a second twice and, with the
+time outside every phase ("other"), add up to the wall time.  PETSc events
+are inclusive, as PETSc reports them.
+
+Times are per rank and include waiting in the phase's collectives, so load
+imbalance shows up in the phase where ranks wait.  ``max_over_ranks`` is the
+collective reduction the summary and the benchmark report.  The cost is two
+``perf_counter`` calls and a list operation per phase, a few microseconds a
+step against milliseconds of work.
+"""
+from __future__ import annotations
+
+from time import perf_counter
+
+import numpy as np
+
+PHASES: dict[str, str] = {
+    "neighbour_search": "mpisph: neighbour search",
+    "halo_exchange": "mpisph: halo exchange + migration",
+    "operators": "mpisph: operators",
+    "matrix_assembly": "mpisph: matrix assembly",
+    "amg_setup": "mpisph: AMG setup",
+    "ksp_solve": "mpisph: KSP solve",
+    "shifting": "mpisph: shifting/interface",
+    "output": "mpisph: output",
+}
+"""Phase keys and their PETSc event names, in step order."""
+
+OTHER = "other"
+"""Key of the wall time spent outside every phase (reductions, checks, the loop)."""
+
+
+class _Phase:
+    """The context manager of one phase (one per phase, reused: no allocation)."""
+
+    __slots__ = ("timers", "index", "event")
+
+    def __init__(self, timers: "Timers", index: int, event):
+        self.timers = timers
+        self.index = index
+        self.event = event
+
+    def __enter__(self) -> "_Phase":
+        self.timers._enter(self.index)
+        if self.event is not None:
+            self.event.begin()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.event is not None:
+            self.event.end()
+        self.timers._exit(self.index)
+
+
+class Timers:
+    """Exclusive wall seconds per phase on this rank, plus optional step marks.
+
+    ``PETSc`` (the petsc4py module) registers one log event per phase; without
+    it only the Python accumulator runs.  ``step_marks``, when set to a list
+    (the benchmark does), receives ``(perf_counter(), seconds per phase)`` at
+    every ``mark_step``, so that a window of steps can be measured apart from
+    set-up and warm-up.
+    """
+
+    def __init__(self, comm, PETSc=None):
+        self.comm = comm
+        self.seconds = [0.0] * len(PHASES)
+        self.started = perf_counter()
+        self.step_marks: list[tuple[float, list[float]]] | None = None
+        self._stack: list[int] = []
+        self._since = 0.0
+        self._phases = {
+            name: _Phase(self, k, PETSc.Log.Event(label) if PETSc is not None else None)
+            for k, (name, label) in enumerate(PHASES.items())
+        }
+
+    def phase(self, name: str) -> _Phase:
+        """The context manager timing phase ``name`` (a key of ``PHASES``)."""
+        try:
+            return self._phases[name]
+        except KeyError:
+            raise ValueError(f"unknown timing phase {name!r}; phases are {', '.join(PHASES)}") from None
+
+    def _enter(self, index: int) -> None:
+        now = perf_counter()
+        if self._stack:
+            self.seconds[self._stack[-1]] += now - self._since
+        self._stack.append(index)
+        self._since = now
+
+    def _exit(self, index: int) -> None:
+        now = perf_counter()
+        self.seconds[self._stack.pop()] += now - self._since
+        self._since = now
+
+    def mark_step(self) -> None:
+        """Record the end of a step's computation, if ``step_marks`` is a list."""
+        if self.step_marks is not None:
+            self.step_marks.append((perf_counter(), list(self.seconds)))
+
+    def reset(self) -> None:
+        """Zero the accumulator and restart the wall clock (local)."""
+        self.seconds = [0.0] * len(PHASES)
+        self.started = perf_counter()
+        if self.step_marks is not None:
+            self.step_marks = []
+
+    def totals(self, wall: float | None = None) -> dict[str, float]:
+        """This rank's seconds per phase; with ``wall``, also ``other`` = wall - their sum."""
+        out = dict(zip(PHASES, self.seconds))
+        if wall is not None:
+            out[OTHER] = max(0.0, wall - sum(self.seconds))
+        return out
+
+    def window(self, first: int, last: int) -> tuple[float, dict[str, float]]:
+        """Wall seconds and seconds per phase (with ``other``) between two step marks (local)."""
+        if self.step_marks is None or last >= len(self.step_marks):
+            raise ValueError(f"step mark {last} was not recorded")
+        t0, s0 = self.step_marks[first]
+        t1, s1 = self.step_marks[last]
+        seconds = dict(zip(PHASES, (b - a for a, b in zip(s0, s1))))
+        wall = t1 - t0
+        seconds[OTHER] = max(0.0, wall - sum(seconds.values()))
+        return wall, seconds
+
+
+def max_over_ranks(comm, seconds: dict[str, float]) -> dict[str, float]:
+    """The largest value of each entry over the ranks (collective; same keys everywhere)."""
+    from mpi4py import MPI
+    local = np.array([float(seconds[k]) for k in seconds], dtype=np.float64)
+    out = np.empty_like(local)
+    comm.Allreduce(local, out, op=MPI.MAX)
+    return dict(zip(seconds, (float(v) for v in out)))
+
+
+def fractions(seconds: dict[str, float]) -> dict[str, float]:
+    """Each entry's share of their sum (all zeros if the sum is zero)."""
+    total = sum(seconds.values())
+    return {k: (v / total if total > 0 else 0.0) for k, v in seconds.items()}
