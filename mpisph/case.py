@@ -507,6 +507,76 @@ def register_section(name: str, section: Section) -> None:
 
 
 # ---------------------------------------------------------------------------
+# Two-phase flow: the level-set interface and the prescribed flow (issue #4)
+# ---------------------------------------------------------------------------
+
+def _check_interface(sections, fail) -> None:
+    interface = sections["interface"]
+    given = [k for k in ("level_set", "points") if getattr(interface, k) is not None]
+    if len(given) > 1:
+        raise fail("interface.points", "cannot be used together with interface.level_set: "
+                   "give one of them")
+    if given and len(sections["phases"]) != 2:
+        raise fail(f"interface.{given[0]}",
+                   f"needs exactly two [phases.<name>] tables (phase 0 where phi < 0, "
+                   f"phase 1 where phi > 0), got {len(sections['phases'])}")
+
+
+def _check_flow(sections, fail) -> None:
+    flow = sections["flow"]
+    if flow.prescribed and flow.velocity is None:
+        raise fail("flow.velocity", "is required when flow.prescribed = true")
+    if not flow.prescribed and flow.velocity is not None:
+        raise fail("flow.velocity", "is only used with flow.prescribed = true")
+    if flow.reverse_at:
+        if not flow.prescribed:
+            raise fail("flow.reverse_at", "is only used with flow.prescribed = true")
+        if sections["time"].dt is None:
+            raise fail("flow.reverse_at", "needs a fixed time step (time.dt): the reversed "
+                       "flow must take as many steps back as it took forward")
+
+
+register_section("interface", Section(
+    "Two-phase interface: a level set phi, negative in phase 0 and positive in phase 1, "
+    "carried by the particles and corrected after the shift (eqs. 18-25).",
+    {
+        "level_set": Key("expression", "initial signed distance phi(x, y[, z]), negative in "
+                         "the first phase (eq. 22); needs exactly two phases", default=None,
+                         default_doc="unset (one phase)"),
+        "points": Key("str", "file of interface points and unit normals, one per line: "
+                      "x y [z] nx ny [nz]; phi_i = (x_i - x_b) . n_b of the nearest point b "
+                      "(eq. 18); the path is relative to the case file; instead of level_set",
+                      default=None, default_doc="unset"),
+        "correction": Key("bool", "Taylor-correct phi after the shift and move particles whose "
+                          "sign of phi disagrees with their phase to the other phase "
+                          "(eqs. 19, 20, 23)", default=True),
+        "redistribute_mass": Key("bool", "after a step in which particles changed phase, give "
+                                 "every particle of phase P the mass M_P / N_P (eq. 25)",
+                                 default=True),
+        "area_every": Key("int", "measure the geometric area of each phase (the colour "
+                          "function > 1/2 on a fine grid) every this many steps; the first "
+                          "and last steps always", default=10, range=NON_NEGATIVE),
+        "area_refinement": Key("int", "the area grid is this many times finer than "
+                               "particles.spacing", default=4, range=Range(1, 16)),
+    },
+    checks=(_check_interface,)))
+
+register_section("flow", Section(
+    "Prescribed-velocity runs (eq. 21): particles move with a given field by classical "
+    "RK4, without a pressure solve; shifting and the interface correction still apply.",
+    {
+        "prescribed": Key("bool", "move the particles with flow.velocity instead of solving "
+                          "the Navier-Stokes equations", default=False),
+        "velocity": Key("expression", "the prescribed velocity components u(x, y[, z], t)",
+                        default=None, per_axis=True, variables="spacetime",
+                        default_doc="unset"),
+        "reverse_at": Key("int", "after this step the field reverses sign, u -> -u "
+                          "(0: never); needs time.dt", default=0, range=NON_NEGATIVE),
+    },
+    checks=(_check_flow,)))
+
+
+# ---------------------------------------------------------------------------
 # Messages
 # ---------------------------------------------------------------------------
 

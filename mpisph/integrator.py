@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import interface as two_phase
 from . import operators as ops
 from . import shifting
 from .kernel import SUPPORT
@@ -75,11 +76,12 @@ class StepReport:
 
     ksp_iterations: int
     max_shift: float
+    phase_changes: int = 0   # owned particles that changed phase (interface cases)
 
 
 def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
                     body_force: np.ndarray, step: int,
-                    shift_coefficient: float | None) -> StepReport:
+                    shift_coefficient: float | None, interface=None) -> StepReport:
     """Advance ``state`` (a ParticleSet of owned particles) by one step of size dt.
 
     (10) x* = x^n + dt v^n
@@ -87,17 +89,20 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     (12) div((1/rho) grad p^{n+1}) = (1/dt) div v*      at x*
     (13) v^{n+1} = v* - dt (1/rho) grad p^{n+1}          at x*
     (14) x^{n+1} = x^n + dt/2 (v^{n+1} + v^n)
-    then, if enabled, the Xu shift (15)-(17) at x^{n+1}.
+    then, if enabled, the Xu shift (15)-(17) at x^{n+1}, and with an ``interface``
+    (an ``interface.PhaseModel``) the level-set correction and phase switch (19)-(23).
     """
     x_n = state["x"]
     v_n = state["v"]
     n = len(state)
+    timers = nb.timers
 
     # (11): viscous term at x^n
     g = nb.geometry(x_n)
-    mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
-    v_all = nb.with_halo(v_n)
-    v_star = v_n + dt * (ops.viscous_acceleration(g, mass, rho, mu, v_all) + body_force)
+    with timers.phase("operators"):
+        mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
+        v_all = nb.with_halo(v_n)
+        v_star = v_n + dt * (ops.viscous_acceleration(g, mass, rho, mu, v_all) + body_force)
 
     # (10), (12): the pressure Poisson equation at x*
     x_star = x_n + dt * v_n
@@ -105,34 +110,93 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     # a rebuild of the halo changes the halo part of every array: fetch after geometry()
     mass, rho, row = (nb.constants[k] for k in ("mass", "rho", "row"))
     volume = mass / rho
-    coefficients = ops.pressure_laplacian_coefficients(g, volume, rho)
+    with timers.phase("operators"):
+        coefficients = ops.pressure_laplacian_coefficients(g, volume, rho)
     first_row = int(row[0]) if n else 0
-    indptr, indices, values = assemble_csr(g, coefficients, row, first_row)
+    with timers.phase("matrix_assembly"):
+        indptr, indices, values = assemble_csr(g, coefficients, row, first_row)
     solver.set_matrix(indptr, indices, values, n_global=nb.n_global)
-    div_v_star = ops.divergence(g, volume, nb.with_halo(v_star))
+    with timers.phase("operators"):
+        div_v_star = ops.divergence(g, volume, nb.with_halo(v_star))
     # A = -L, so A p = -(1/dt) div v*
     p_new, iterations = solver.solve(-div_v_star / dt, state["p"], step)
 
-    # (13): project the velocity
-    grad_p = ops.gradient(g, volume, nb.with_halo(p_new))
-    v_new = v_star - dt * grad_p / rho[:n, None]
-
-    # (14)
-    x_new = x_n + 0.5 * dt * (v_new + v_n)
+    with timers.phase("operators"):
+        # (13): project the velocity
+        grad_p = ops.gradient(g, volume, nb.with_halo(p_new))
+        v_new = v_star - dt * grad_p / rho[:n, None]
+        # (14)
+        x_new = x_n + 0.5 * dt * (v_new + v_n)
     max_shift = 0.0
+    phase_changes = 0
+    if shift_coefficient is not None:
+        g = nb.geometry(x_new)
+        with timers.phase("shifting"):
+            volume = nb.constants["mass"] / nb.constants["rho"]
+            max_speed = global_max(nb.comm, np.sqrt(np.max(np.sum(v_new ** 2, axis=1), initial=0.0)))
+            delta = shifting.xu_displacement(g, shift_coefficient, max_speed, dt)
+            grad_v = ops.gradient(g, volume, nb.with_halo(v_new))
+            grad_p = ops.gradient(g, volume, nb.with_halo(p_new))
+            v_new = shifting.taylor_correct(v_new, grad_v, delta)
+            p_new = shifting.taylor_correct(p_new, grad_p, delta)
+            x_new = x_new + delta
+            max_shift = global_max(nb.comm, np.sqrt(np.max(np.sum(delta ** 2, axis=1), initial=0.0)))
+        phase_changes = _correct_interface(state, nb, g, volume, delta, interface)
+
+    state["x"] = x_new
+    state["v"] = v_new
+    state["p"] = p_new
+    return StepReport(iterations, max_shift, phase_changes)
+
+
+# -- two-phase interface and prescribed flow (issue #4) ---------------------------
+
+def _correct_interface(state, nb: Neighbourhood, g: ops.PairGeometry, volume: np.ndarray,
+                       delta: np.ndarray, interface) -> int:
+    """The level-set hook after the shift: phi Taylor-corrected at the pairs and volumes
+    of the v and p correction, then the phase switch (eqs. 19-23).  Collective (phi's
+    halo); returns the owned particles that changed phase (0 without an interface)."""
+    if interface is None or not interface.correction:
+        return 0
+    return two_phase.correct_interface(state, g, volume, nb.with_halo(state["phi"]), delta,
+                                       interface)
+
+
+def rk4_positions(velocity, x: np.ndarray, t: float, dt: float, sign: float = 1.0) -> np.ndarray:
+    """Classical fourth-order Runge-Kutta step of dx/dt = sign * u(x, t).
+
+    ``velocity(x, t)`` returns (n, dim) velocities at positions (n, dim).
+    """
+    k1 = sign * velocity(x, t)
+    k2 = sign * velocity(x + 0.5 * dt * k1, t + 0.5 * dt)
+    k3 = sign * velocity(x + 0.5 * dt * k2, t + 0.5 * dt)
+    k4 = sign * velocity(x + dt * k3, t + dt)
+    return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def prescribed_step(state, nb: Neighbourhood, velocity, t: float, dt: float, sign: float,
+                    shift_coefficient: float | None, interface=None) -> StepReport:
+    """Advance ``state`` by one step in a prescribed velocity field (paper eq. 21).
+
+    Positions by classical RK4 in u(x, t) (times ``sign``, -1 once the field is
+    reversed), no pressure solve; v is set to the field at the new positions.
+    Then, exactly as in ``projection_step``, the Xu shift (15)-(16) with
+    alpha = v_max dt, and with an ``interface`` the phi correction and phase
+    switch; v is then re-evaluated at the shifted positions (it is prescribed).
+    """
+    x_new = rk4_positions(velocity, state["x"], t, dt, sign)
+    v_new = sign * velocity(x_new, t + dt)
+    max_shift = 0.0
+    phase_changes = 0
     if shift_coefficient is not None:
         g = nb.geometry(x_new)
         volume = nb.constants["mass"] / nb.constants["rho"]
         max_speed = global_max(nb.comm, np.sqrt(np.max(np.sum(v_new ** 2, axis=1), initial=0.0)))
         delta = shifting.xu_displacement(g, shift_coefficient, max_speed, dt)
-        grad_v = ops.gradient(g, volume, nb.with_halo(v_new))
-        grad_p = ops.gradient(g, volume, nb.with_halo(p_new))
-        v_new = shifting.taylor_correct(v_new, grad_v, delta)
-        p_new = shifting.taylor_correct(p_new, grad_p, delta)
+        phase_changes = _correct_interface(state, nb, g, volume, delta, interface)
         x_new = x_new + delta
+        v_new = sign * velocity(x_new, t + dt)
         max_shift = global_max(nb.comm, np.sqrt(np.max(np.sum(delta ** 2, axis=1), initial=0.0)))
-
     state["x"] = x_new
     state["v"] = v_new
-    state["p"] = p_new
-    return StepReport(iterations, max_shift)
+    return StepReport(0, max_shift, phase_changes)

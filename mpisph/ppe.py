@@ -12,6 +12,7 @@ import numpy as np
 
 from .errors import SolverError
 from .operators import PairGeometry
+from .timing import Timers
 
 
 def assemble_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
@@ -52,9 +53,11 @@ class PressureSolver:
     option: the command line wins, as is the PETSc convention.
     """
 
-    def __init__(self, comm, PETSc, options: dict[str, object], null_space: bool):
+    def __init__(self, comm, PETSc, options: dict[str, object], null_space: bool,
+                 timers: Timers | None = None):
         self.comm = comm
         self.PETSc = PETSc
+        self.timers = timers if timers is not None else Timers(comm, PETSc)
         db = PETSc.Options()
         inserted = []
         for name, value in options.items():
@@ -79,6 +82,11 @@ class PressureSolver:
     def set_matrix(self, indptr: np.ndarray, indices: np.ndarray, values: np.ndarray,
                    n_global: int) -> None:
         """Replace the operator with the CSR rows of this rank (collective)."""
+        with self.timers.phase("matrix_assembly"):
+            self._set_matrix(indptr, indices, values, n_global)
+
+    def _set_matrix(self, indptr: np.ndarray, indices: np.ndarray, values: np.ndarray,
+                    n_global: int) -> None:
         PETSc = self.PETSc
         n_local = len(indptr) - 1
         if self.matrix is not None:
@@ -104,11 +112,14 @@ class PressureSolver:
 
     def solve(self, rhs_local: np.ndarray, guess_local: np.ndarray, step: int) -> tuple[np.ndarray, int]:
         """Solve A p = b; returns (owned p, iterations). Raises SolverError on failure."""
-        self.rhs.array[:] = rhs_local
-        if self.null_space is not None:
-            self.null_space.remove(self.rhs)   # make b consistent with the null space
-        self.solution.array[:] = guess_local
-        self.ksp.solve(self.rhs, self.solution)
+        with self.timers.phase("amg_setup"):
+            self.ksp.setUp()    # the PC set-up (AMG hierarchy), timed apart from the solve
+        with self.timers.phase("ksp_solve"):
+            self.rhs.array[:] = rhs_local
+            if self.null_space is not None:
+                self.null_space.remove(self.rhs)   # make b consistent with the null space
+            self.solution.array[:] = guess_local
+            self.ksp.solve(self.rhs, self.solution)
         reason = self.ksp.getConvergedReason()
         iterations = self.ksp.getIterationNumber()
         if reason < 0:

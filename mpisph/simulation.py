@@ -13,15 +13,17 @@ import time as wallclock
 
 import numpy as np
 
+from . import interface as two_phase
 from . import io
 from . import metrics
 from .decomposition import Decomposition, global_rows
 from .errors import CaseError, SolverError
-from .integrator import Neighbourhood, projection_step
+from .integrator import Neighbourhood, prescribed_step, projection_step
 from .kernel import SUPPORT
 from .parallel import first_failure, global_count, global_max, global_sum
 from .particles import ParticleSet
 from .ppe import PressureSolver
+from .timing import Timers, max_over_ranks
 
 DIAGNOSTIC_COLUMNS = ["step", "time", "dt", "ksp_iterations", "max_speed",
                       "kinetic_energy", "max_shift", "neighbour_rebuilds"]
@@ -44,14 +46,35 @@ def lattice_chunk(comm, box, spacing: float, offset: float = 0.5) -> tuple[np.nd
     return x, ids
 
 
+def lattice_cell_volume(case) -> float:
+    """Volume of one cell of the initial lattice (the box tiled exactly, see ``lattice_chunk``)."""
+    box = case.box
+    return float(np.prod(box.length / np.maximum(1, np.rint(box.length / case.particles.spacing))))
+
+
 def _expression_inputs(x: np.ndarray):
     c = metrics.coordinates(x)
     return c["x"], c["y"], c["z"]
 
 
 def evaluate(expr, x: np.ndarray, t: float = 0.0) -> np.ndarray:
+    """A case expression at positions x (and time t); NaN/inf raise CaseError."""
     xs, ys, zs = _expression_inputs(x)
-    return np.broadcast_to(np.asarray(expr(xs, ys, zs, t), dtype=np.float64), (len(x),)).copy()
+    value = expr.evaluate_finite(xs, ys, zs, t) if len(x) else np.zeros(0)
+    return np.broadcast_to(np.asarray(value, dtype=np.float64), (len(x),)).copy()
+
+
+def collective_initial_particles(comm, case) -> ParticleSet:
+    """``initial_particles`` with a failure on any rank raised on every rank."""
+    particles, message = None, None
+    try:
+        particles = initial_particles(comm, case)
+    except CaseError as err:
+        message = str(err)
+    message = first_failure(comm, message)
+    if message:
+        raise CaseError(f"{case.path}: {message}")
+    return particles
 
 
 def initial_particles(comm, case) -> ParticleSet:
@@ -74,7 +97,20 @@ def initial_particles(comm, case) -> ParticleSet:
         "phi": np.zeros(n),
         "id": ids,
     }
+    if two_phase.has_interface(case):
+        _initial_interface(case, fields, cell_volume)
     return ParticleSet(fields)
+
+
+def _initial_interface(case, fields: dict, cell_volume: float) -> None:
+    """phi from the case's level set; phase 0 where phi < 0, else 1; rho, mu, mass by phase."""
+    model = two_phase.PhaseModel.from_case(case, cell_volume)
+    fields["phi"] = two_phase.initial_level_set(case, fields["x"])
+    phase = two_phase.initial_phases(fields["phi"])
+    fields["phase"] = phase
+    fields["rho"] = model.density[phase]
+    fields["mu"] = model.viscosity[phase]
+    fields["mass"] = model.particle_mass[phase]
 
 
 class InjectedFault(RuntimeError):
@@ -109,18 +145,21 @@ class Simulation:
         self.history_time: list[float] = []
         self.history_ke: list[float] = []
         self.ksp_iterations: list[int] = []
+        self.timers = Timers(comm, PETSc)   # wall seconds per phase, PETSc log events
 
         halo_width = SUPPORT * self.h + self._max_skin()
         self.decomposition = Decomposition(comm, self.box, halo_width,
                                            imbalance=case.decomposition.imbalance,
                                            min_width=case.particles.spacing)
-        particles = initial_particles(comm, case)
+        particles = collective_initial_particles(comm, case)
         self.decomposition.partition(particles["x"])
         self.particles = self.decomposition.migrate(particles)
         self.n_global = global_count(comm, len(self.particles))
+        self.interface = self._start_interface()
 
         io.prepare_output_dir(comm, outdir, overwrite)
-        self.diagnostics = io.DiagnosticsWriter(comm, f"{outdir}/diagnostics.csv", DIAGNOSTIC_COLUMNS)
+        self.diagnostics = io.DiagnosticsWriter(comm, f"{outdir}/diagnostics.csv",
+                                                DIAGNOSTIC_COLUMNS + self._interface_columns())
         solver_options = {
             "ksp_type": case.solver.ksp_type,
             "pc_type": case.solver.pc_type,
@@ -134,8 +173,10 @@ class Simulation:
             # level makes the preconditioner indefinite at tight tolerances
             # (CG stops with DIVERGED_INDEFINITE_PC); relaxation there does not.
             solver_options.setdefault("pc_hypre_boomeramg_relax_type_coarse", "symmetric-SOR/Jacobi")
-        self.solver = PressureSolver(comm, PETSc, solver_options, null_space=self._null_space())
-        self.neighbourhood = Neighbourhood(self.decomposition, self.h, skin=self._max_skin())
+        self.solver = PressureSolver(comm, PETSc, solver_options, null_space=self._null_space(),
+                                     timers=self.timers)
+        self.neighbourhood = Neighbourhood(self.decomposition, self.h, skin=self._max_skin(),
+                                           timers=self.timers)
 
     # -- set-up helpers -------------------------------------------------------
     def _null_space(self) -> bool:
@@ -219,7 +260,8 @@ class Simulation:
     def write_snapshot(self) -> None:
         fields = {k: self.particles[k] for k in ("x", "v", "p", "rho", "mass", "id", "phase", "phi")}
         attrs = {"time": self.time, "step": self.step, "dim": self.dim, "case": self.case.name}
-        io.write_snapshot(self.comm, io.snapshot_path(self.outdir, self.step), fields, attrs)
+        with self.timers.phase("output"):
+            io.write_snapshot(self.comm, io.snapshot_path(self.outdir, self.step), fields, attrs)
 
     def progress(self, dt: float, iterations: int, started: float) -> None:
         if self.comm.rank != 0:
@@ -240,36 +282,48 @@ class Simulation:
         self.write_snapshot()
         self.history_time.append(self.time)
         self.history_ke.append(self.kinetic_energy())
+        if self.interface is not None:
+            self.diagnostics.write_row({"step": 0, "time": self.time, "max_speed": self.max_speed(),
+                                        "kinetic_energy": self.history_ke[-1],
+                                        **self._interface_diagnostics(0)})
         n_fixed = self.n_fixed_steps()
         fault = _injected_fault()
         while not self.finished():
             if fault and fault == (self.comm.rank, self.step + 1):
                 raise InjectedFault(f"fault injected at step {self.step + 1}")
             dt = self.next_dt(self.max_speed())
-            if self.decomposition.needs_rebalance(len(self.particles)):
-                self.particles = self.decomposition.rebalance(self.particles)
-            else:
-                self.particles = self.decomposition.migrate(self.particles)
+            with self.timers.phase("halo_exchange"):
+                if self.decomposition.needs_rebalance(len(self.particles)):
+                    self.particles = self.decomposition.rebalance(self.particles)
+                else:
+                    self.particles = self.decomposition.migrate(self.particles)
             p = self.particles
             self.neighbourhood.build(p["x"], {
                 "mass": p["mass"], "rho": p["rho"], "mu": p["mu"],
                 "row": global_rows(self.comm, len(p)),
             })
-            report = projection_step(p, self.neighbourhood, self.solver, dt, self.body_force,
-                                     self.step + 1, shift)
+            if self.case.flow.prescribed:
+                report = self._prescribed_step(dt, shift)
+            else:
+                report = projection_step(p, self.neighbourhood, self.solver, dt, self.body_force,
+                                         self.step + 1, shift, interface=self.interface)
             self.step += 1
             self.time = self.step * dt if n_fixed is not None else self.time + dt
             self.check_finite()
+            interface_row = self._interface_diagnostics(report.phase_changes)
             self.ksp_iterations.append(report.ksp_iterations)
             ke = self.kinetic_energy()
             self.history_time.append(self.time)
             self.history_ke.append(ke)
-            self.diagnostics.write_row({
-                "step": self.step, "time": self.time, "dt": dt,
-                "ksp_iterations": report.ksp_iterations, "max_speed": self.max_speed(),
-                "kinetic_energy": ke, "max_shift": report.max_shift,
-                "neighbour_rebuilds": self.neighbourhood.rebuilds,
-            })
+            with self.timers.phase("output"):
+                self.diagnostics.write_row({
+                    "step": self.step, "time": self.time, "dt": dt,
+                    "ksp_iterations": report.ksp_iterations, "max_speed": self.max_speed(),
+                    "kinetic_energy": ke, "max_shift": report.max_shift,
+                    "neighbour_rebuilds": self.neighbourhood.rebuilds,
+                    **interface_row,
+                })
+            self.timers.mark_step()   # the step's work is done; its snapshot follows
             every = self.case.output.every
             if (every and self.step % every == 0) or self.finished():
                 self.write_snapshot()
@@ -294,6 +348,8 @@ class Simulation:
             "particle_steps_per_second": self.n_global * self.step / wall if wall > 0 else 0.0,
             "ksp_iterations_mean": float(its.mean()),
             "ksp_iterations_max": int(its.max()),
+            # seconds per phase (timing.PHASES, plus "other"), the maximum over ranks
+            "time_breakdown": max_over_ranks(self.comm, self.timers.totals(wall)),
             "metrics": self.metrics(),
             "command_line": self.command_line,
             "case_settings": self.case.raw,
@@ -302,6 +358,8 @@ class Simulation:
     def metrics(self) -> dict:
         analytic = self.case.analytic
         out: dict = {}
+        if self.interface is not None:
+            out.update(self._interface_metrics())
         if analytic is None:
             return out
         if analytic.velocity is not None:
@@ -313,6 +371,109 @@ class Simulation:
             out["decay_rate_measured"] = measured
             out["decay_rate_exact"] = exact
             out["decay_rate_relative_error"] = abs(measured - exact) / abs(exact) if exact else float("nan")
+        return out
+
+    # -- two-phase interface and prescribed flow (issue #4) ------------------------
+    def _start_interface(self) -> two_phase.PhaseModel | None:
+        """Collective: the phase model with M_P and N_P(0) fixed; v = the prescribed field."""
+        if self.case.flow.prescribed:
+            self.particles["v"] = self._prescribed_velocity(self.particles["x"], self.time)
+        self.history_volume: list[np.ndarray] = []
+        self.history_area: list[tuple[int, np.ndarray]] = []
+        self.phase_changes_total = 0
+        if not two_phase.has_interface(self.case):
+            return None
+        model = two_phase.PhaseModel.from_case(self.case, lattice_cell_volume(self.case))
+        model.start(self.comm, self.particles["phase"], self.particles["mass"])
+        self.phase_counts = model.initial_counts.copy()
+        return model
+
+    def _interface_columns(self) -> list[str]:
+        if not two_phase.has_interface(self.case):
+            return []
+        names = [ph.name for ph in self.case.phases]
+        return (["phase_changes"] + [f"count_{n}" for n in names]
+                + [f"volume_{n}" for n in names] + [f"area_{n}" for n in names])
+
+    def _prescribed_velocity(self, x: np.ndarray, t: float) -> np.ndarray:
+        if len(x) == 0:
+            return np.zeros((0, self.dim))
+        return np.stack([evaluate(e, x, t) for e in self.case.flow.velocity], axis=1)
+
+    def _prescribed_step(self, dt: float, shift: float | None):
+        """One RK4 step in flow.velocity, reversed (u -> -u) after step flow.reverse_at."""
+        reverse_at = self.case.flow.reverse_at
+        sign = -1.0 if reverse_at and self.step + 1 > reverse_at else 1.0
+        return prescribed_step(self.particles, self.neighbourhood, self._prescribed_velocity,
+                               self.time, dt, sign, shift, interface=self.interface)
+
+    def _interface_diagnostics(self, phase_changes: int) -> dict:
+        """Collective: end-of-step phase bookkeeping (eq. 25) and the per-phase columns.
+
+        Called once per step (and at step 0) on every rank; {} without an interface.
+        """
+        model = self.interface
+        if model is None:
+            return {}
+        p = self.particles
+        if self.step > 0:
+            self.phase_counts, changed = two_phase.redistribute_masses(self.comm, p, model,
+                                                                        phase_changes)
+            self.phase_changes_total += changed
+        else:
+            changed = 0
+        volumes = global_sum(self.comm, two_phase.phase_volumes(p["mass"], p["rho"], p["phase"]))
+        self.history_volume.append(np.asarray(volumes))
+        row = {"phase_changes": changed}
+        every = self.case.interface.area_every
+        areas = None
+        if self.step == 0 or self.finished() or (every and self.step % every == 0):
+            areas = two_phase.colour_areas(self.comm, self.decomposition, p, self.h,
+                                           self.case.particles.spacing,
+                                           self.case.interface.area_refinement)
+            self.history_area.append((self.step, np.asarray(areas)))
+        for k, name in enumerate(model.names):
+            row[f"count_{name}"] = int(self.phase_counts[k])
+            row[f"volume_{name}"] = float(volumes[k])
+            row[f"area_{name}"] = float(areas[k]) if areas is not None else None
+        return row
+
+    def _interface_metrics(self) -> dict:
+        """Collective: the interface figures of summary.json.
+
+        misclassified_fraction (reversed flows only: the exact final state is the
+        initial one) counts particles whose phase differs from the initial level
+        set's at their final position; area_error compares phase 0's geometric
+        area at the end with the same measure at step 0 (area_error_level_set:
+        with the area of {phi_0 < 0} on the same grid); max_volume_deviation is
+        max_t |V_n(t) - 1| of eq. (24), V = sum m/rho.
+        """
+        model = self.interface
+        names = model.names
+        out: dict = {}
+        level_set = lambda x: two_phase.initial_level_set(self.case, x)   # noqa: E731
+        if self.case.flow.reverse_at:
+            out["misclassified_fraction"] = two_phase.misclassified_fraction(
+                self.comm, self.particles["x"], self.particles["phase"], level_set, self.box)
+        volumes = np.array(self.history_volume)
+        deviation = np.max(np.abs(volumes / volumes[0] - 1.0), axis=0)
+        out["max_volume_deviation"] = float(deviation[0])
+        for k, name in enumerate(names):
+            out[f"max_volume_deviation_{name}"] = float(deviation[k])
+            out[f"volume_final_{name}"] = float(volumes[-1, k] / volumes[0, k])
+        if self.history_area:
+            first, last = self.history_area[0][1], self.history_area[-1][1]
+            reference = two_phase.level_set_area(self.comm, self.decomposition, level_set,
+                                                 self.case.particles.spacing,
+                                                 self.case.interface.area_refinement)
+            out["area_initial"] = float(first[0])
+            out["area_final"] = float(last[0])
+            out["area_level_set"] = reference
+            out["area_error"] = abs(last[0] - first[0]) / first[0] if first[0] else float("nan")
+            out["area_error_level_set"] = abs(last[0] - reference) / reference if reference else float("nan")
+        out["phase_changes_total"] = int(self.phase_changes_total)
+        for k, name in enumerate(names):
+            out[f"count_final_{name}"] = int(self.phase_counts[k])
         return out
 
     def close(self) -> None:

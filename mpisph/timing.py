@@ -86,7 +86,8 @@ class Timers:
         try:
             return self._phases[name]
         except KeyError:
-            raise ValueError(f"unknown timing phase {name!r}; phases are {', '.join(PHASES)}") from None
+            raise ValueError(f"unknown timing phase {name!r}; phases are "
+                             f"{', '.join(PHASES)}") from None
 
     def _enter(self, index: int) -> None:
         now = perf_counter()

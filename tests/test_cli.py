@@ -1,0 +1,138 @@
+"""The command line: broken case files and arguments end with one line and exit 2;
+PETSc options reach the pressure solve; faults on one rank end the whole job."""
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import PYTHON, REPO
+
+pytestmark = pytest.mark.serial   # each test launches its own processes
+CASE = os.path.join(REPO, "runs", "taylor_green.toml")
+MPI_ENV = {"OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
+           "OMPI_MCA_rmaps_base_oversubscribe": "1"}
+
+
+def mpisph(*args, cwd=None, timeout=120, env=None):
+    full_env = dict(os.environ, **(env or {}))
+    return subprocess.run([PYTHON, "-m", "mpisph", *args], capture_output=True, text=True,
+                          cwd=cwd or REPO, timeout=timeout, env=full_env)
+
+
+def mpirun(n, *args, timeout=120, env=None):
+    full_env = dict(os.environ, **MPI_ENV, **(env or {}))
+    return subprocess.run(["mpirun", "-n", str(n), PYTHON, "-m", "mpisph", *args],
+                          capture_output=True, text=True, cwd=REPO, timeout=timeout, env=full_env)
+
+
+VALID = open(CASE).read()
+
+BROKEN_CASES = [
+    ("unknown key", VALID.replace("end = 1.0", "ned = 1.0"), "unknown key 'time.ned' (did you mean 'time.end'?)"),
+    ("unknown section", VALID + "\n[outptu]\nevery = 3\n", "unknown section"),
+    ("wrong type", VALID.replace("end = 1.0", 'end = "one"'), "key 'time.end' must be a number"),
+    ("missing key", VALID.replace("end = 1.0\n", ""), "missing required key 'time.end'"),
+    ("nan", VALID.replace("end = 1.0", "end = nan"), "time.end"),
+    ("negative spacing", VALID.replace("spacing = 0.02", "spacing = -0.02"), "particles.spacing"),
+    ("spacing larger than box", VALID.replace("spacing = 0.02", "spacing = 2.0"), "too large for the box"),
+    ("empty domain", VALID.replace("upper = [1.0, 1.0]", "upper = [1.0, 0.0]"), "domain"),
+    ("list length", VALID.replace("lower = [0.0, 0.0]", "lower = [0.0, 0.0, 0.0]"), "must have 2 entries"),
+    ("unsafe expression", VALID.replace('pressure = "-0.25', 'pressure = "__import__(\'os\') + -0.25'), "initial.pressure"),
+    ("attribute access", VALID.replace('pressure = "-0.25*U**2', 'pressure = "x.real*U**2'), "attribute"),
+    ("unknown name", VALID.replace('pressure = "-0.25*U**2', 'pressure = "-0.25*W**2'), "name 'W'"),
+    ("invalid toml", VALID.replace("[time]", "[time"), "invalid TOML"),
+    ("out of range", VALID.replace("coefficient = 0.1", "coefficient = 7.0"), "shifting.coefficient"),
+    ("no phases", VALID.replace("[phases.fluid]", "[nophase]"), "unknown section"),
+]
+
+
+@pytest.mark.parametrize("label,text,fragment", BROKEN_CASES, ids=[c[0] for c in BROKEN_CASES])
+def test_broken_case_file(tmp_path, label, text, fragment):
+    case = tmp_path / "broken.toml"
+    case.write_text(text)
+    out = tmp_path / "out"
+    result = mpisph(str(case), "-o", str(out))
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("mpisph: error: ")
+    assert fragment in lines[0]
+    assert "Traceback" not in result.stderr
+    assert not out.exists()          # nothing written
+
+
+BROKEN_COMMAND_LINES = [
+    ([], "no case file given"),
+    (["missing.toml"], "cannot read case file"),
+    (["CASE", "--sett", "time.end=1"], "unknown option --sett (did you mean --set?)"),
+    (["CASE", "--set", "time.ned=1"], "unknown key 'time.ned'"),
+    (["CASE", "--set", "noequals"], "expected KEY=VALUE"),
+    (["CASE", "-o"], "needs a directory"),
+    (["CASE", "other.toml"], "one case file only"),
+]
+
+
+@pytest.mark.parametrize("args,fragment", BROKEN_COMMAND_LINES, ids=[f[1] for f in BROKEN_COMMAND_LINES])
+def test_broken_command_line(tmp_path, args, fragment):
+    args = [CASE if a == "CASE" else a for a in args]
+    result = mpisph(*args, "-o", str(tmp_path / "out")) if "-o" not in args else mpisph(*args)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and fragment in lines[0], result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_help_documents_options():
+    result = mpisph("--help")
+    assert result.returncode == 0
+    for word in ("--set", "-o, --output", "--overwrite", "-ksp_monitor", "exit codes"):
+        assert word in result.stdout
+
+
+def test_petsc_options_override_the_case(tmp_path):
+    result = mpisph(CASE, "-o", str(tmp_path / "a"), "--set", "time.end=0.0025",
+                    "-ksp_monitor", "-ksp_type", "gmres", "-ksp_view")
+    assert result.returncode == 0, result.stderr
+    assert "KSP Residual norm" in result.stdout          # -ksp_monitor acted
+    assert "type: gmres" in result.stdout                # the command line beat the case's cg
+
+
+def test_existing_output_is_refused_without_overwrite(tmp_path):
+    out = str(tmp_path / "run")
+    assert mpisph(CASE, "-o", out, "--set", "time.end=0.0025").returncode == 0
+    again = mpisph(CASE, "-o", out, "--set", "time.end=0.0025")
+    assert again.returncode == 4
+    assert "already holds a run" in again.stderr
+
+
+def test_fault_on_one_rank_ends_the_job(tmp_path):
+    started = time.monotonic()
+    result = mpirun(2, CASE, "-o", str(tmp_path / "f"), "--set", "time.end=0.05",
+                    env={"MPISPH_INJECT_FAULT": "1:3"}, timeout=60)
+    assert time.monotonic() - started < 30
+    assert result.returncode != 0
+    assert "rank 1: internal error: InjectedFault: fault injected at step 3" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_unusable_rank_count_is_refused(tmp_path):
+    # a 8 x 8 lattice cannot be cut for 3 ranks with sub-boxes at least dx wide? it can;
+    # 80 ranks cannot share 64 particles: use a tiny case on 3 ranks with min width
+    case = tmp_path / "tiny.toml"
+    case.write_text(VALID.replace("spacing = 0.02", "spacing = 0.25"))
+    result = mpirun(3, str(case), "-o", str(tmp_path / "t"), "--set", "time.end=0.005",
+                    timeout=60)
+    assert result.returncode in (2, 5), result.stderr
+    assert "cannot use 3 ranks" in result.stderr or "periodic" in result.stderr
+
+
+def test_nan_initial_field_is_refused(tmp_path):
+    case = tmp_path / "nan.toml"
+    case.write_text(VALID.replace('pressure = "-0.25*U**2*(cos(4*pi*x) + cos(4*pi*y))"',
+                                  'pressure = "log(x - 2)"'))
+    result = mpisph(str(case), "-o", str(tmp_path / "n"), "--set", "time.end=0.005")
+    assert result.returncode in (2, 3), result.stderr
+    assert "NaN" in result.stderr or "non-finite" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1

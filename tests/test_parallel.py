@@ -1,0 +1,74 @@
+"""Parallel correctness: the same simulation on 1, 2 and 3 ranks; migration and rebalancing."""
+import io
+import os
+import subprocess
+
+import numpy as np
+import pytest
+
+from mpisph.case import load_case
+from mpisph.io import read_snapshot, snapshot_path
+from mpisph.parallel import global_count
+from mpisph.simulation import Simulation
+
+from conftest import PETSc, PYTHON, REPO
+
+CASE = os.path.join(REPO, "runs", "taylor_green.toml")
+MPI_ENV = {"OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
+           "OMPI_MCA_rmaps_base_oversubscribe": "1"}
+
+
+def by_id(snapshot):
+    order = np.argsort(snapshot["id"])
+    return {k: snapshot[k][order] for k in ("id", "x", "v", "p")}
+
+
+@pytest.mark.serial
+def test_taylor_green_is_rank_invariant(tmp_path):
+    """40 steps on 1, 2 and 3 ranks (solver rtol 1e-12): x, v, p agree by id to 1e-8."""
+    results = []
+    for n in (1, 2, 3):
+        out = tmp_path / f"n{n}"
+        run = subprocess.run(
+            ["mpirun", "-n", str(n), PYTHON, "-m", "mpisph", CASE, "-o", str(out),
+             "--set", "time.end=0.1", "--set", "solver.rtol=1e-12", "--set", "output.every=20"],
+            capture_output=True, text=True, cwd=REPO, timeout=300, env=dict(os.environ, **MPI_ENV))
+        assert run.returncode == 0, run.stderr
+        results.append(by_id(read_snapshot(snapshot_path(str(out), 40))))
+    reference = results[0]
+    for other in results[1:]:
+        assert np.array_equal(other["id"], reference["id"])
+        for k in ("x", "v", "p"):
+            scale = np.abs(reference[k]).max()
+            assert np.abs(other[k] - reference[k]).max() < 1e-8 * scale, k
+
+
+@pytest.mark.mpi3
+def test_migration_keeps_particles_and_rebalances(comm, mpi_tmp_path):
+    """A uniform drift carries every particle across the rank boundaries; a tight
+    imbalance bound makes the lattice-plane granularity trigger rebalancing."""
+    case = load_case(CASE, [
+        "time.end=0.3", "time.dt=0.01", "shifting.enabled=false", "output.every=0",
+        'initial.velocity=["1.0", "0.5"]', 'initial.pressure="0"',
+        "phases.fluid.viscosity=0.0", "decomposition.imbalance=0.02", "particles.spacing=0.04"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        ids_before = np.sort(np.concatenate(comm.allgather(sim.particles["id"])))
+        sim.run()
+        ids_after = np.sort(np.concatenate(comm.allgather(sim.particles["id"])))
+        rebalances = sim.decomposition.rebalance_count
+        x = sim.particles["x"]
+        owners = sim.decomposition.owner_of(sim.box.wrap(x))
+        v = sim.particles["v"]
+        balanced = sim.decomposition.rebalance(sim.particles)
+        counts = comm.allgather(len(balanced))
+    assert np.array_equal(ids_before, ids_after)
+    assert global_count(comm, len(x)) == len(ids_before)
+    # every particle is on the rank that owns its (wrapped) position, bar those that
+    # moved during the last step (migration happens at the start of a step)
+    assert np.mean(owners == comm.rank) > 0.8
+    # the drift keeps the velocity exactly uniform: no pressure, no deformation
+    assert np.abs(v - np.array([1.0, 0.5])).max() < 1e-9
+    if comm.size > 1:
+        assert rebalances > 0
+        # cuts fall between lattice planes: the bound holds up to one plane (25 particles)
+        assert max(counts) / np.mean(counts) - 1 <= 0.02 + 25 / np.mean(counts)

@@ -1,0 +1,48 @@
+"""Validation: the Taylor-Green vortex at Re = 100 (runs/taylor_green.toml), on any rank count."""
+import io
+import os
+
+import numpy as np
+import pytest
+
+from mpisph.case import load_case
+from mpisph.simulation import Simulation
+
+from conftest import PETSc, REPO
+
+CASE = os.path.join(REPO, "runs", "taylor_green.toml")
+
+
+def run(comm, outdir, *overrides):
+    case = load_case(CASE, ["output.every=0", *overrides])
+    with Simulation(comm, case, outdir, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        return sim.run()
+
+
+@pytest.mark.slow
+@pytest.mark.mpi3
+def test_taylor_green_to_t1_with_shifting(comm, mpi_tmp_path):
+    """dx = 1/50, dt = 0.0025, C = 0.1: measured L2 0.47%, decay rate 0.46% off."""
+    summary = run(comm, mpi_tmp_path)
+    m = summary["metrics"]
+    assert summary["steps"] == 400
+    assert m["velocity_l2_error"] < 0.006
+    assert m["decay_rate_relative_error"] < 0.006
+    assert summary["ksp_iterations_max"] < 30
+
+
+@pytest.mark.slow
+def test_refinement_and_shifting_reduce_the_error(comm, mpi_tmp_path):
+    """To t = 0.2: dx = 1/100 beats dx = 1/50, and shifting beats no shifting.
+
+    The fine run halves dt with dx (CFL 0.125 on both): Xu's shift is C (v dt) X,
+    so at a fixed dt it grows relative to dx, and C (v dt / dx) = 0.025 blows up.
+    """
+    coarse = run(comm, mpi_tmp_path, "time.end=0.2")["metrics"]["velocity_l2_error"]
+    fine = run(comm, mpi_tmp_path, "time.end=0.2", "particles.spacing=0.01",
+               "time.dt=0.00125")["metrics"]["velocity_l2_error"]
+    unshifted = run(comm, mpi_tmp_path, "time.end=0.2", "shifting.enabled=false")["metrics"]["velocity_l2_error"]
+    print("MEASURED", coarse, fine, unshifted)
+    assert fine < coarse
+    # measured: 0.18% (1/100), 0.23% (1/50), 5.2% without shifting
+    assert unshifted > 5 * coarse
