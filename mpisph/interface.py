@@ -285,36 +285,46 @@ def shepard_colours(grid: AreaGrid, x: np.ndarray, volume: np.ndarray, phase: np
     c_P(x) = sum_j V_j c_Pj W(x - x_j) / sum_j V_j W(x - x_j), c_Pj = 1 if j is of
     phase P.  Returns (N_PHASES, grid.size); cells no particle reaches get 0.
     ``x`` must hold every particle within 3h of the grid (owned + halo).
-    Particle-centric: each particle scatters into the cells of its support.
+    Particle-centric: each particle scatters into the cells of its support,
+    the stencil built axis by axis (the grid is a tensor product).
     """
-    dim = x.shape[1]
+    n, dim = x.shape
     radius = SUPPORT * h
     shape = np.array(grid.shape, dtype=np.int64)
     numerator = np.zeros((N_PHASES, grid.size))
     denominator = np.zeros(grid.size)
-    if grid.size == 0 or len(x) == 0:
+    if grid.size == 0 or n == 0:
         return numerator
     reach = np.ceil(radius / grid.cell).astype(np.int64) + 1
-    offsets = np.stack(np.meshgrid(*[np.arange(-r, r + 1) for r in reach], indexing="ij"),
-                       axis=-1).reshape(-1, dim)
-    # local index of the cell whose centre is just below each particle
-    base = np.floor((x - grid.origin) / grid.cell - 0.5).astype(np.int64) - grid.first
+    width = 2 * reach + 1
     strides = np.cumprod(np.concatenate(([1], shape[::-1][:-1])))[::-1]   # C order
-    chunk = max(1, 4_000_000 // max(1, len(x)))
-    for begin in range(0, len(offsets), chunk):
-        off = offsets[begin:begin + chunk]
-        index = base[:, None, :] + off[None, :, :]                     # (n, k, dim)
-        centre = grid.origin + (index + grid.first + 0.5) * grid.cell
-        d = centre - x[:, None, :]
-        r = np.sqrt(np.einsum("nkd,nkd->nk", d, d))
-        keep = (r < radius) & np.all((index >= 0) & (index < shape), axis=2)
-        rows, cols = np.nonzero(keep)
-        flat = index[rows, cols] @ strides
-        weight = volume[rows] * kernel.value(r[rows, cols], h, dim)
-        denominator += np.bincount(flat, weights=weight, minlength=grid.size)
+    chunk = max(1, 1_000_000 // int(np.prod(width)))
+    for begin in range(0, n, chunk):
+        xc = x[begin:begin + chunk]
+        m = len(xc)
+        r2 = np.zeros((m,) + (1,) * dim)
+        flat = np.zeros((m,) + (1,) * dim, dtype=np.int64)
+        valid = np.ones((m,) + (1,) * dim, dtype=bool)
+        for a in range(dim):
+            # local indices of the cells around each particle along axis a
+            base = np.floor((xc[:, a] - grid.origin[a]) / grid.cell[a] - 0.5).astype(np.int64)
+            index = base[:, None] + np.arange(-reach[a], reach[a] + 1)[None, :]
+            d = grid.origin[a] + (index + 0.5) * grid.cell[a] - xc[:, a, None]
+            index -= grid.first[a]
+            expand = [slice(None)] + [None] * dim
+            expand[1 + a] = slice(None)
+            expand = tuple(expand)
+            r2 = r2 + (d * d)[expand]
+            flat = flat + (index * strides[a])[expand]
+            valid = valid & ((index >= 0) & (index < shape[a]))[expand]
+        keep = valid & (r2 < radius * radius)
+        rows = np.nonzero(keep)[0] + begin
+        weight = volume[rows] * kernel.value(np.sqrt(r2[keep]), h, dim)
+        cells = flat[keep]
+        denominator += np.bincount(cells, weights=weight, minlength=grid.size)
         for p in range(N_PHASES):
             mine = phase[rows] == p
-            numerator[p] += np.bincount(flat[mine], weights=weight[mine], minlength=grid.size)
+            numerator[p] += np.bincount(cells[mine], weights=weight[mine], minlength=grid.size)
     return np.divide(numerator, denominator, out=np.zeros_like(numerator),
                      where=denominator > 0)
 

@@ -39,12 +39,19 @@ def _cell_coordinates(x: np.ndarray, origin: np.ndarray, cell: float) -> np.ndar
     return np.floor((x - origin) / cell).astype(np.int64)
 
 
+CELLS_PER_RADIUS = 2
+"""Cells per search radius along each axis: cells of side radius/2 and their
+5^d neighbours cover 1.7x (3D; 1.4x in 2D) fewer candidate pairs than cells of
+side radius and their 3^d neighbours, for the same pairs."""
+
+
 def find_pairs(x: np.ndarray, n_owned: int, radius: float) -> PairList:
     """All pairs (i owned, j in x) with 0 < |x_i - x_j| < radius, or i != j at r = 0.
 
     ``x`` holds owned positions first (rows < n_owned), then halo positions.
-    Cells of side ``radius`` and their 3^d neighbours are scanned with numpy
-    repeats: O(N) work, no Python loop over particles.
+    Cells of side ``radius / CELLS_PER_RADIUS`` and their (2 CELLS_PER_RADIUS + 1)^d
+    neighbours are scanned with numpy repeats: O(N) work, no Python loop over
+    particles.
     """
     x = np.asarray(x, dtype=np.float64)
     n_total, dim = x.shape
@@ -52,10 +59,11 @@ def find_pairs(x: np.ndarray, n_owned: int, radius: float) -> PairList:
         empty = np.zeros(0, dtype=np.int64)
         return PairList(empty, empty, np.zeros(n_owned + 1, dtype=np.int64),
                         n_owned, n_total, radius)
+    reach = CELLS_PER_RADIUS
     origin = x.min(axis=0) - 1e-12
-    coords = _cell_coordinates(x, origin, radius)
-    ncell = coords.max(axis=0) + 3            # one spare layer on each side
-    coords += 1
+    coords = _cell_coordinates(x, origin, radius / reach)
+    ncell = coords.max(axis=0) + 1 + 2 * reach    # ``reach`` spare layers on each side
+    coords += reach
     strides = np.cumprod(np.concatenate(([1], ncell[:-1])))
     cell_id = coords @ strides
     order = np.argsort(cell_id, kind="stable")
@@ -63,10 +71,14 @@ def find_pairs(x: np.ndarray, n_owned: int, radius: float) -> PairList:
     n_cells = int(np.prod(ncell))
     cell_count = np.bincount(sorted_cells, minlength=n_cells)
     cell_begin = np.concatenate(([0], np.cumsum(cell_count)[:-1]))
+    # candidates j are read in cell order ("slots"), contiguous per cell: a
+    # cache-friendly np.take instead of a fancy-index gather through ``order``
+    x_sorted = x[order]
+    x_owned = x[:n_owned]
 
     owned = np.arange(n_owned, dtype=np.int64)
     owned_cell = cell_id[:n_owned]
-    offsets = np.stack(np.meshgrid(*([np.array([-1, 0, 1])] * dim), indexing="ij"),
+    offsets = np.stack(np.meshgrid(*([np.arange(-reach, reach + 1)] * dim), indexing="ij"),
                        axis=-1).reshape(-1, dim) @ strides
     r2max = radius * radius
     pair_i, pair_j = [], []
@@ -76,19 +88,24 @@ def find_pairs(x: np.ndarray, n_owned: int, radius: float) -> PairList:
         total = int(counts.sum())
         if total == 0:
             continue
-        ii = np.repeat(owned, counts)
-        first = np.repeat(cell_begin[neighbour_cell] - np.cumsum(counts) + counts, counts)
-        jj = order[first + np.arange(total, dtype=np.int64)]
-        d = x[ii] - x[jj]
-        keep = (np.einsum("ij,ij->i", d, d) < r2max) & (ii != jj)
-        pair_i.append(ii[keep])
-        pair_j.append(jj[keep])
+        slot = np.repeat(cell_begin[neighbour_cell] - np.cumsum(counts) + counts, counts)
+        slot += np.arange(total, dtype=np.int64)
+        d = np.repeat(x_owned, counts, axis=0) - np.take(x_sorted, slot, axis=0)
+        keep = np.einsum("ij,ij->i", d, d) < r2max
+        if off == 0:
+            # only a particle's own cell holds the particle itself
+            slot_of = np.empty(n_total, dtype=np.int64)
+            slot_of[order] = np.arange(n_total, dtype=np.int64)
+            keep &= np.repeat(slot_of[:n_owned], counts) != slot
+        pair_i.append(np.repeat(owned, counts)[keep])
+        pair_j.append(order[slot[keep]])
     if pair_i:
         i = np.concatenate(pair_i)
         j = np.concatenate(pair_j)
-        # each block is sorted by i: a stable merge of 3^d runs is cheap,
-        # and sorting by (i, j) gives deterministic, CSR-ready rows.
-        perm = np.lexsort((j, i))
+        # every block is sorted by (i, j) (i ascending, j ascending within a
+        # cell): a stable sort of the one key merges the runs cheaply, and the
+        # (i, j) order makes rows deterministic and CSR-ready.
+        perm = np.argsort(i * n_total + j, kind="stable")
         i, j = i[perm], j[perm]
     else:
         i = j = np.zeros(0, dtype=np.int64)

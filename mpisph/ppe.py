@@ -34,11 +34,18 @@ def assemble_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
     order = np.argsort(key, kind="stable")
     key = key[order]
     first = np.concatenate(([True], key[1:] != key[:-1]))
-    starts = np.flatnonzero(first)
-    values = np.add.reduceat(vals[order], starts) if len(starts) else vals[:0]
-    unique_key = key[starts]
-    row_idx = unique_key // n_global_cols
-    indices = (unique_key % n_global_cols).astype(np.int32)
+    if first.all():
+        # no entry to merge (every box wider than twice the support): the
+        # sorted entries as they are, without the reduction and key decoding
+        values = vals[order]
+        row_idx = rows[order]
+        indices = cols[order].astype(np.int32)
+    else:
+        starts = np.flatnonzero(first)
+        values = np.add.reduceat(vals[order], starts)
+        unique_key = key[starts]
+        row_idx = unique_key // n_global_cols
+        indices = (unique_key % n_global_cols).astype(np.int32)
     indptr = np.zeros(n + 1, dtype=np.int32)
     np.cumsum(np.bincount(row_idx, minlength=n), out=indptr[1:])
     return indptr, indices, values

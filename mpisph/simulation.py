@@ -140,6 +140,9 @@ class Simulation:
         self.dim = case.dimension
         self.body_force = np.asarray(case.forces.acceleration, dtype=np.float64)
         self.box = case.box
+        if not all(self.box.periodic):
+            raise CaseError(f"{case.path}: domain.periodic: non-periodic axes need solid walls, "
+                            "which this version does not have yet; make every axis periodic")
         self.time = 0.0
         self.step = 0
         self.history_time: list[float] = []
@@ -211,6 +214,20 @@ class Simulation:
             raise CaseError(f"{self.case.path}: cannot choose a time step (no flow, viscosity or force): set time.dt")
         return min(limits)
 
+    def warn_fixed_dt(self) -> None:
+        """Warn once, on rank 0, when a fixed dt exceeds the stability limits (collective)."""
+        dt = self.case.time.dt
+        if dt is None:
+            return
+        try:
+            limit = self.stable_dt(self.max_speed())
+        except CaseError:
+            return
+        if dt > limit * (1 + 1e-9) and self.comm.rank == 0:
+            print(f"mpisph: warning: time.dt = {dt:.4g} exceeds the CFL/viscous/force limit "
+                  f"{limit:.4g} (METHOD.md §4); the run may be inaccurate or unstable",
+                  file=sys.stderr, flush=True)
+
     def next_dt(self, max_speed: float) -> float:
         if self.case.time.dt is not None:
             return self.case.time.dt
@@ -279,6 +296,7 @@ class Simulation:
         started = wallclock.perf_counter()
         last_progress = started
         shift = self.case.shifting.coefficient if self.case.shifting.enabled else None
+        self.warn_fixed_dt()
         self.write_snapshot()
         self.history_time.append(self.time)
         self.history_ke.append(self.kinetic_energy())

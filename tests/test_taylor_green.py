@@ -42,7 +42,7 @@ def test_refinement_and_shifting_reduce_the_error(comm, mpi_tmp_path):
     fine = run(comm, mpi_tmp_path, "time.end=0.2", "particles.spacing=0.01",
                "time.dt=0.00125")["metrics"]["velocity_l2_error"]
     unshifted = run(comm, mpi_tmp_path, "time.end=0.2", "shifting.enabled=false")["metrics"]["velocity_l2_error"]
-    print("MEASURED", coarse, fine, unshifted)
     assert fine < coarse
-    # measured: 0.18% (1/100), 0.23% (1/50), 5.2% without shifting
-    assert unshifted > 5 * coarse
+    # measured: 0.30% (1/100), 0.60% (1/50), 28.5% without shifting
+    assert fine < 0.6 * coarse
+    assert unshifted > 20 * coarse

@@ -1,0 +1,306 @@
+"""Throughput benchmark on the Taylor-Green vortex, 2D and 3D.
+
+    mpirun -n R python -m mpisph.bench [--sizes N ...] [--dim 2|3] [--steps S]
+                                       [--repeat K] [--json FILE] [PETSc options]
+    python -m mpisph.bench --scaling-report ONE_RANK.json TWO_RANKS.json ...
+
+Each size builds a ``Simulation`` of runs/taylor_green.toml (2D) or
+runs/taylor_green_3d.toml (3D) whose box is the case's (cubic) box tiled m
+times per axis, with ``round(N^(1/d))`` particles per axis: the spacing stays near the
+case's, so dt, h and the neighbour count per particle are the validated case's
+at every size.  It runs one warm-up step, then ``--steps`` measured steps
+(set-up, the warm-up and the snapshots are not measured; the measured window
+runs from the end of the warm-up step's work to the end of the last step's
+work, ``Timers.mark_step``).  ``--repeat K`` keeps the fastest of K runs.
+
+Reported per size: particles, ranks, seconds per step (slowest rank),
+particle-steps per second per rank, the time per phase (``timing.PHASES`` and
+``other``, each the maximum over ranks, and its share of their sum), KSP
+iterations per step, and the peak resident memory summed over ranks per
+particle (``ru_maxrss``, its high-water mark reset before each run through
+/proc/self/clear_refs where Linux allows it; the resident set before the run
+is reported too, as ``baseline``).
+
+``--scaling-report`` reads the JSON of runs at different rank counts and
+prints the parallel efficiency T1 / (R T_R) and the halo share at R ranks.
+"""
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import math
+import os
+import platform
+import resource
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .timing import OTHER, PHASES, fractions, max_over_ranks
+
+RUNS = Path(__file__).resolve().parent.parent / "runs"
+CASE_FILES = {2: RUNS / "taylor_green.toml", 3: RUNS / "taylor_green_3d.toml"}
+DEFAULT_SIZES = {2: (1e4, 1e5), 3: (3e4,)}
+WARMUP_STEPS = 1
+PHASE_COLUMNS = {"neighbour_search": "nbr", "halo_exchange": "halo", "operators": "ops",
+                 "matrix_assembly": "asm", "amg_setup": "amg", "ksp_solve": "ksp",
+                 "shifting": "shift", "output": "out", OTHER: "other"}
+
+
+def tiled_lattice(case, n_target: float) -> tuple[list[str], dict]:
+    """``--set`` overrides that tile the case's box to hold about ``n_target`` particles.
+
+    Returns the overrides and a description (tiles per axis, spacing, box).
+    """
+    dim = case.dimension
+    lower = np.asarray(case.domain.lower, dtype=np.float64)
+    length = np.asarray(case.domain.upper, dtype=np.float64) - lower
+    n_axis = max(1, round(float(n_target) ** (1.0 / dim)))
+    # tiles of the base box per axis, so that the spacing stays near the case's
+    tiles = max(1, round(n_axis * case.particles.spacing / float(length.max())))
+    spacing = tiles * float(length.max()) / n_axis
+    upper = lower + tiles * length
+    overrides = [f"particles.spacing={spacing!r}",
+                 "domain.upper=[" + ", ".join(repr(float(u)) for u in upper) + "]"]
+    return overrides, {"tiles": tiles, "spacing": spacing, "upper": upper.tolist()}
+
+
+def run_overrides(case, steps: int) -> list[str]:
+    """Overrides that stop after the warm-up plus ``steps`` and write no snapshots on the way."""
+    total = WARMUP_STEPS + steps
+    out = [f"time.max_steps={total}", "output.every=0", "output.progress_seconds=1e9"]
+    if case.time.dt is not None and case.time.dt * total > case.time.end:
+        out.append(f"time.end={case.time.dt * (total + 1)!r}")
+    return out
+
+
+def _reset_peak_rss() -> bool:
+    """Reset this process's resident-memory high-water mark (Linux >= 4.0)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as stream:
+            stream.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _current_rss_bytes() -> int:
+    try:
+        with open("/proc/self/statm") as stream:
+            return int(stream.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def _peak_rss_bytes() -> int:
+    scale = 1 if sys.platform == "darwin" else 1024     # ru_maxrss is kB on Linux
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * scale
+
+
+def _shared_tmpdir(comm) -> str:
+    path = tempfile.mkdtemp(prefix="mpisph-bench-") if comm.rank == 0 else None
+    return comm.bcast(path, root=0)
+
+
+def measure(comm, PETSc, case_path: Path, n_target: float, steps: int) -> dict:
+    """Run one size (collective) and return its measurements (the same on every rank)."""
+    from mpi4py import MPI
+
+    from .case import load_case
+    from .simulation import Simulation
+
+    base = load_case(str(case_path))
+    lattice, layout = tiled_lattice(base, n_target)
+    case = load_case(str(case_path), lattice + run_overrides(base, steps))
+    outdir = _shared_tmpdir(comm)
+    gc.collect()
+    comm.barrier()
+    reset = all(comm.allgather(_reset_peak_rss()))
+    baseline = comm.allreduce(_current_rss_bytes(), op=MPI.SUM)
+    load_before = os.getloadavg()[0]
+    try:
+        with open(os.devnull, "w") as quiet, \
+                Simulation(comm, case, outdir, PETSc, overwrite=True, out=quiet) as sim:
+            sim.timers.step_marks = []
+            sim.run()
+            wall, seconds = sim.timers.window(WARMUP_STEPS - 1, WARMUP_STEPS + steps - 1)
+            its = sim.ksp_iterations[WARMUP_STEPS:WARMUP_STEPS + steps]
+            n = sim.n_global
+            rebuilds = sim.neighbourhood.rebuilds
+        peak = comm.allreduce(_peak_rss_bytes(), op=MPI.SUM)
+    finally:
+        gc.collect()
+        comm.barrier()
+        if comm.rank == 0:
+            shutil.rmtree(outdir, ignore_errors=True)
+    wall = comm.allreduce(wall, op=MPI.MAX)
+    seconds = max_over_ranks(comm, seconds)
+    return {
+        "case": case.name,
+        "dim": case.dimension,
+        "particles": n,
+        "ranks": comm.size,
+        "steps": steps,
+        "warmup_steps": WARMUP_STEPS,
+        "spacing": layout["spacing"],
+        "tiles_per_axis": layout["tiles"],
+        "domain_upper": layout["upper"],
+        "seconds_per_step": wall / steps,
+        "particle_steps_per_second_per_rank": n * steps / wall / comm.size if wall > 0 else 0.0,
+        "phase_seconds_per_step": {k: v / steps for k, v in seconds.items()},
+        "phase_fractions": fractions(seconds),
+        "ksp_iterations_per_step": float(np.mean(its)) if its else 0.0,
+        "neighbour_rebuilds": rebuilds,
+        "peak_rss_bytes": peak,
+        "peak_rss_bytes_per_particle": peak / n,
+        "baseline_rss_bytes": baseline,
+        "peak_rss_reset": reset,
+        "load_average": [load_before, os.getloadavg()[0]],
+    }
+
+
+def run_benchmark(comm, PETSc, sizes: dict[int, list[float]], steps: int, repeat: int = 1,
+                  out=sys.stdout) -> dict:
+    """Every (dim, size), the fastest of ``repeat`` runs each (collective)."""
+    results = []
+    for dim, dim_sizes in sizes.items():
+        for n_target in dim_sizes:
+            runs = [measure(comm, PETSc, CASE_FILES[dim], n_target, steps) for _ in range(repeat)]
+            best = min(runs, key=lambda r: r["seconds_per_step"])
+            best["repeats_seconds_per_step"] = [r["seconds_per_step"] for r in runs]
+            results.append(best)
+            if comm.rank == 0 and out is not None:
+                print(format_row(best), file=out, flush=True)
+    return {
+        "benchmark": "mpisph.bench",
+        "ranks": comm.size,
+        "host": platform.node(),
+        "cpus": os.cpu_count(),
+        "numpy": np.__version__,
+        "petsc": ".".join(str(v) for v in PETSc.Sys.getVersion()),
+        "phases": {**PHASES, OTHER: "outside every phase"},
+        "results": results,
+    }
+
+
+def table_header() -> str:
+    phases = " ".join(f"{c:>5}" for c in PHASE_COLUMNS.values())
+    return (f"{'case':<16} {'ranks':>5} {'particles':>10} {'s/step':>8} {'p-steps/s/rank':>14} "
+            f"{'ksp/step':>8} {'B/particle':>10}  {phases}   (% of step)")
+
+
+def format_row(r: dict) -> str:
+    shares = " ".join(f"{100 * r['phase_fractions'][k]:5.1f}" for k in PHASE_COLUMNS)
+    return (f"{r['case']:<16} {r['ranks']:>5} {r['particles']:>10} {r['seconds_per_step']:>8.3f} "
+            f"{r['particle_steps_per_second_per_rank']:>14.4g} {r['ksp_iterations_per_step']:>8.1f} "
+            f"{r['peak_rss_bytes_per_particle']:>10.0f}  {shares}")
+
+
+def markdown_table(results: list[dict]) -> str:
+    """The results as a markdown table (for the README)."""
+    head = ["case", "N", "ranks", "s/step", "particle-steps/s/rank", "KSP its/step",
+            "peak RSS B/particle", *[f"{c} %" for c in PHASE_COLUMNS.values()]]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in results:
+        cells = [r["case"], str(r["particles"]), str(r["ranks"]), f"{r['seconds_per_step']:.3f}",
+                 f"{r['particle_steps_per_second_per_rank']:.3g}",
+                 f"{r['ksp_iterations_per_step']:.1f}", f"{r['peak_rss_bytes_per_particle']:.0f}",
+                 *[f"{100 * r['phase_fractions'][k]:.1f}" for k in PHASE_COLUMNS]]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def scaling_report(paths: list[str]) -> str:
+    """Parallel efficiency T1 / (R T_R) and halo share from bench JSON files at several rank counts."""
+    runs: dict[tuple[str, int], dict[int, dict]] = {}
+    for path in paths:
+        with open(path) as stream:
+            for r in json.load(stream)["results"]:
+                runs.setdefault((r["case"], r["particles"]), {})[r["ranks"]] = r
+    lines = ["| case | N | ranks | s/step | particle-steps/s/rank | efficiency T1/(R T_R) "
+             "| halo + migration share | KSP its/step |", "|---|---|---|---|---|---|---|---|"]
+    for (name, n), by_ranks in sorted(runs.items()):
+        t1 = by_ranks.get(1, {}).get("seconds_per_step")
+        for ranks, r in sorted(by_ranks.items()):
+            eff = f"{t1 / (ranks * r['seconds_per_step']):.2f}" if t1 else "n/a"
+            lines.append(f"| {name} | {n} | {ranks} | {r['seconds_per_step']:.3f} | "
+                         f"{r['particle_steps_per_second_per_rank']:.3g} | {eff} | "
+                         f"{100 * r['phase_fractions']['halo_exchange']:.1f} % | "
+                         f"{r['ksp_iterations_per_step']:.1f} |")
+    return "\n".join(lines)
+
+
+def _size(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a particle count: {text!r}") from None
+    if not (math.isfinite(value) and value >= 1):
+        raise argparse.ArgumentTypeError(f"not a particle count: {text!r}")
+    return value
+
+
+def parse_arguments(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
+    parser = argparse.ArgumentParser(
+        prog="python -m mpisph.bench",
+        description="Taylor-Green throughput benchmark (run under mpirun for several ranks). "
+                    "Unknown options starting with '-' go to PETSc (e.g. -log_view).")
+    parser.add_argument("--sizes", nargs="+", type=_size, metavar="N",
+                        help="particle counts (default: 1e4 1e5 in 2D, 3e4 in 3D); "
+                             "with --sizes, --dim defaults to 2")
+    parser.add_argument("--dim", type=int, choices=(2, 3), action="append",
+                        help="dimension (repeatable; default: 2 and 3)")
+    parser.add_argument("--steps", type=int, default=5, help="measured steps (default 5)")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="runs per size, the fastest is kept (default 1)")
+    parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
+    parser.add_argument("--markdown", action="store_true", help="also print a markdown table")
+    parser.add_argument("--scaling-report", nargs="+", metavar="JSON",
+                        help="print the strong-scaling table of earlier --json files and exit")
+    args, rest = parser.parse_known_args(argv)
+    if args.steps < 1 or args.repeat < 1:
+        parser.error("--steps and --repeat must be at least 1")
+    unknown = [w for w in rest if w.startswith("--")]
+    if unknown:
+        parser.error(f"unknown option {unknown[0]} (PETSc options take one dash)")
+    return args, rest
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, petsc_args = parse_arguments(list(sys.argv[1:] if argv is None else argv))
+    if args.scaling_report:
+        print(scaling_report(args.scaling_report))
+        return 0
+    dims = args.dim or ([2] if args.sizes else [2, 3])
+    sizes = {d: list(args.sizes) if args.sizes else list(DEFAULT_SIZES[d]) for d in dims}
+
+    from ._deps import init_petsc, mpi
+    PETSc = init_petsc(petsc_args)
+    comm = mpi().COMM_WORLD
+    if comm.rank == 0:
+        print(table_header(), flush=True)
+    try:
+        report = run_benchmark(comm, PETSc, sizes, args.steps, args.repeat)
+    except Exception as err:
+        # a failure on some ranks only would leave the others waiting in a collective
+        print(f"mpisph.bench: rank {comm.rank}: {type(err).__name__}: {err}", file=sys.stderr,
+              flush=True)
+        comm.Abort(1)
+        return 1
+    report["command_line"] = " ".join(["python", "-m", "mpisph.bench", *(argv or sys.argv[1:])])
+    if comm.rank == 0:
+        if args.markdown:
+            print(markdown_table(report["results"]))
+        if args.json:
+            with open(args.json, "w") as stream:
+                json.dump(report, stream, indent=2)
+                stream.write("\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,94 @@
+"""The benchmark runs and reports what it promises; the phase timers add up.
+
+Smoke tests on tiny cases: no timing is asserted, only the report's shape
+(keys, counts, phase shares summing to 1) and the timers' bookkeeping.
+"""
+import json
+import os
+import subprocess
+
+import numpy as np
+import pytest
+
+from conftest import COMM, PETSc, PYTHON, REPO
+from mpisph import bench
+from mpisph.case import load_case
+from mpisph.timing import OTHER, PHASES, Timers
+
+RESULT_KEYS = {"particles", "ranks", "seconds_per_step", "particle_steps_per_second_per_rank",
+               "phase_seconds_per_step", "phase_fractions", "ksp_iterations_per_step",
+               "peak_rss_bytes_per_particle"}
+
+
+@pytest.mark.parametrize("dim, n_target, n_expected", [(2, 400, 400), (3, 512, 512)])
+def test_benchmark_reports_every_key_and_phase_shares_sum_to_one(dim, n_target, n_expected):
+    report = bench.run_benchmark(COMM, PETSc, {dim: [n_target]}, steps=1, out=None)
+    assert report["ranks"] == COMM.size
+    (result,) = report["results"]
+    assert RESULT_KEYS <= set(result)
+    assert result["particles"] == n_expected
+    assert result["ranks"] == COMM.size
+    assert result["steps"] == 1
+    assert set(result["phase_fractions"]) == set(PHASES) | {OTHER}
+    assert sum(result["phase_fractions"].values()) == pytest.approx(1.0, abs=1e-9)
+    assert all(f >= 0 for f in result["phase_fractions"].values())
+    assert result["seconds_per_step"] > 0
+    assert result["ksp_iterations_per_step"] >= 1
+    assert result["peak_rss_bytes_per_particle"] > 0
+    json.dumps(report)          # the report is what --json writes
+
+
+def test_tiled_lattice_keeps_the_spacing_and_tiles_the_box():
+    base = load_case(str(bench.CASE_FILES[2]))
+    overrides, layout = bench.tiled_lattice(base, 1e5)
+    case = load_case(str(bench.CASE_FILES[2]), overrides)
+    per_axis = np.rint(case.box.length / case.particles.spacing)
+    assert layout["tiles"] == 6                      # 316 particles of ~0.019 per axis
+    assert np.all(per_axis == 316)
+    assert abs(case.particles.spacing / base.particles.spacing - 1) < 0.1
+
+
+def test_timers_are_exclusive_and_add_up_to_the_wall_time():
+    timers = Timers(COMM)
+    timers.step_marks = []
+    timers.mark_step()
+    with timers.phase("operators"):
+        with timers.phase("halo_exchange"):
+            pass
+        sum(range(20000))
+    timers.mark_step()
+    wall, seconds = timers.window(0, 1)
+    assert set(seconds) == set(PHASES) | {OTHER}
+    assert seconds["operators"] > 0 and seconds["halo_exchange"] >= 0
+    assert sum(seconds.values()) == pytest.approx(wall, rel=1e-9)
+    with pytest.raises(ValueError, match="unknown timing phase"):
+        timers.phase("pressure")
+
+
+def test_summary_has_the_time_breakdown(mpi_tmp_path):
+    from mpisph.simulation import Simulation
+    case = load_case(str(bench.CASE_FILES[2]), ["particles.spacing=0.05", "time.max_steps=2"])
+    with open(os.devnull, "w") as quiet, \
+            Simulation(COMM, case, mpi_tmp_path, PETSc, overwrite=True, out=quiet) as sim:
+        summary = sim.run()
+    breakdown = summary["time_breakdown"]
+    assert set(breakdown) == set(PHASES) | {OTHER}
+    assert breakdown["ksp_solve"] > 0 and breakdown["output"] > 0
+    # each entry is the maximum over ranks: together at least the wall time
+    assert sum(breakdown.values()) >= summary["wall_seconds"] * (1 - 1e-9)
+
+
+@pytest.mark.serial
+def test_command_line_writes_json_and_scaling_report(tmp_path):
+    out = tmp_path / "bench.json"
+    done = subprocess.run([PYTHON, "-m", "mpisph.bench", "--sizes", "400", "--dim", "2",
+                           "--steps", "1", "--json", str(out)],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "taylor_green" in done.stdout
+    report = json.loads(out.read_text())
+    assert report["results"][0]["particles"] == 400
+    table = subprocess.run([PYTHON, "-m", "mpisph.bench", "--scaling-report", str(out)],
+                           cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert table.returncode == 0, table.stderr
+    assert "| taylor_green | 400 | 1 |" in table.stdout
