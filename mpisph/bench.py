@@ -18,8 +18,10 @@ particle-steps per second per rank, the time per phase (``timing.PHASES`` and
 ``other``, each the maximum over ranks, and its share of their sum), KSP
 iterations per step, and the peak resident memory summed over ranks per
 particle (``ru_maxrss``, its high-water mark reset before each run through
-/proc/self/clear_refs where Linux allows it; the resident set before the run
-is reported too, as ``baseline``).
+/proc/self/clear_refs where Linux allows it, after returning free heap memory
+with malloc_trim; the resident set before the run is reported too, as
+``baseline``, and (peak - baseline) / N as the incremental memory per particle).
+With ``--repeat``, memory figures are the largest over the runs.
 
 ``--scaling-report`` reads the JSON of runs at different rank counts and
 prints the parallel efficiency T1 / (R T_R) and the halo share at R ranks.
@@ -27,6 +29,7 @@ prints the parallel efficiency T1 / (R T_R) and the halo share at R ranks.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import gc
 import json
 import math
@@ -78,6 +81,15 @@ def run_overrides(case, steps: int) -> list[str]:
     return out
 
 
+def _release_free_memory() -> None:
+    """Give the C heap's free memory back to the OS (glibc), so that one run's
+    leftovers do not count in the next run's baseline."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 def _reset_peak_rss() -> bool:
     """Reset this process's resident-memory high-water mark (Linux >= 4.0)."""
     try:
@@ -118,6 +130,7 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int) -> dict:
     case = load_case(str(case_path), lattice + run_overrides(base, steps))
     outdir = _shared_tmpdir(comm)
     gc.collect()
+    _release_free_memory()
     comm.barrier()
     reset = all(comm.allgather(_reset_peak_rss()))
     baseline = comm.allreduce(_current_rss_bytes(), op=MPI.SUM)
@@ -158,6 +171,7 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int) -> dict:
         "peak_rss_bytes": peak,
         "peak_rss_bytes_per_particle": peak / n,
         "baseline_rss_bytes": baseline,
+        "incremental_rss_bytes_per_particle": (peak - baseline) / n,
         "peak_rss_reset": reset,
         "load_average": [load_before, os.getloadavg()[0]],
     }
@@ -170,8 +184,13 @@ def run_benchmark(comm, PETSc, sizes: dict[int, list[float]], steps: int, repeat
     for dim, dim_sizes in sizes.items():
         for n_target in dim_sizes:
             runs = [measure(comm, PETSc, CASE_FILES[dim], n_target, steps) for _ in range(repeat)]
-            best = min(runs, key=lambda r: r["seconds_per_step"])
+            best = dict(min(runs, key=lambda r: r["seconds_per_step"]))
             best["repeats_seconds_per_step"] = [r["seconds_per_step"] for r in runs]
+            # memory: the largest of the runs (a run may reuse an earlier one's heap)
+            peak = max(runs, key=lambda r: r["peak_rss_bytes"])
+            for key in ("peak_rss_bytes", "peak_rss_bytes_per_particle", "baseline_rss_bytes",
+                        "incremental_rss_bytes_per_particle"):
+                best[key] = peak[key]
             results.append(best)
             if comm.rank == 0 and out is not None:
                 print(format_row(best), file=out, flush=True)

@@ -6,6 +6,7 @@ wall_time_limit)``: the case is data, this is the code that runs it.
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 import sys
@@ -23,6 +24,7 @@ from .kernel import SUPPORT
 from .parallel import first_failure, global_count, global_max, global_sum
 from .particles import ParticleSet
 from .ppe import PressureSolver
+from .resources import check_memory
 from .timing import Timers, max_over_ranks
 
 DIAGNOSTIC_COLUMNS = ["step", "time", "dt", "ksp_iterations", "max_speed",
@@ -154,6 +156,7 @@ class Simulation:
         self.decomposition = Decomposition(comm, self.box, halo_width,
                                            imbalance=case.decomposition.imbalance,
                                            min_width=case.particles.spacing)
+        check_memory(comm, case, self._max_skin())   # refuse before allocating
         particles = collective_initial_particles(comm, case)
         self.decomposition.partition(particles["x"])
         self.particles = self.decomposition.migrate(particles)
@@ -459,9 +462,9 @@ class Simulation:
     def _interface_metrics(self) -> dict:
         """Collective: the interface figures of summary.json.
 
-        misclassified_fraction (reversed flows only: the exact final state is the
-        initial one) counts particles whose phase differs from the initial level
-        set's at their final position; area_error compares phase 0's geometric
+        misclassified_fraction (reversed flows run to step 2 flow.reverse_at only:
+        the exact final state is the initial one) counts particles whose phase
+        differs from the initial level set's at their final position; area_error compares phase 0's geometric
         area at the end with the same measure at step 0 (area_error_level_set:
         with the area of {phi_0 < 0} on the same grid); max_volume_deviation is
         max_t |V_n(t) - 1| of eq. (24), V = sum m/rho.
@@ -469,8 +472,8 @@ class Simulation:
         model = self.interface
         names = model.names
         out: dict = {}
-        level_set = lambda x: two_phase.initial_level_set(self.case, x)   # noqa: E731
-        if self.case.flow.reverse_at:
+        level_set = functools.partial(two_phase.initial_level_set, self.case)
+        if self.case.flow.reverse_at and self.step == 2 * self.case.flow.reverse_at:
             out["misclassified_fraction"] = two_phase.misclassified_fraction(
                 self.comm, self.particles["x"], self.particles["phase"], level_set, self.box)
         volumes = np.array(self.history_volume)

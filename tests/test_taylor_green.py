@@ -46,3 +46,16 @@ def test_refinement_and_shifting_reduce_the_error(comm, mpi_tmp_path):
     # measured: 0.30% (1/100), 0.60% (1/50), 28.5% without shifting
     assert fine < 0.6 * coarse
     assert unshifted > 20 * coarse
+
+
+@pytest.mark.mpi3
+def test_taylor_green_3d_runs_and_decays(comm, mpi_tmp_path):
+    """runs/taylor_green_3d.toml (the 2D vortex extruded in z), coarsened to dx = 1/16:
+    measured L2 error 0.62% and decay rate 0.26% off at t = 0.05."""
+    case = load_case(os.path.join(REPO, "runs", "taylor_green_3d.toml"),
+                     ["particles.spacing=0.0625", "time.end=0.05", "time.dt=0.005", "output.every=0"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        summary = sim.run()
+    assert summary["particles"] == 16 ** 3 and summary["steps"] == 10
+    assert summary["metrics"]["velocity_l2_error"] < 0.008
+    assert summary["metrics"]["decay_rate_relative_error"] < 0.01

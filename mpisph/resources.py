@@ -1,0 +1,197 @@
+"""Resource guard: refuse a run that cannot fit in memory before allocating it.
+
+The estimate per rank is
+
+    particles per rank * (BYTES_PER_PARTICLE
+                          + pairs per particle * BYTES_PER_PAIR
+                          + matrix entries per row * BYTES_PER_MATRIX_ENTRY)
+
+with the pairs counted in the search ball of radius 3h + skin and the matrix
+entries in the kernel support 3h (plus the diagonal), both from the lattice
+density 1/dx^d.  It is compared with the memory this rank may use:
+``MemAvailable`` of ``/proc/meminfo`` (or what the cgroup limit leaves, when
+lower) divided by the ranks on the node.  The interpreter, numpy, PETSc and
+MPI are already resident when the guard runs, so they are not counted.
+
+How the constants were measured (Taylor-Green, runs/taylor_green.toml, 1 rank,
+3 steps, no snapshots; ``ru_maxrss`` for the whole process, ``tracemalloc``'s
+peak for numpy's share; slopes between N = 10 000 and 40 000, i.e. the change of
+peak memory over the change of N, so the fixed import cost of ~90 MB cancels):
+
+=========  ===============  ================  =================
+h / dx     pairs/particle   ru_maxrss slope   numpy (traced)
+=========  ===============  ================  =================
+1.0        38.5             7.97 kB           4.98 kB
+1.25       60.1             12.3 kB
+1.5        86.6             18.5 kB
+2.0        153.9            31.6 kB           20.3 kB
+=========  ===============  ================  =================
+
+(N = 2 500 -> 40 000 at h/dx = 1 gives 7.86 kB per particle.)  Peak memory is
+linear in the pairs per particle: a least-squares fit of the four RSS slopes
+gives 225 B + 205 B per pair.  The numpy share (pair arrays, pair geometry,
+operator and assembly temporaries) is 133 B per pair; the rest, the PETSc AIJ
+matrix, hypre's copy and the BoomerAMG hierarchy, is 97 B per matrix entry
+(29.3 entries per row at h/dx = 1, 114 at 2).  The model is within 3% of the 2D
+measurements and 10% below the 3D one (runs/taylor_green_3d.toml, N = 8 000 ->
+32 768: 39.1 kB per particle measured, 35.2 kB estimated): it is a guard against
+cases an order of magnitude too large, not a prediction.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import CaseError
+from .kernel import SUPPORT
+from .parallel import first_failure, global_min
+
+BYTES_PER_PARTICLE = 225
+"""Per owned particle: fields, halo copies, PETSc vectors (fit intercept, see above)."""
+
+BYTES_PER_PAIR = 133
+"""Per neighbour pair within 3h + skin: numpy's pair arrays and temporaries (tracemalloc)."""
+
+BYTES_PER_MATRIX_ENTRY = 97
+"""Per PPE matrix entry: PETSc AIJ, hypre's copy, the BoomerAMG hierarchy (RSS - numpy)."""
+
+MEMORY_LIMIT_VARIABLE = "MPISPH_MEMORY_LIMIT_GB"
+"""Environment variable: the memory each rank may use, in GiB (replaces /proc/meminfo)."""
+
+GIB = 2.0 ** 30
+
+
+@dataclass(frozen=True)
+class MemoryEstimate:
+    """What one rank of a run is expected to hold at its peak (the pressure solve)."""
+
+    particles: int                 # lattice particles of the whole case
+    particles_per_rank: float      # the most loaded rank: N / ranks * (1 + imbalance)
+    pairs_per_particle: float      # in the search ball, radius 3h + skin
+    matrix_entries_per_row: float  # 0 without a pressure solve (prescribed flow)
+    bytes_per_rank: float
+
+
+def ball_count(radius_over_dx: float, dimension: int) -> float:
+    """Lattice points (density 1/dx^d) in a ball of the given radius: pi r^2 or 4/3 pi r^3."""
+    if dimension == 2:
+        return math.pi * radius_over_dx ** 2
+    return 4.0 / 3.0 * math.pi * radius_over_dx ** 3
+
+
+def lattice_particle_count(case) -> int:
+    """Particles of the initial lattice: round(L / dx) per axis (as ``lattice_chunk``)."""
+    box = case.box
+    counts = np.maximum(1, np.rint(box.length / case.particles.spacing))
+    return int(np.prod(counts.astype(np.float64)))
+
+
+def estimate_memory(case, ranks: int, skin: float) -> MemoryEstimate:
+    """Peak bytes of the most loaded of ``ranks`` ranks; ``skin`` is the pair-search skin."""
+    n = lattice_particle_count(case)
+    # the split may leave a rank up to ``imbalance`` above the mean before it is redone
+    per_rank = n / ranks * (1.0 + case.decomposition.imbalance if ranks > 1 else 1.0)
+    dx = case.particles.spacing
+    pairs = ball_count((SUPPORT * case.h + skin) / dx, case.dimension)
+    entries = 0.0 if case.flow.prescribed else ball_count(SUPPORT * case.h / dx, case.dimension) + 1
+    per_particle = BYTES_PER_PARTICLE + pairs * BYTES_PER_PAIR + entries * BYTES_PER_MATRIX_ENTRY
+    return MemoryEstimate(n, per_rank, pairs, entries, per_rank * per_particle)
+
+
+def _meminfo_available() -> float | None:
+    """MemAvailable of /proc/meminfo in bytes, None where there is none."""
+    try:
+        with open("/proc/meminfo") as stream:
+            for line in stream:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _read_number(path: str) -> float | None:
+    try:
+        with open(path) as stream:
+            text = stream.read().strip()
+        return float(text)
+    except (OSError, ValueError):
+        return None     # absent, or "max" (no limit)
+
+
+def _cgroup_available() -> float | None:
+    """Bytes the cgroup limit still leaves (v2, else v1), None without a limit."""
+    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
+                                    "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        limit, usage = _read_number(limit_file), _read_number(usage_file)
+        if limit is not None and limit < 2.0 ** 60:      # v1 writes ~2^63 for "no limit"
+            return max(0.0, limit - (usage or 0.0))
+    return None
+
+
+def node_available_memory() -> float | None:
+    """Bytes the node can still give: MemAvailable, or the cgroup's remainder when lower."""
+    found = [b for b in (_meminfo_available(), _cgroup_available()) if b is not None]
+    return min(found) if found else None
+
+
+def available_memory_per_rank(comm) -> float | None:
+    """Collective: the least memory any rank may use (bytes), None if unknown.
+
+    ``MPISPH_MEMORY_LIMIT_GB`` (GiB per rank) replaces the measurement; otherwise
+    the node's available memory is shared by the ranks on that node
+    (``comm.Split_type(COMM_TYPE_SHARED)``).  A malformed variable is a
+    CaseError on every rank.
+    """
+    from mpi4py import MPI
+    node = comm.Split_type(MPI.COMM_TYPE_SHARED)
+    ranks_on_node = node.size
+    node.Free()
+    problem, local = None, None
+    given = os.environ.get(MEMORY_LIMIT_VARIABLE)
+    if given is not None:
+        try:
+            local = float(given) * GIB
+        except ValueError:
+            local = math.nan
+        if not (math.isfinite(local) and local >= 0):
+            problem = f"{MEMORY_LIMIT_VARIABLE} must be a number of GiB >= 0, got {given!r}"
+    else:
+        node_bytes = node_available_memory()
+        local = node_bytes / ranks_on_node if node_bytes is not None else None
+    problem = first_failure(comm, problem)
+    if problem:
+        raise CaseError(problem)
+    least = global_min(comm, math.inf if local is None else local)
+    return None if math.isinf(least) else least
+
+
+def format_bytes(n: float) -> str:
+    """'38.0 GiB', '212.4 MiB'."""
+    if n >= GIB:
+        return f"{n / GIB:.1f} GiB"
+    return f"{n / 2.0 ** 20:.1f} MiB"
+
+
+def check_memory(comm, case, skin: float) -> MemoryEstimate:
+    """Collective: raise CaseError on every rank if the run would not fit in memory.
+
+    The message says how much one rank needs, how much it has and how many
+    ranks (each with as much memory) would do.  Returns the estimate.
+    """
+    estimate = estimate_memory(case, comm.size, skin)
+    available = available_memory_per_rank(comm)
+    if available is None or estimate.bytes_per_rank <= available:
+        return estimate
+    total = estimate.bytes_per_rank * comm.size
+    ranks = math.ceil(total / available) if available > 0 else None
+    remedy = (f"use at least {ranks} ranks with as much memory each, or a larger particles.spacing"
+              if ranks else "free some memory or use a larger particles.spacing")
+    raise CaseError(f"{case.path}: case needs about {format_bytes(estimate.bytes_per_rank)} per rank "
+                    f"({estimate.particles:.3g} particles on {comm.size} rank(s), "
+                    f"{estimate.pairs_per_particle:.0f} neighbours each) but "
+                    f"{format_bytes(available)} are available: {remedy}")
