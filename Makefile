@@ -12,7 +12,7 @@ APT_PACKAGES := openmpi-bin python3-petsc4py python3-mpi4py python3-h5py-mpi pyt
 MPIRUN := OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1 OMPI_MCA_rmaps_base_oversubscribe=1 mpirun
 PYTEST := $(PY) -m pytest -q -p no:cacheprovider
 
-.PHONY: setup run test test-serial test-mpi2 test-mpi3 bench clean
+.PHONY: setup run figures test test-serial test-mpi2 test-mpi3 bench clean
 setup: $(VENV)/.installed
 
 $(VENV)/.apt-done: Makefile
@@ -29,6 +29,11 @@ $(VENV)/.installed: $(VENV)/.apt-done pyproject.toml
 
 run: setup
 	$(MPIRUN) -n $(NP) $(PY) -m mpisph $(CASE) -o $(OUT) --overwrite
+	$(PY) -m mpisph.plot $(OUT)
+
+# the paper's Figs. 3-5: four variants of the reversed vortex (about 20 min at dx = 0.01 on 2 cores)
+figures: setup
+	$(PY) runs/reversed_vortex_figures.py --ranks $(NP)
 
 test: setup test-serial test-mpi2 test-mpi3
 

@@ -1,0 +1,113 @@
+"""``python -m mpisph.plot OUTDIR``: figures of one run, from its snapshots and diagnostics.
+
+Writes ``OUTDIR/figures/particles.png`` (up to five snapshots; phases coloured in a
+two-phase run, speed otherwise) and ``OUTDIR/figures/history.png`` (kinetic energy,
+and for each phase V_n = V/V_0 of eq. (24) beside the geometric area A/A_0).
+Needs matplotlib (Debian's python3-matplotlib).
+"""
+from __future__ import annotations
+
+import csv
+import glob
+import os
+import sys
+
+import numpy as np
+
+from .io import read_snapshot
+
+PHASE_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:orange")
+
+
+def read_diagnostics(outdir: str) -> dict[str, np.ndarray]:
+    with open(os.path.join(outdir, "diagnostics.csv")) as f:
+        rows = list(csv.DictReader(f))
+    columns = rows[0].keys() if rows else []
+    return {c: np.array([float(r[c]) if r[c] not in ("", None) else np.nan for r in rows])
+            for c in columns}
+
+
+def chosen_snapshots(outdir: str, count: int = 5) -> list[str]:
+    paths = sorted(glob.glob(os.path.join(outdir, "snapshots", "step_*.h5")))
+    if len(paths) <= count:
+        return paths
+    picks = np.unique(np.linspace(0, len(paths) - 1, count).round().astype(int))
+    return [paths[k] for k in picks]
+
+
+def particles_figure(outdir: str, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    snaps = [read_snapshot(p) for p in chosen_snapshots(outdir)]
+    fig, axes = plt.subplots(1, len(snaps), figsize=(3.2 * len(snaps), 3.4), squeeze=False)
+    for ax, s in zip(axes[0], snaps):
+        x = s["x"]
+        size = max(0.5, 2e4 / len(x))
+        if "phase" in s and len(np.unique(s["phase"])) > 1:
+            for p in np.unique(s["phase"])[::-1]:
+                sel = s["phase"] == p
+                ax.scatter(x[sel, 0], x[sel, 1], s=size, c=PHASE_COLOURS[int(p) % 4], linewidths=0)
+        else:
+            ax.scatter(x[:, 0], x[:, 1], s=size, c=np.linalg.norm(s["v"], axis=1), linewidths=0)
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(f"step {s['attrs']['step']}, t = {s['attrs']['time']:.3g}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def history_figure(outdir: str, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = read_diagnostics(outdir)
+    phases = [c[len("volume_"):] for c in d if c.startswith("volume_")]
+    fig, axes = plt.subplots(1, 1 + bool(phases), figsize=(5 + 5 * bool(phases), 3.6), squeeze=False)
+    ax = axes[0][0]
+    ax.plot(d["time"], d["kinetic_energy"])
+    ax.set_xlabel("t")
+    ax.set_ylabel("kinetic energy")
+    if phases:
+        ax = axes[0][1]
+        for k, name in enumerate(phases):
+            colour = PHASE_COLOURS[k % 4]
+            v = d[f"volume_{name}"]
+            ax.plot(d["time"], v / v[0], color=colour, label=f"V_n {name} (eq. 24)")
+            area = d.get(f"area_{name}")
+            if area is not None:
+                keep = np.isfinite(area)
+                ax.plot(d["time"][keep], area[keep] / area[keep][0], "--", color=colour,
+                        label=f"geometric area {name}")
+        ax.set_xlabel("t")
+        ax.set_ylabel("relative to t = 0")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1 or argv[0].startswith("-"):
+        print("usage: python -m mpisph.plot OUTDIR", file=sys.stderr)
+        return 2
+    outdir = argv[0]
+    if not os.path.exists(os.path.join(outdir, "diagnostics.csv")):
+        print(f"mpisph.plot: error: {outdir}: no diagnostics.csv (not an mpisph output directory)",
+              file=sys.stderr)
+        return 2
+    figures = os.path.join(outdir, "figures")
+    os.makedirs(figures, exist_ok=True)
+    particles_figure(outdir, os.path.join(figures, "particles.png"))
+    history_figure(outdir, os.path.join(figures, "history.png"))
+    print(f"figures: {figures}/particles.png, {figures}/history.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
