@@ -446,6 +446,14 @@ SCHEMA: dict[str, Section] = {
                                 range=UNIT_INTERVAL),
             "max_steps": Key("int", "stop after this many steps (0: no limit)", default=0,
                              range=NON_NEGATIVE),
+            "steady_tolerance": Key("float", "stop before time.end once the relative change of "
+                                    "the kinetic energy per unit time over the last "
+                                    "time.steady_window, |KE(t) - KE(t - w)| / (w KE(t)), "
+                                    "falls below this", default=None, range=POSITIVE,
+                                    default_doc="unset (run to time.end)"),
+            "steady_window": Key("float", "the time window w of time.steady_tolerance (longer "
+                                 "than the step-to-step noise of the kinetic energy)",
+                                 default=1.0, range=POSITIVE),
         },
         checks=(_check_time,)),
     "shifting": Section(
@@ -466,8 +474,8 @@ SCHEMA: dict[str, Section] = {
                         range=NON_NEGATIVE),
             "max_it": Key("int", "iteration limit", default=1000,
                           range=Range(0, None, low_inclusive=False)),
-            "null_space": Key("str", "constant null space of the pressure: auto = when every "
-                              "axis is periodic", default="auto",
+            "null_space": Key("str", "constant null space of the pressure: auto = always, as "
+                              "every face is periodic or a Neumann wall", default="auto",
                               choices=("auto", "constant", "none")),
             "options": FreeTable("extra PETSc options, fed to PETSc's options database",
                                  ("str", "int", "float", "bool"), _check_petsc_option_name,
@@ -490,6 +498,14 @@ SCHEMA: dict[str, Section] = {
                             default_doc="unset"),
             "decay_rate": Key("expression", "exact decay rate of the velocity amplitude",
                               default=None, variables="constant", default_doc="unset"),
+            "kind": Key("str", "a named benchmark whose metrics go into summary.json: "
+                        "\"poiseuille\" (profile error vs the Morris et al. 1997 series; "
+                        "plates normal to y, force along x), \"lid_driven_cavity\" (centreline "
+                        "velocities vs analytic.reference)", default=None,
+                        choices=("poiseuille", "lid_driven_cavity"), default_doc="unset"),
+            "reference": Key("str", "reference data file of the benchmark, relative to the "
+                             "case file (lid_driven_cavity: columns of Ghia et al. 1982)",
+                             default=None, default_doc="unset"),
         },
         optional=True),
 }
@@ -574,6 +590,140 @@ register_section("flow", Section(
                           "(0: never); needs time.dt", default=0, range=NON_NEGATIVE),
     },
     checks=(_check_flow,)))
+
+
+# ---------------------------------------------------------------------------
+# Solid walls (issue #5)
+# ---------------------------------------------------------------------------
+
+_WALL_FACES = (("xmin", "xmax"), ("ymin", "ymax"), ("zmin", "zmax"))   # = walls.FACE_NAMES
+
+
+def wall_kind(sections, axis: int, side: int) -> str:
+    """Kind of a face: walls.lower/upper[axis] if given, else periodic or no-slip
+    as domain.periodic[axis] says."""
+    kinds = getattr(sections["walls"], ("lower", "upper")[side])
+    if kinds is not None:
+        return kinds[axis]
+    return "periodic" if sections["domain"].periodic[axis] else "noslip"
+
+
+def _check_walls(sections, fail) -> None:
+    walls = sections["walls"]
+    periodic = sections["domain"].periodic
+    dimension = len(periodic)
+    for axis in range(dimension):
+        name = COORDINATES[axis]
+        for side, key in ((0, "lower"), (1, "upper")):
+            kinds = getattr(walls, key)
+            if kinds is None:
+                continue
+            kind = kinds[axis]
+            if periodic[axis] and kind != "periodic":
+                raise fail(f"walls.{key}", f"[{axis}] = {json.dumps(kind)}, but axis {name} is "
+                           f"periodic (domain.periodic[{axis}] = true): make it \"periodic\" or "
+                           f"set domain.periodic[{axis}] = false")
+            if not periodic[axis] and kind == "periodic":
+                raise fail(f"walls.{key}", f"[{axis}] = \"periodic\", but axis {name} is not "
+                           f"periodic (domain.periodic[{axis}] = false): non-periodic faces need "
+                           f"walls, set walls.lower[{axis}] and walls.upper[{axis}] to "
+                           f"\"noslip\" or \"freeslip\"")
+    for axis, faces in enumerate(_WALL_FACES):
+        for side, face in enumerate(faces):
+            velocity = getattr(walls, f"velocity_{face}")
+            if velocity is None:
+                continue
+            key = f"walls.velocity_{face}"
+            if axis >= dimension:
+                raise fail(key, f"is a face of a 3D box, but dimension = {dimension}")
+            kind = wall_kind(sections, axis, side)
+            if kind != "noslip":
+                raise fail(key, f"sets the velocity of a {kind} face: only no-slip walls move")
+            if velocity[axis] != 0.0:
+                raise fail(key, f"must be tangential to the wall (component {axis} = 0), "
+                           f"got {_number(float(velocity[axis]))}")
+
+
+register_section("walls", Section(
+    "Solid walls on the box faces: per axis, each side is \"periodic\" (must match "
+    "domain.periodic) or a wall mirrored by ghost particles (METHOD.md §5): \"noslip\" "
+    "(ghost velocity 2 u_wall - u) or \"freeslip\" (normal component mirrored); the "
+    "pressure is Neumann at every wall.",
+    {
+        "lower": Key("str", "kind of the lower face of each axis", default=None,
+                     per_axis=True, choices=("periodic", "noslip", "freeslip"),
+                     default_doc='`"periodic"` on periodic axes, else `"noslip"`'),
+        "upper": Key("str", "kind of the upper face of each axis", default=None,
+                     per_axis=True, choices=("periodic", "noslip", "freeslip"),
+                     default_doc='`"periodic"` on periodic axes, else `"noslip"`'),
+        **{f"velocity_{face}": Key("float", f"velocity of the no-slip wall at the "
+                                   f"{'lower' if side == 0 else 'upper'} {COORDINATES[axis]} "
+                                   f"face (tangential: component {axis} = 0), e.g. a moving lid",
+                                   default=None, per_axis=True, default_doc="at rest")
+           for axis, faces in enumerate(_WALL_FACES) for side, face in enumerate(faces)},
+        "clearance": Key("float", "particle shifting never brings a particle closer to a "
+                         "wall than this, in units of particles.spacing", default=0.1,
+                         range=Range(0.0, 0.5, high_inclusive=False)),
+    },
+    checks=(_check_walls,)))
+
+
+# ---------------------------------------------------------------------------
+# Checkpoints, restarts and the wall-time limit (issue #6)
+# ---------------------------------------------------------------------------
+
+_WALL_LIMIT = re.compile(r"^(\d+):([0-5]\d):([0-5]\d)$")
+
+
+def parse_wall_limit(text: str) -> float | None:
+    """Seconds in ``"HH:MM:SS"`` (hours may exceed 24), or None if malformed or zero."""
+    match = _WALL_LIMIT.match(text.strip())
+    if not match:
+        return None
+    hours, minutes, seconds = (int(g) for g in match.groups())
+    total = 3600.0 * hours + 60.0 * minutes + seconds
+    return total if total > 0 else None
+
+
+def _check_run(sections, fail) -> None:
+    limit = sections["run"].wall_limit
+    if limit is not None and parse_wall_limit(limit) is None:
+        raise fail("run.wall_limit", f"must be a positive duration \"HH:MM:SS\", "
+                   f"got {json.dumps(limit)}")
+
+
+register_section("checkpoint", Section(
+    "Checkpoints: the whole state of the run in OUTDIR/checkpoints/step_NNNNNNN.h5, "
+    "continued with --restart FILE or --restart latest on any number of ranks.",
+    {
+        "every": Key("int", "write a checkpoint every this many steps (0: never)", default=0,
+                     range=NON_NEGATIVE),
+        "wall_minutes": Key("float", "also write one when this many wall-clock minutes have "
+                            "passed since the last (0: never)", default=0.0, range=NON_NEGATIVE),
+        "keep": Key("int", "keep the newest this many checkpoints, delete older ones",
+                    default=2, range=Range(1, None)),
+    }))
+
+register_section("run", Section(
+    "The run as a job: SIGTERM, SIGINT and SIGUSR1 always stop it at the end of the "
+    "current step with a checkpoint (exit 0).",
+    {
+        "wall_limit": Key("str", "stop the same way before this much wall time has passed "
+                          "since the start, \"HH:MM:SS\"; the margin is twice the longest step "
+                          "plus the checkpoint write time", default=None,
+                          default_doc="unset (no limit)"),
+    },
+    checks=(_check_run,)))
+
+
+register_section("consistency", Section(
+    "Kernel consistency corrections.",
+    {
+        "gradient_correction": Key("bool", "Bonet & Lok (1999) corrected kernel gradients in "
+                                   "the gradient and divergence (eqs. 6, 12, 13, 17): exact "
+                                   "for linear fields; the Laplacians (7)-(8) are unchanged",
+                                   default=False),
+    }))
 
 
 # ---------------------------------------------------------------------------
@@ -867,6 +1017,12 @@ def _matches_type(value: Any, kind: str) -> bool:
 # Overrides
 # ---------------------------------------------------------------------------
 
+def _toml_limit(exc: Exception) -> str:
+    if isinstance(exc, RecursionError):
+        return "nested too deeply"
+    return str(exc).split(";")[0][:200]
+
+
 def parse_override(item: str) -> tuple[tuple[str, ...], Any]:
     """``"time.end=0.5"`` -> ``(("time", "end"), 0.5)``.
 
@@ -883,6 +1039,10 @@ def parse_override(item: str) -> tuple[tuple[str, ...], Any]:
         parsed = tomllib.loads("v = " + text)
     except tomllib.TOMLDecodeError:
         parsed = None
+    except (ValueError, RecursionError) as exc:
+        # tomllib's own limits: integers of > 4300 digits, very deep nesting
+        raise CaseError(_one_line(f"{OVERRIDE_SOURCE} {key.strip()!r}: value cannot be read: "
+                                  f"{_toml_limit(exc)}")) from None
     if parsed is not None and list(parsed) == ["v"]:
         return parts, parsed["v"]
     return parts, text
@@ -915,6 +1075,8 @@ def parse_case(text: str, path: str = "<case>", overrides: Sequence[str] = ()) -
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise CaseError(_one_line(f"{path}: invalid TOML: {exc}")) from None
+    except (ValueError, RecursionError) as exc:
+        raise CaseError(_one_line(f"{path}: invalid TOML: {_toml_limit(exc)}")) from None
     overrides = tuple(overrides)
     override_paths = apply_overrides(raw, overrides)
     validator = _Validator(path, Path(path).stem, override_paths)

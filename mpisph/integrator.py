@@ -13,11 +13,13 @@ import numpy as np
 from . import interface as two_phase
 from . import operators as ops
 from . import shifting
+from .errors import SolverError
 from .kernel import SUPPORT
 from .neighbours import find_pairs
 from .parallel import global_count, global_max
 from .ppe import PressureSolver, assemble_csr
 from .timing import Timers
+from .walls import clip_shift
 
 
 class Neighbourhood:
@@ -34,6 +36,7 @@ class Neighbourhood:
         self.h = h
         self.skin = skin
         self.rebuilds = 0
+        self.step = 0          # the step being taken, for messages
         self.halo = None
         self.timers = timers if timers is not None else Timers(self.comm)
 
@@ -53,6 +56,12 @@ class Neighbourhood:
         with self.timers.phase("halo_exchange"):
             return np.concatenate((owned, self.halo.exchange(owned)))
 
+    def with_halo_velocity(self, v_owned: np.ndarray) -> np.ndarray:
+        """Owned velocities followed by the halo's: wall ghosts get 2 u_wall - v (no-slip)
+        or the mirrored normal component (free-slip), METHOD.md §5 (collective)."""
+        with self.timers.phase("halo_exchange"):
+            return np.concatenate((v_owned, self.halo.exchange_velocity(v_owned)))
+
     def geometry(self, x_owned: np.ndarray) -> ops.PairGeometry:
         """Pair geometry at new owned positions (collective: refreshes halo positions)."""
         with self.timers.phase("halo_exchange"):
@@ -60,7 +69,14 @@ class Neighbourhood:
         with self.timers.phase("neighbour_search"):
             moved = np.sqrt(np.max(np.sum((x_all - self._search_x) ** 2, axis=1), initial=0.0))
             # two particles approach by at most twice the largest displacement
-            rebuild = global_max(self.comm, 2.0 * moved) >= self.skin
+            largest = global_max(self.comm, moved)
+            rebuild = 2.0 * largest >= self.skin
+        if largest > SUPPORT * self.h:
+            # within one step no particle moves past its neighbours' support: the step
+            # is unstable, and a search at such positions could exhaust memory
+            raise SolverError(f"step {self.step}: particles moved {largest / self.h:.3g} h within the step "
+                              f"(more than the kernel support 3h): the time step is too large "
+                              f"or the run has blown up")
         if rebuild:
             self.rebuilds += 1
             constants_owned = {k: a[:len(x_owned)] for k, a in self.constants.items()}
@@ -81,7 +97,8 @@ class StepReport:
 
 def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
                     body_force: np.ndarray, step: int,
-                    shift_coefficient: float | None, interface=None) -> StepReport:
+                    shift_coefficient: float | None, interface=None,
+                    wall_limits=None, gradient_correction: bool = False) -> StepReport:
     """Advance ``state`` (a ParticleSet of owned particles) by one step of size dt.
 
     (10) x* = x^n + dt v^n
@@ -91,17 +108,22 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     (14) x^{n+1} = x^n + dt/2 (v^{n+1} + v^n)
     then, if enabled, the Xu shift (15)-(17) at x^{n+1}, and with an ``interface``
     (an ``interface.PhaseModel``) the level-set correction and phase switch (19)-(23).
+    Velocities of wall ghosts follow the wall rule (``with_halo_velocity``); with
+    ``wall_limits`` = (low, high, clearance) the shift is clipped inside the walls.
+    ``gradient_correction``: the gradients and divergences (6), (12), (13), (17) use
+    the Bonet & Lok (1999) corrected kernel gradients (``ops.corrected_gradients``).
     """
     x_n = state["x"]
     v_n = state["v"]
     n = len(state)
+    nb.step = step
     timers = nb.timers
 
     # (11): viscous term at x^n
     g = nb.geometry(x_n)
     with timers.phase("operators"):
         mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
-        v_all = nb.with_halo(v_n)
+        v_all = nb.with_halo_velocity(v_n)
         v_star = v_n + dt * (ops.viscous_acceleration(g, mass, rho, mu, v_all) + body_force)
 
     # (10), (12): the pressure Poisson equation at x*
@@ -117,13 +139,14 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
         indptr, indices, values = assemble_csr(g, coefficients, row, first_row)
     solver.set_matrix(indptr, indices, values, n_global=nb.n_global)
     with timers.phase("operators"):
-        div_v_star = ops.divergence(g, volume, nb.with_halo(v_star))
+        gc = ops.corrected_gradients(g, volume) if gradient_correction else g
+        div_v_star = ops.divergence(gc, volume, nb.with_halo_velocity(v_star))
     # A = -L, so A p = -(1/dt) div v*
     p_new, iterations = solver.solve(-div_v_star / dt, state["p"], step)
 
     with timers.phase("operators"):
         # (13): project the velocity
-        grad_p = ops.gradient(g, volume, nb.with_halo(p_new))
+        grad_p = ops.gradient(gc, volume, nb.with_halo(p_new))
         v_new = v_star - dt * grad_p / rho[:n, None]
         # (14)
         x_new = x_n + 0.5 * dt * (v_new + v_n)
@@ -135,8 +158,11 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
             volume = nb.constants["mass"] / nb.constants["rho"]
             max_speed = global_max(nb.comm, np.sqrt(np.max(np.sum(v_new ** 2, axis=1), initial=0.0)))
             delta = shifting.xu_displacement(g, shift_coefficient, max_speed, dt)
-            grad_v = ops.gradient(g, volume, nb.with_halo(v_new))
-            grad_p = ops.gradient(g, volume, nb.with_halo(p_new))
+            if wall_limits is not None:
+                delta = clip_shift(x_new, delta, *wall_limits)
+            gc = ops.corrected_gradients(g, volume) if gradient_correction else g
+            grad_v = ops.gradient(gc, volume, nb.with_halo_velocity(v_new))
+            grad_p = ops.gradient(gc, volume, nb.with_halo(p_new))
             v_new = shifting.taylor_correct(v_new, grad_v, delta)
             p_new = shifting.taylor_correct(p_new, grad_p, delta)
             x_new = x_new + delta
@@ -175,7 +201,8 @@ def rk4_positions(velocity, x: np.ndarray, t: float, dt: float, sign: float = 1.
 
 
 def prescribed_step(state, nb: Neighbourhood, velocity, t: float, dt: float, sign: float,
-                    shift_coefficient: float | None, interface=None) -> StepReport:
+                    shift_coefficient: float | None, interface=None,
+                    wall_limits=None) -> StepReport:
     """Advance ``state`` by one step in a prescribed velocity field (paper eq. 21).
 
     Positions by classical RK4 in u(x, t) (times ``sign``, -1 once the field is
@@ -193,6 +220,8 @@ def prescribed_step(state, nb: Neighbourhood, velocity, t: float, dt: float, sig
         volume = nb.constants["mass"] / nb.constants["rho"]
         max_speed = global_max(nb.comm, np.sqrt(np.max(np.sum(v_new ** 2, axis=1), initial=0.0)))
         delta = shifting.xu_displacement(g, shift_coefficient, max_speed, dt)
+        if wall_limits is not None:
+            delta = clip_shift(x_new, delta, *wall_limits)
         phase_changes = _correct_interface(state, nb, g, volume, delta, interface)
         x_new = x_new + delta
         v_new = sign * velocity(x_new, t + dt)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import SolverError
+from .errors import CaseError, SolverError
 from .operators import PairGeometry
 from .timing import Timers
 
@@ -73,7 +73,13 @@ class PressureSolver:
                 inserted.append(name)
         self.ksp = PETSc.KSP().create(comm=comm)
         self.ksp.setInitialGuessNonzero(True)   # previous pressure as the guess
-        self.ksp.setFromOptions()
+        try:
+            self.ksp.setFromOptions()
+        except PETSc.Error as exc:
+            # every rank has the same options, so every rank fails here alike
+            names = ", ".join(f"{k}={v}" for k, v in options.items() if k.startswith(("ksp_type", "pc_type")))
+            raise CaseError(f"the pressure solver's options are not accepted by PETSc "
+                            f"(error {exc.ierr}; {names}): check [solver] and the PETSc options") from None
         # the options database is global: take the case's options out again so
         # that they neither outlive this solver nor pose as command-line options
         for name in inserted:

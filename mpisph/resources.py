@@ -69,9 +69,10 @@ class MemoryEstimate:
     """What one rank of a run is expected to hold at its peak (the pressure solve)."""
 
     particles: int                 # lattice particles of the whole case
-    particles_per_rank: float      # the most loaded rank: N / ranks * (1 + imbalance)
+    particles_per_rank: float      # the most loaded rank: N / ranks, * (1 + imbalance) if ranks > 1
     pairs_per_particle: float      # in the search ball, radius 3h + skin
     matrix_entries_per_row: float  # 0 without a pressure solve (prescribed flow)
+    bytes_per_particle: float
     bytes_per_rank: float
 
 
@@ -98,7 +99,7 @@ def estimate_memory(case, ranks: int, skin: float) -> MemoryEstimate:
     pairs = ball_count((SUPPORT * case.h + skin) / dx, case.dimension)
     entries = 0.0 if case.flow.prescribed else ball_count(SUPPORT * case.h / dx, case.dimension) + 1
     per_particle = BYTES_PER_PARTICLE + pairs * BYTES_PER_PAIR + entries * BYTES_PER_MATRIX_ENTRY
-    return MemoryEstimate(n, per_rank, pairs, entries, per_rank * per_particle)
+    return MemoryEstimate(n, per_rank, pairs, entries, per_particle, per_rank * per_particle)
 
 
 def _meminfo_available() -> float | None:
@@ -187,10 +188,13 @@ def check_memory(comm, case, skin: float) -> MemoryEstimate:
     available = available_memory_per_rank(comm)
     if available is None or estimate.bytes_per_rank <= available:
         return estimate
-    total = estimate.bytes_per_rank * comm.size
-    ranks = math.ceil(total / available) if available > 0 else None
-    remedy = (f"use at least {ranks} ranks with as much memory each, or a larger particles.spacing"
-              if ranks else "free some memory or use a larger particles.spacing")
+    if available > 0:
+        # the fewest ranks, each with as much memory, that would do (more than one: imbalance)
+        ranks = math.ceil(estimate.particles * estimate.bytes_per_particle
+                          * (1.0 + case.decomposition.imbalance) / available)
+        remedy = f"use at least {ranks} ranks with as much memory each, or a larger particles.spacing"
+    else:
+        remedy = "free some memory"
     raise CaseError(f"{case.path}: case needs about {format_bytes(estimate.bytes_per_rank)} per rank "
                     f"({estimate.particles:.3g} particles on {comm.size} rank(s), "
                     f"{estimate.pairs_per_particle:.0f} neighbours each) but "

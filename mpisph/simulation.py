@@ -14,6 +14,7 @@ import time as wallclock
 
 import numpy as np
 
+from . import checkpoint
 from . import interface as two_phase
 from . import io
 from . import metrics
@@ -26,6 +27,8 @@ from .particles import ParticleSet
 from .ppe import PressureSolver
 from .resources import check_memory
 from .timing import Timers, max_over_ranks
+from .xdmf import XdmfIndex
+from .walls import Walls, outside_walls
 
 DIAGNOSTIC_COLUMNS = ["step", "time", "dt", "ksp_iterations", "max_speed",
                       "kinetic_energy", "max_shift", "neighbour_rebuilds"]
@@ -131,8 +134,13 @@ class Simulation:
     """One run of a case on a communicator: set up, step to the end, summarise."""
 
     def __init__(self, comm, case, outdir: str, PETSc, *, overwrite: bool = False,
-                 command_line: str = "", out=sys.stdout):
+                 command_line: str = "", out=sys.stdout,
+                 restart: checkpoint.Checkpoint | None = None,
+                 stop: checkpoint.StopRequest | None = None):
         self.comm = comm
+        # restart: continue from this checkpoint; stop: the flag the signal handlers set
+        self.restart = restart
+        self.checkpoints = checkpoint.Schedule(comm, case, outdir, stop, restart)
         self.case = case
         self.outdir = outdir
         self.PETSc = PETSc
@@ -142,30 +150,34 @@ class Simulation:
         self.dim = case.dimension
         self.body_force = np.asarray(case.forces.acceleration, dtype=np.float64)
         self.box = case.box
-        if not all(self.box.periodic):
-            raise CaseError(f"{case.path}: domain.periodic: non-periodic axes need solid walls, "
-                            "which this version does not have yet; make every axis periodic")
+        # every non-periodic face is a wall (case.py checks): ghosts across it (walls.py)
+        self.walls = Walls.from_case(case)
+        self.wall_limits = self.walls.limits(self.box) if self.walls.any else None
         self.time = 0.0
         self.step = 0
+        self.steady = False          # time.steady_tolerance reached
+        self.steady_change = float("nan")
         self.history_time: list[float] = []
         self.history_ke: list[float] = []
         self.ksp_iterations: list[int] = []
         self.timers = Timers(comm, PETSc)   # wall seconds per phase, PETSc log events
+        self.metadata = checkpoint.run_metadata(comm, PETSc, case, command_line)
 
         halo_width = SUPPORT * self.h + self._max_skin()
-        self.decomposition = Decomposition(comm, self.box, halo_width,
+        self.decomposition = Decomposition(comm, self.box, halo_width, walls=self.walls,
                                            imbalance=case.decomposition.imbalance,
                                            min_width=case.particles.spacing)
         check_memory(comm, case, self._max_skin())   # refuse before allocating
-        particles = collective_initial_particles(comm, case)
-        self.decomposition.partition(particles["x"])
-        self.particles = self.decomposition.migrate(particles)
+        if restart is None:
+            particles = collective_initial_particles(comm, case)
+            self.decomposition.partition(particles["x"])
+            self.particles = self.decomposition.migrate(particles)
+        else:
+            self.particles = restart.read_particles(comm, self.decomposition)
         self.n_global = global_count(comm, len(self.particles))
         self.interface = self._start_interface()
 
-        io.prepare_output_dir(comm, outdir, overwrite)
-        self.diagnostics = io.DiagnosticsWriter(comm, f"{outdir}/diagnostics.csv",
-                                                DIAGNOSTIC_COLUMNS + self._interface_columns())
+        # the solver first: bad solver options are a case error, found before any output
         solver_options = {
             "ksp_type": case.solver.ksp_type,
             "pc_type": case.solver.pc_type,
@@ -181,15 +193,38 @@ class Simulation:
             solver_options.setdefault("pc_hypre_boomeramg_relax_type_coarse", "symmetric-SOR/Jacobi")
         self.solver = PressureSolver(comm, PETSc, solver_options, null_space=self._null_space(),
                                      timers=self.timers)
+        io.prepare_output_dir(comm, outdir, overwrite, restart=restart is not None)
+        if restart is not None:
+            checkpoint.trim_run(comm, outdir, restart.step)   # drop what came after it
+        self.diagnostics = io.DiagnosticsWriter(comm, f"{outdir}/diagnostics.csv",
+                                                DIAGNOSTIC_COLUMNS + self._interface_columns(),
+                                                append=restart is not None)
+        self.xdmf = (XdmfIndex(comm, outdir) if restart is None
+                     else XdmfIndex.resume(comm, outdir, restart.step))
         self.neighbourhood = Neighbourhood(self.decomposition, self.h, skin=self._max_skin(),
                                            timers=self.timers)
+        if restart is not None:
+            restart.restore(self)   # step, time, histories, counters
+
+    @property
+    def _first_step(self) -> int:
+        """The step this process started from (a restart's checkpoint step, else 0)."""
+        return self.restart.step if self.restart is not None else 0
 
     # -- set-up helpers -------------------------------------------------------
     def _null_space(self) -> bool:
         choice = self.case.solver.null_space
         if choice == "auto":
-            return all(self.box.periodic)
+            # periodic axes and Neumann walls (a ghost's unknown is its partner's)
+            # both leave rows summing to zero: the constant is always in the null space
+            return True
         return choice == "constant"
+
+    def _shift_limits(self):
+        """(wall low, wall high, clearance) for clipping the shift, or None without walls."""
+        if self.wall_limits is None:
+            return None
+        return (*self.wall_limits, self.walls.clearance)
 
     def _max_skin(self) -> float:
         # the halo is as wide as the pair search: support + the largest skin used
@@ -202,8 +237,13 @@ class Simulation:
         return max(1, round(self.case.time.end / self.case.time.dt))
 
     def stable_dt(self, max_speed: float) -> float:
-        """min(C_cfl h / v_max, 0.125 h^2 / nu_max, 0.25 sqrt(h / |F|)), METHOD.md §4."""
+        """min(C_cfl h / v_max, 0.125 h^2 / nu_max, 0.25 sqrt(h / |F|)), METHOD.md §4.
+
+        v_max is at least the fastest wall's speed (a moving lid drives a fluid at rest).
+        """
         t = self.case.time
+        max_speed = max(max_speed, float(np.max(np.linalg.norm(self.walls.velocity, axis=-1),
+                                                initial=0.0)))
         nu_max = max(ph.viscosity / ph.density for ph in self.case.phases)
         limits = []
         if max_speed > 0:
@@ -246,6 +286,8 @@ class Simulation:
         t = self.case.time
         if t.max_steps and self.step >= t.max_steps:
             return True
+        if self.steady:
+            return True
         n = self.n_fixed_steps()
         if n is not None:
             return self.step >= n
@@ -261,7 +303,8 @@ class Simulation:
         return global_sum(self.comm, 0.5 * np.sum(m * np.sum(v * v, axis=1)))
 
     def check_finite(self) -> None:
-        """Collective: stop at the first NaN/inf in any field, naming particle and step."""
+        """Collective: stop at the first NaN/inf in any field, or particle beyond a wall,
+        naming particle, position and step."""
         message = None
         for name in ("x", "v", "p"):
             a = self.particles[name]
@@ -272,16 +315,38 @@ class Simulation:
                 message = (f"non-finite {name} at step {self.step} (t = {self.time:.6g}): "
                            f"particle id {int(self.particles['id'][k])} at ({pos})")
                 break
+        if message is None and self.wall_limits is not None:
+            out = outside_walls(self.particles["x"], *self.wall_limits)
+            if len(out):
+                k = int(out[0])
+                pos = ", ".join(f"{c:.6g}" for c in self.particles["x"][k])
+                message = (f"particle id {int(self.particles['id'][k])} left the box through a "
+                           f"wall at step {self.step} (t = {self.time:.6g}): at ({pos})")
         message = first_failure(self.comm, message)
         if message:
             raise SolverError(message)
 
+    def _check_steady(self, ke: float, dt: float) -> None:
+        """time.steady_tolerance: steady once |KE(t) - KE(t - w)| / (w KE(t)) < tolerance,
+        w = time.steady_window (KE(t - w): the last recorded value at or before t - w).
+        Called after the step, before KE(t) is appended to the history."""
+        tolerance = self.case.time.steady_tolerance
+        window = self.case.time.steady_window
+        if not tolerance or self.time < window * (1 - 1e-12):
+            return
+        k = int(np.searchsorted(self.history_time, self.time - window, side="right")) - 1
+        span = self.time - self.history_time[max(k, 0)]
+        self.steady_change = abs(ke - self.history_ke[max(k, 0)]) / (max(ke, 1e-300) * span)
+        self.steady = self.steady_change < tolerance
+
     # -- output -----------------------------------------------------------------
     def write_snapshot(self) -> None:
         fields = {k: self.particles[k] for k in ("x", "v", "p", "rho", "mass", "id", "phase", "phi")}
-        attrs = {"time": self.time, "step": self.step, "dim": self.dim, "case": self.case.name}
+        attrs = {"time": self.time, "step": self.step, "dim": self.dim, "case": self.case.name,
+                 "run": checkpoint.snapshot_metadata(self.metadata)}
         with self.timers.phase("output"):
             io.write_snapshot(self.comm, io.snapshot_path(self.outdir, self.step), fields, attrs)
+            self.xdmf.append(self.step, self.time, fields)   # rank 0 rewrites particles.xdmf
 
     def progress(self, dt: float, iterations: int, started: float) -> None:
         if self.comm.rank != 0:
@@ -289,24 +354,31 @@ class Simulation:
         elapsed = wallclock.perf_counter() - started
         n = self.n_fixed_steps()
         fraction = self.step / n if n else self.time / self.case.time.end
+        if self.restart is not None:   # this segment's share: it began at the checkpoint
+            begun = self.restart.step / n if n else self.restart.time / self.case.time.end
+            fraction = (fraction - begun) / (1 - begun) if begun < 1 else 1.0
         eta = elapsed * (1 - fraction) / fraction if fraction > 0 else float("nan")
         print(f"step {self.step:7d}  t = {self.time:.6g}  dt = {dt:.3e}  ksp = {iterations:3d}  "
               f"ETA {_hms(eta)}", file=self.out, flush=True)
 
     # -- the loop ---------------------------------------------------------------
-    def run(self) -> dict:
-        """Step to the end of the case; returns the summary written to summary.json."""
+    def run(self) -> dict | checkpoint.Stopped:
+        """Step to the end of the case; returns the summary written to summary.json,
+        or ``checkpoint.Stopped`` if a signal or run.wall_limit stopped it first."""
         started = wallclock.perf_counter()
         last_progress = started
         shift = self.case.shifting.coefficient if self.case.shifting.enabled else None
         self.warn_fixed_dt()
-        self.write_snapshot()
-        self.history_time.append(self.time)
-        self.history_ke.append(self.kinetic_energy())
-        if self.interface is not None:
-            self.diagnostics.write_row({"step": 0, "time": self.time, "max_speed": self.max_speed(),
-                                        "kinetic_energy": self.history_ke[-1],
-                                        **self._interface_diagnostics(0)})
+        if self.restart is None:   # a restart has step 0's outputs and histories already
+            self.write_snapshot()
+            self.history_time.append(self.time)
+            self.history_ke.append(self.kinetic_energy())
+            if self.interface is not None:
+                self.diagnostics.write_row({"step": 0, "time": self.time,
+                                            "max_speed": self.max_speed(),
+                                            "kinetic_energy": self.history_ke[-1],
+                                            **self._interface_diagnostics(0)})
+        self.checkpoints.start()
         n_fixed = self.n_fixed_steps()
         fault = _injected_fault()
         while not self.finished():
@@ -327,13 +399,16 @@ class Simulation:
                 report = self._prescribed_step(dt, shift)
             else:
                 report = projection_step(p, self.neighbourhood, self.solver, dt, self.body_force,
-                                         self.step + 1, shift, interface=self.interface)
+                                         self.step + 1, shift, interface=self.interface,
+                                         wall_limits=self._shift_limits(),
+                                         gradient_correction=self.case.consistency.gradient_correction)
             self.step += 1
             self.time = self.step * dt if n_fixed is not None else self.time + dt
             self.check_finite()
             interface_row = self._interface_diagnostics(report.phase_changes)
             self.ksp_iterations.append(report.ksp_iterations)
             ke = self.kinetic_energy()
+            self._check_steady(ke, dt)
             self.history_time.append(self.time)
             self.history_ke.append(ke)
             with self.timers.phase("output"):
@@ -348,6 +423,9 @@ class Simulation:
             every = self.case.output.every
             if (every and self.step % every == 0) or self.finished():
                 self.write_snapshot()
+            stopped = self.checkpoints.after_step(self, dt)   # collective: checkpoint, stop
+            if stopped is not None:
+                return stopped
             now = wallclock.perf_counter()
             if now - last_progress >= self.case.output.progress_seconds or self.finished():
                 self.progress(dt, report.ksp_iterations, started)
@@ -366,7 +444,11 @@ class Simulation:
             "steps": self.step,
             "time": self.time,
             "wall_seconds": wall,
-            "particle_steps_per_second": self.n_global * self.step / wall if wall > 0 else 0.0,
+            "particle_steps_per_second": (self.n_global * (self.step - self._first_step) / wall
+                                          if wall > 0 else 0.0),
+            "wall_seconds_all_segments": self.checkpoints.wall_seconds(),
+            "restarts": self.checkpoints.restarts,
+            "run": self.metadata,
             "ksp_iterations_mean": float(its.mean()),
             "ksp_iterations_max": int(its.max()),
             # seconds per phase (timing.PHASES, plus "other"), the maximum over ranks
@@ -383,6 +465,8 @@ class Simulation:
             out.update(self._interface_metrics())
         if analytic is None:
             return out
+        if analytic.kind is not None:
+            out.update(BENCHMARKS[analytic.kind](self))
         if analytic.velocity is not None:
             out.update(metrics.velocity_errors(self.comm, self.particles["x"], self.particles["v"],
                                                analytic.velocity, self.time))
@@ -397,7 +481,7 @@ class Simulation:
     # -- two-phase interface and prescribed flow (issue #4) ------------------------
     def _start_interface(self) -> two_phase.PhaseModel | None:
         """Collective: the phase model with M_P and N_P(0) fixed; v = the prescribed field."""
-        if self.case.flow.prescribed:
+        if self.case.flow.prescribed and self.restart is None:
             self.particles["v"] = self._prescribed_velocity(self.particles["x"], self.time)
         self.history_volume: list[np.ndarray] = []
         self.history_area: list[tuple[int, np.ndarray]] = []
@@ -426,7 +510,8 @@ class Simulation:
         reverse_at = self.case.flow.reverse_at
         sign = -1.0 if reverse_at and self.step + 1 > reverse_at else 1.0
         return prescribed_step(self.particles, self.neighbourhood, self._prescribed_velocity,
-                               self.time, dt, sign, shift, interface=self.interface)
+                               self.time, dt, sign, shift, interface=self.interface,
+                               wall_limits=self._shift_limits())
 
     def _interface_diagnostics(self, phase_changes: int) -> dict:
         """Collective: end-of-step phase bookkeeping (eq. 25) and the per-phase columns.
@@ -507,6 +592,50 @@ class Simulation:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _poiseuille_metrics(sim: "Simulation") -> dict:
+    """Plates normal to y (the wall axis), force along x: metrics.poiseuille_errors."""
+    box, phase = sim.box, sim.case.phases[0]
+    return metrics.poiseuille_errors(sim.comm, sim.particles["x"], sim.particles["v"], sim.time,
+                                     float(sim.body_force[0]), phase.viscosity / phase.density,
+                                     float(box.lower[1]), float(box.length[1]))
+
+
+def _cavity_metrics(sim: "Simulation") -> dict:
+    """Centreline deviations from analytic.reference (Ghia et al. 1982), Shepard-interpolated."""
+    reference = sim.case.analytic.reference
+    if reference is None:
+        raise CaseError(f"{sim.case.path}: analytic.kind = \"lid_driven_cavity\" needs "
+                        "analytic.reference (the Ghia et al. table)")
+    path = os.path.join(os.path.dirname(os.path.abspath(sim.case.path)), reference)
+    x, v, volume = _with_wall_ghosts(sim)
+    out = metrics.cavity_errors(sim.comm, x, v, volume, sim.h, metrics.read_columns(path),
+                                sim.box.lower, sim.box.length)
+    out["steady_relative_change"] = sim.steady_change
+    out["steady"] = bool(sim.steady)
+    return out
+
+
+def _with_wall_ghosts(sim: "Simulation") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Owned x, v, V plus the wall ghosts whose position this rank owns (collective), so
+    that an interpolation near a wall sees the ghosts and counts each one once."""
+    p = sim.particles
+    volume = p["mass"] / p["rho"]
+    halo = sim.decomposition.build_halo(p["x"])
+    gx = halo.exchange_positions(p["x"])
+    gv = halo.exchange_velocity(p["v"])
+    gvol = halo.exchange(volume)
+    mine = np.zeros(len(gx), dtype=bool)
+    if sim.wall_limits is not None and len(gx):
+        mine[outside_walls(gx, *sim.wall_limits)] = True
+        mine &= sim.decomposition.owner_of(gx) == sim.comm.rank
+    return (np.concatenate((p["x"], gx[mine])), np.concatenate((p["v"], gv[mine])),
+            np.concatenate((volume, gvol[mine])))
+
+
+BENCHMARKS = {"poiseuille": _poiseuille_metrics, "lid_driven_cavity": _cavity_metrics}
+"""analytic.kind -> the function of the Simulation giving its summary metrics (collective)."""
 
 
 def _hms(seconds: float) -> str:

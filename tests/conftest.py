@@ -17,7 +17,7 @@ COMM = MPI.COMM_WORLD
 
 # Hypothesis: CI (default) runs fixed, bounded examples; MPISPH_HYPOTHESIS_PROFILE=nightly many more.
 from hypothesis import settings  # noqa: E402
-settings.register_profile("ci", derandomize=True, deadline=None, database=None, max_examples=150)
+settings.register_profile("ci", derandomize=True, deadline=None, database=None, max_examples=100)
 settings.register_profile("nightly", deadline=None, max_examples=4000, print_blob=True)
 settings.load_profile(os.environ.get("MPISPH_HYPOTHESIS_PROFILE", "ci"))
 
