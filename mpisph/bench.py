@@ -13,8 +13,9 @@ at every size.  It runs one warm-up step, then ``--steps`` measured steps
 runs from the end of the warm-up step's work to the end of the last step's
 work, ``Timers.mark_step``).  ``--repeat K`` keeps the fastest of K runs.
 
-Reported per size: particles, ranks, seconds per step (slowest rank),
-particle-steps per second per rank, the time per phase (``timing.PHASES`` and
+Reported per size: particles, ranks, wall seconds per step (slowest rank) and
+CPU seconds per step (the busiest rank: less sensitive to other jobs on shared
+cores, but it counts MPI's busy waiting), particle-steps per second per rank, the time per phase (``timing.PHASES`` and
 ``other``, each the maximum over ranks, and its share of their sum), KSP
 iterations per step, and the peak resident memory summed over ranks per
 particle (``ru_maxrss``, its high-water mark reset before each run through
@@ -23,8 +24,9 @@ with malloc_trim; the resident set before the run is reported too, as
 ``baseline``, and (peak - baseline) / N as the incremental memory per particle).
 With ``--repeat``, memory figures are the largest over the runs.
 
-``--scaling-report`` reads the JSON of runs at different rank counts and
-prints the parallel efficiency T1 / (R T_R) and the halo share at R ranks.
+``--scaling-report`` reads the JSON of runs at different rank counts (the
+fastest of several files of one configuration) and prints the parallel
+efficiency T1 / (R T_R) and the halo share at R ranks.
 """
 from __future__ import annotations
 
@@ -141,6 +143,7 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int) -> dict:
             sim.timers.step_marks = []
             sim.run()
             wall, seconds = sim.timers.window(WARMUP_STEPS - 1, WARMUP_STEPS + steps - 1)
+            cpu = sim.timers.cpu_window(WARMUP_STEPS - 1, WARMUP_STEPS + steps - 1)
             its = sim.ksp_iterations[WARMUP_STEPS:WARMUP_STEPS + steps]
             n = sim.n_global
             rebuilds = sim.neighbourhood.rebuilds
@@ -151,6 +154,7 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int) -> dict:
         if comm.rank == 0:
             shutil.rmtree(outdir, ignore_errors=True)
     wall = comm.allreduce(wall, op=MPI.MAX)
+    cpu = comm.allreduce(cpu, op=MPI.MAX)
     seconds = max_over_ranks(comm, seconds)
     return {
         "case": case.name,
@@ -163,6 +167,7 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int) -> dict:
         "tiles_per_axis": layout["tiles"],
         "domain_upper": layout["upper"],
         "seconds_per_step": wall / steps,
+        "cpu_seconds_per_step": cpu / steps,
         "particle_steps_per_second_per_rank": n * steps / wall / comm.size if wall > 0 else 0.0,
         "phase_seconds_per_step": {k: v / steps for k, v in seconds.items()},
         "phase_fractions": fractions(seconds),
@@ -186,6 +191,7 @@ def run_benchmark(comm, PETSc, sizes: dict[int, list[float]], steps: int, repeat
             runs = [measure(comm, PETSc, CASE_FILES[dim], n_target, steps) for _ in range(repeat)]
             best = dict(min(runs, key=lambda r: r["seconds_per_step"]))
             best["repeats_seconds_per_step"] = [r["seconds_per_step"] for r in runs]
+            best["repeats_cpu_seconds_per_step"] = [r["cpu_seconds_per_step"] for r in runs]
             # memory: the largest of the runs (a run may reuse an earlier one's heap)
             peak = max(runs, key=lambda r: r["peak_rss_bytes"])
             for key in ("peak_rss_bytes", "peak_rss_bytes_per_particle", "baseline_rss_bytes",
@@ -208,47 +214,63 @@ def run_benchmark(comm, PETSc, sizes: dict[int, list[float]], steps: int, repeat
 
 def table_header() -> str:
     phases = " ".join(f"{c:>5}" for c in PHASE_COLUMNS.values())
-    return (f"{'case':<16} {'ranks':>5} {'particles':>10} {'s/step':>8} {'p-steps/s/rank':>14} "
-            f"{'ksp/step':>8} {'B/particle':>10}  {phases}   (% of step)")
+    return (f"{'case':<16} {'ranks':>5} {'particles':>10} {'s/step':>8} {'cpu s':>8} "
+            f"{'p-steps/s/rank':>14} {'ksp/step':>8} {'B/particle':>10}  {phases}   (% of step)")
 
 
 def format_row(r: dict) -> str:
     shares = " ".join(f"{100 * r['phase_fractions'][k]:5.1f}" for k in PHASE_COLUMNS)
     return (f"{r['case']:<16} {r['ranks']:>5} {r['particles']:>10} {r['seconds_per_step']:>8.3f} "
+            f"{r.get('cpu_seconds_per_step', float('nan')):>8.3f} "
             f"{r['particle_steps_per_second_per_rank']:>14.4g} {r['ksp_iterations_per_step']:>8.1f} "
             f"{r['peak_rss_bytes_per_particle']:>10.0f}  {shares}")
 
 
 def markdown_table(results: list[dict]) -> str:
     """The results as a markdown table (for the README)."""
-    head = ["case", "N", "ranks", "s/step", "particle-steps/s/rank", "KSP its/step",
-            "peak RSS B/particle", *[f"{c} %" for c in PHASE_COLUMNS.values()]]
+    head = ["case", "N", "ranks", "s/step", "CPU s/step", "particle-steps/s/rank",
+            "KSP its/step", "peak RSS B/particle", "(peak - baseline) B/particle", *[f"{c} %" for c in PHASE_COLUMNS.values()]]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results:
         cells = [r["case"], str(r["particles"]), str(r["ranks"]), f"{r['seconds_per_step']:.3f}",
+                 f"{r.get('cpu_seconds_per_step', float('nan')):.3f}",
                  f"{r['particle_steps_per_second_per_rank']:.3g}",
                  f"{r['ksp_iterations_per_step']:.1f}", f"{r['peak_rss_bytes_per_particle']:.0f}",
+                 f"{r.get('incremental_rss_bytes_per_particle', float('nan')):.0f}",
                  *[f"{100 * r['phase_fractions'][k]:.1f}" for k in PHASE_COLUMNS]]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
 def scaling_report(paths: list[str]) -> str:
-    """Parallel efficiency T1 / (R T_R) and halo share from bench JSON files at several rank counts."""
+    """Parallel efficiency T1 / (R T_R) and halo share from bench JSON files at several rank counts.
+
+    The efficiency is given from wall time and from CPU time (the busiest
+    rank's, MPI's busy waiting included): on cores shared with other jobs the
+    CPU figure is the steadier one.
+    """
     runs: dict[tuple[str, int], dict[int, dict]] = {}
     for path in paths:
         with open(path) as stream:
             for r in json.load(stream)["results"]:
-                runs.setdefault((r["case"], r["particles"]), {})[r["ranks"]] = r
-    lines = ["| case | N | ranks | s/step | particle-steps/s/rank | efficiency T1/(R T_R) "
-             "| halo + migration share | KSP its/step |", "|---|---|---|---|---|---|---|---|"]
+                by_ranks = runs.setdefault((r["case"], r["particles"]), {})
+                known = by_ranks.get(r["ranks"])
+                # several files of one configuration (repeats): keep the fastest
+                if known is None or r["seconds_per_step"] < known["seconds_per_step"]:
+                    by_ranks[r["ranks"]] = r
+    nan = float("nan")
+    lines = ["| case | N | ranks | s/step | CPU s/step | particle-steps/s/rank "
+             "| efficiency T1/(R T_R), wall | efficiency, CPU | halo + migration share "
+             "| KSP its/step |", "|---|---|---|---|---|---|---|---|---|---|"]
     for (name, n), by_ranks in sorted(runs.items()):
-        t1 = by_ranks.get(1, {}).get("seconds_per_step")
+        one = by_ranks.get(1)
         for ranks, r in sorted(by_ranks.items()):
-            eff = f"{t1 / (ranks * r['seconds_per_step']):.2f}" if t1 else "n/a"
-            lines.append(f"| {name} | {n} | {ranks} | {r['seconds_per_step']:.3f} | "
-                         f"{r['particle_steps_per_second_per_rank']:.3g} | {eff} | "
-                         f"{100 * r['phase_fractions']['halo_exchange']:.1f} % | "
+            cpu = r.get("cpu_seconds_per_step", nan)
+            eff = one["seconds_per_step"] / (ranks * r["seconds_per_step"]) if one else nan
+            eff_cpu = one.get("cpu_seconds_per_step", nan) / (ranks * cpu) if one else nan
+            lines.append(f"| {name} | {n} | {ranks} | {r['seconds_per_step']:.3f} | {cpu:.3f} | "
+                         f"{r['particle_steps_per_second_per_rank']:.3g} | {eff:.2f} | "
+                         f"{eff_cpu:.2f} | {100 * r['phase_fractions']['halo_exchange']:.1f} % | "
                          f"{r['ksp_iterations_per_step']:.1f} |")
     return "\n".join(lines)
 

@@ -453,7 +453,7 @@ SCHEMA: dict[str, Section] = {
                                     default_doc="unset (run to time.end)"),
             "steady_window": Key("float", "the time window w of time.steady_tolerance (longer "
                                  "than the step-to-step noise of the kinetic energy)",
-                                 default=1.0, range=POSITIVE),
+                                 default=None, range=POSITIVE, default_doc="`1.0`"),
         },
         checks=(_check_time,)),
     "shifting": Section(
@@ -697,7 +697,7 @@ register_section("checkpoint", Section(
     "continued with --restart FILE or --restart latest on any number of ranks.",
     {
         "every": Key("int", "write a checkpoint every this many steps (0: never)", default=0,
-                     range=NON_NEGATIVE),
+                     range=NON_NEGATIVE, fixed=True),
         "wall_minutes": Key("float", "also write one when this many wall-clock minutes have "
                             "passed since the last (0: never)", default=0.0, range=NON_NEGATIVE),
         "keep": Key("int", "keep the newest this many checkpoints, delete older ones",
@@ -710,7 +710,7 @@ register_section("run", Section(
     {
         "wall_limit": Key("str", "stop the same way before this much wall time has passed "
                           "since the start, \"HH:MM:SS\"; the margin is twice the longest step "
-                          "plus the checkpoint write time", default=None,
+                          "plus the checkpoint write time", default=None, fixed=True,
                           default_doc="unset (no limit)"),
     },
     checks=(_check_run,)))

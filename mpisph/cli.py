@@ -21,6 +21,7 @@ import traceback
 from .errors import CaseError, MpisphError
 
 USAGE = """usage: python -m mpisph CASE.toml [-o OUTDIR] [--set KEY=VALUE ...] [--overwrite] [PETSc options]
+       python -m mpisph [CASE.toml] --restart FILE|latest [-o OUTDIR] [--set KEY=VALUE ...]
        mpirun -n N python -m mpisph CASE.toml ...
 
 Run an incompressible SPH (ISPH) case described by a TOML case file.
@@ -33,19 +34,30 @@ options:
   --set KEY=VALUE       override a case key, VALUE parsed as TOML (repeatable),
                         e.g. --set time.end=0.1 --set shifting.enabled=false
   --overwrite           replace the run files of an existing output directory
+  --restart FILE|latest continue a run from a checkpoint (OUTDIR/checkpoints/
+                        step_NNNNNNN.h5, or the newest one of OUTDIR), on any
+                        number of ranks, appending to OUTDIR (for FILE: the
+                        checkpoint's own run directory unless -o is given);
+                        without CASE.toml the checkpoint's case is used
   -h, --help            show this help and exit
   --version             print the mpisph version and exit
+
+Signals: SIGTERM, SIGINT or SIGUSR1 stop the run at the end of the current step
+with a checkpoint and exit 0; so does run.wall_limit = "HH:MM:SS". Under mpirun
+send SIGUSR1 (mpirun forwards it; on SIGTERM it kills the ranks within 2 s and
+exits 1) or use runs/slurm/mpirun-graceful.
 
 PETSc options: any other option starting with '-' goes to PETSc and acts on the
 pressure solve, overriding the case file's [solver] table (the command line
 wins), e.g. -ksp_monitor, -ksp_type cg, -ksp_rtol 1e-12,
 -pc_hypre_boomeramg_strong_threshold 0.5, -log_view.
 
-exit codes: 0 done, 1 internal error, 2 bad case file or command line,
-3 numerical failure (NaN, diverging solver), 4 output error, 5 unusable rank count.
+exit codes: 0 done or stopped with a checkpoint, 1 internal error, 2 bad case file
+or command line, 3 numerical failure (NaN, diverging solver), 4 output error,
+5 unusable rank count.
 """
 
-MPISPH_OPTIONS = ["--output", "--set", "--overwrite", "--help", "--version"]
+MPISPH_OPTIONS = ["--output", "--set", "--overwrite", "--restart", "--help", "--version"]
 
 
 class Arguments:
@@ -54,6 +66,7 @@ class Arguments:
         self.output: str | None = None
         self.overrides: list[str] = []
         self.overwrite = False
+        self.restart: str | None = None
         self.help = False
         self.version = False
         self.petsc: list[str] = []
@@ -92,6 +105,12 @@ def parse_arguments(argv: list[str]) -> Arguments:
                 raise CaseError(f"{name} needs a directory")
             args.output = value
             k += 0 if inline else 1
+        elif name == "--restart":
+            value = inline or nxt
+            if not value or (not inline and value.startswith("-")):
+                raise CaseError("--restart needs a checkpoint file or 'latest'")
+            args.restart = value
+            k += 0 if inline else 1
         elif name == "--set":
             value = inline or nxt
             if value is None:
@@ -112,8 +131,12 @@ def parse_arguments(argv: list[str]) -> Arguments:
         else:
             raise CaseError(f"unexpected argument {word!r}: one case file only")
         k += 1
-    if args.case is None and not (args.help or args.version):
+    if args.case is None and not (args.help or args.version or args.restart):
         raise CaseError("no case file given (usage: python -m mpisph CASE.toml; --help for more)")
+    if args.restart and args.overwrite:
+        raise CaseError("--restart continues a run, --overwrite replaces it: give one of them")
+    if args.restart == "latest" and args.case is None and args.output is None:
+        raise CaseError("--restart latest needs the case file or -o OUTDIR to find the run")
     return args
 
 
@@ -168,26 +191,75 @@ def main(argv: list[str] | None = None) -> int:
     return 1
 
 
-def _run(comm, PETSc, args: Arguments, argv: list[str]) -> int:
-    from .case import load_case
-    from .simulation import Simulation
-
-    # rank 0 validates, so that a broken case gives one message; then all load it
+def _collective_case(comm, load):
+    """``load()`` on rank 0 first, so that a broken case gives one message; then on all."""
     error = None
     if comm.rank == 0:
         try:
-            load_case(args.case, args.overrides)
+            load()
         except CaseError as err:
             error = str(err)
     error = comm.bcast(error, root=0)
     if error is not None:
         raise CaseError(error)
-    case = load_case(args.case, args.overrides)
-    outdir = args.output or os.path.join("out", case.name)
+    return load()
+
+
+def _open_restart(comm, args: Arguments, case):
+    """(checkpoint, case, outdir) of ``--restart``; the case from the checkpoint if none given."""
+    from . import checkpoint
+    from .case import parse_case
+
+    outdir = args.output
+    if outdir is None and case is not None and args.restart == "latest":
+        outdir = os.path.join("out", case.name)
+    path, error = None, None
+    if comm.rank == 0:
+        try:
+            path = checkpoint.resolve(args.restart, outdir)
+        except CaseError as err:
+            error = str(err)
+    path, error = comm.bcast((path, error), root=0)
+    if error is not None:
+        raise CaseError(error)
+    outdir = outdir or checkpoint.run_directory(path)
+    ckpt = checkpoint.Checkpoint.open(comm, path)
+    if case is None:
+        overrides = [*ckpt.attrs["case_overrides"], *args.overrides]
+        case = _collective_case(comm, lambda: parse_case(ckpt.case_text, ckpt.attrs["case_path"],
+                                                         overrides))
+    ckpt.check_case(case)
+    if comm.rank == 0:
+        how = ("each rank reads back its particles" if ckpt.ranks == comm.size
+               else "repartitioned")
+        print(f"mpisph: restarting from {path}: step {ckpt.step}, t = {ckpt.time:.6g}, written on "
+              f"{ckpt.ranks} rank(s), continuing on {comm.size} ({how})", flush=True)
+    return ckpt, case, outdir
+
+
+def _run(comm, PETSc, args: Arguments, argv: list[str]) -> int:
+    from . import checkpoint
+    from .case import load_case
+    from .simulation import Simulation
+
+    case = None
+    if args.case is not None:
+        case = _collective_case(comm, lambda: load_case(args.case, args.overrides))
+    restart = None
+    if args.restart is not None:
+        restart, case, outdir = _open_restart(comm, args, case)
+    else:
+        outdir = args.output or os.path.join("out", case.name)
     command_line = " ".join(shlex.quote(a) for a in ["python", "-m", "mpisph", *argv])
-    with Simulation(comm, case, outdir, PETSc, overwrite=args.overwrite,
-                    command_line=command_line) as sim:
+    stop = checkpoint.StopRequest()    # SIGTERM, SIGINT, SIGUSR1: checkpoint and stop
+    with stop.catching(), Simulation(comm, case, outdir, PETSc, overwrite=args.overwrite,
+                                     command_line=command_line, restart=restart,
+                                     stop=stop) as sim:
         summary = sim.run()
+    if isinstance(summary, checkpoint.Stopped):
+        if comm.rank == 0:
+            print(summary.message(), flush=True)
+        return 0
     if comm.rank == 0:
         figures = ", ".join(f"{k} = {v:.4g}" for k, v in summary["metrics"].items()
                             if isinstance(v, float))

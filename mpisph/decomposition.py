@@ -21,12 +21,13 @@ Design
   particle and sends them with a single ``Alltoallv``; the result is sorted by
   ``id``, so the owned order does not depend on where particles came from.
 * ``build_halo`` returns a ``Halo``: the pattern (which owned particle goes to
-  which rank, with which periodic shift), built once per step and reused to
-  refresh any field (``exchange``) or the positions (``exchange_positions``).
+  which rank, with which periodic shift or wall mirror), built once per step
+  and reused to refresh any field (``exchange``), the positions
+  (``exchange_positions``) or velocities (``exchange_velocity``: the wall rule
+  for ghosts, see ``walls.py``).
 """
 from __future__ import annotations
 
-import itertools
 from typing import Iterable
 
 import numpy as np
@@ -35,6 +36,7 @@ from ._deps import mpi
 from .domain import Box
 from .errors import DecompositionError
 from .particles import ParticleSet
+from .walls import images as wall_images
 
 # bisection steps per tree level at most; the interval halves every step
 _MAX_BISECTIONS = 100
@@ -116,10 +118,21 @@ class Halo:
     """
 
     def __init__(self, comm, send_index: np.ndarray, send_shift: np.ndarray,
-                 send_counts: np.ndarray):
+                 send_counts: np.ndarray, send_sign: np.ndarray | None = None,
+                 velocity_sign: np.ndarray | None = None,
+                 velocity_offset: np.ndarray | None = None):
         self.comm = comm
         self.send_index = np.ascontiguousarray(send_index, dtype=np.int64)
         self.send_shift = np.ascontiguousarray(send_shift, dtype=np.float64)
+        # wall ghosts (walls.py): a copy's position is x * send_sign + send_shift and
+        # its velocity v * velocity_sign + velocity_offset; all ones/zeros without walls
+        ones = np.ones_like(self.send_shift)
+        self.send_sign = ones if send_sign is None else np.ascontiguousarray(send_sign, dtype=np.float64)
+        self.velocity_sign = (ones if velocity_sign is None
+                              else np.ascontiguousarray(velocity_sign, dtype=np.float64))
+        self.velocity_offset = (np.zeros_like(self.send_shift) if velocity_offset is None
+                                else np.ascontiguousarray(velocity_offset, dtype=np.float64))
+        self.mirrored = bool(np.any(self.send_sign != 1.0))
         self.send_counts = np.asarray(send_counts, dtype=np.int64)
         self.send_displs = _displacements(self.send_counts)
         self.recv_counts = _alltoall_counts(comm, self.send_counts)
@@ -141,7 +154,20 @@ class Halo:
         the owned particles have moved.
         """
         x = np.asarray(x_owned, dtype=np.float64)
+        if self.mirrored:
+            return self._send([x[self.send_index] * self.send_sign + self.send_shift])[0]
         return self._send([x[self.send_index] + self.send_shift])[0]
+
+    def exchange_velocity(self, v_owned: np.ndarray) -> np.ndarray:
+        """Halo velocities ``(n, dim)``: wall ghosts get the no-slip/free-slip rule.
+
+        Collective.  Periodic and inter-rank copies are plain copies; a ghost's
+        velocity is ``v * velocity_sign + velocity_offset`` (walls.py).
+        """
+        v = np.asarray(v_owned, dtype=np.float64)
+        if self.mirrored:
+            return self._send([v[self.send_index] * self.velocity_sign + self.velocity_offset])[0]
+        return self._send([v[self.send_index]])[0]
 
     def exchange_fields(self, particles: ParticleSet,
                         names: Iterable[str]) -> dict[str, np.ndarray]:
@@ -166,9 +192,11 @@ class Decomposition:
     """
 
     def __init__(self, comm, box: Box, halo_width: float, imbalance: float = 0.1,
-                 min_width: float = 0.0):
+                 min_width: float = 0.0, walls=None):
         self.comm = comm
         self.box = box
+        self.walls = walls    # a walls.Walls: ghost images across wall faces (None: none)
+        self._images = wall_images(box, walls)
         self.halo_width = float(halo_width)
         self.imbalance = float(imbalance)
         self.min_width = float(min_width)
@@ -403,33 +431,37 @@ class Decomposition:
         """The halo pattern at the owned positions ``x_owned`` (collective).
 
         A rank receives a copy of every particle (its own included, for
-        periodic images) whose position, shifted by 0 or +-L along each
-        periodic axis, lies in its sub-box expanded by ``halo_width``; the
-        unshifted copy of a rank's own particle is not sent to itself.
+        periodic images and wall ghosts) whose position, shifted by 0 or +-L
+        along each periodic axis and mirrored or not across each wall
+        (``walls.images``), lies in its sub-box expanded by ``halo_width``; the
+        untransformed copy of a rank's own particle is not sent to itself.
         """
         self._require_tree()
         box, h, me = self.box, self.halo_width, self.comm.rank
         x = np.asarray(x_owned, dtype=np.float64).reshape(-1, box.dim)
         # only particles within h of their own sub-box's faces can qualify
-        near = np.any((x <= self._region_lower[me] + h) | (x >= self._region_upper[me] - h),
-                      axis=1)
+        # (or of a wall, for ghosts: the outermost regions reach infinity)
+        near_lo, near_hi = self._region_lower[me], self._region_upper[me]
+        if self.walls is not None and self.walls.any:
+            wall_lo, wall_hi = self.walls.limits(box)
+            near_lo = np.where(np.isfinite(near_lo), near_lo, wall_lo)
+            near_hi = np.where(np.isfinite(near_hi), near_hi, wall_hi)
+        near = np.any((x <= near_lo + h) | (x >= near_hi - h), axis=1)
         candidates = np.flatnonzero(near)
         xc = x[candidates]
         reach_lo = self._region_lower - h
         reach_hi = self._region_upper + h
-        periodic = np.array(box.periodic, dtype=bool)
-        choices = [(0.0, -box.length[a], box.length[a]) if periodic[a] else (0.0,)
-                   for a in range(box.dim)]
-        shifts = np.array(list(itertools.product(*choices)), dtype=np.float64)
+        im = self._images
         dest_parts, index_parts, shift_parts = [], [], []
-        for s_id, shift in enumerate(shifts):
-            y = xc + shift
-            inside = np.all(~periodic | ((y >= box.lower - h) & (y <= box.upper + h)), axis=1)
+        for s_id in range(len(im)):
+            y = xc * im.position_sign[s_id] + im.position_shift[s_id]
+            moved = im.moved[s_id]
+            inside = np.all(~moved | ((y >= box.lower - h) & (y <= box.upper + h)), axis=1)
             sel = np.flatnonzero(inside)
             y = y[sel]
             hit = np.all((y[:, None, :] >= reach_lo[None]) & (y[:, None, :] <= reach_hi[None]),
                          axis=2)
-            if not shift.any():
+            if not moved.any():
                 hit[:, me] = False
             rows, dest = np.nonzero(hit)
             dest_parts.append(dest)
@@ -440,5 +472,11 @@ class Decomposition:
         shift_id = np.concatenate(shift_parts)
         order = np.lexsort((shift_id, index, dest))
         send_counts = np.bincount(dest, minlength=self.comm.size)
-        return Halo(self.comm, index[order], shifts[shift_id[order]].reshape(-1, box.dim),
-                    send_counts)
+        kind = shift_id[order]
+        shifts = im.position_shift[kind].reshape(-1, box.dim)
+        if not (im.position_sign != 1.0).any():
+            return Halo(self.comm, index[order], shifts, send_counts)
+        return Halo(self.comm, index[order], shifts, send_counts,
+                    send_sign=im.position_sign[kind].reshape(-1, box.dim),
+                    velocity_sign=im.velocity_sign[kind].reshape(-1, box.dim),
+                    velocity_offset=im.velocity_offset[kind].reshape(-1, box.dim))

@@ -78,7 +78,9 @@ def _holds_run(outdir: str) -> bool:
     if any(os.path.exists(os.path.join(outdir, name))
            for name in ("diagnostics.csv", "summary.json")):
         return True
-    return bool(glob.glob(os.path.join(outdir, "snapshots", "step_*.h5")))
+    # checkpoints too: a new run among old ones would keep the stale newest (checkpoint.keep)
+    return any(glob.glob(os.path.join(outdir, directory, "step_*.h5"))
+               for directory in ("snapshots", "checkpoints"))
 
 
 def _remove_run(outdir: str) -> None:
@@ -94,17 +96,23 @@ def _remove_run(outdir: str) -> None:
             shutil.rmtree(path)
 
 
-def prepare_output_dir(comm, outdir: str, overwrite: bool) -> None:
+def prepare_output_dir(comm, outdir: str, overwrite: bool, restart: bool = False) -> None:
     """Create ``outdir`` and ``outdir/snapshots`` for a new run.  Collective.
 
     Raises ``OutputError`` on every rank if ``outdir`` already holds a run
-    (a ``diagnostics.csv``, ``summary.json`` or ``snapshots/step_*.h5``) and
+    (a ``diagnostics.csv``, ``summary.json``, ``snapshots/step_*.h5`` or
+    ``checkpoints/step_*.h5``) and
     ``overwrite`` is false, or if the directory cannot be created or written.
     With ``overwrite`` the previous run's files (``RUN_FILES``, ``RUN_DIRS``)
-    are removed first; any other file in ``outdir`` is left alone.
+    are removed first; any other file in ``outdir`` is left alone.  With
+    ``restart`` (``--restart``: the run continues where a checkpoint left it)
+    an existing run is kept as it is; checkpoint.py trims what came after.
     """
+    if overwrite and restart:
+        raise ValueError("prepare_output_dir: overwrite and restart exclude each other")
+
     def prepare() -> None:
-        if os.path.isdir(outdir) and _holds_run(outdir):
+        if os.path.isdir(outdir) and _holds_run(outdir) and not restart:
             if not overwrite:
                 raise OutputError(
                     f"{outdir}: already holds a run; pass --overwrite to replace it "

@@ -42,3 +42,100 @@ def decay_rate(times: np.ndarray, kinetic_energy: np.ndarray) -> float:
         return float("nan")
     slope = np.polyfit(times[keep], np.log(ke[keep]), 1)[0]
     return float(-0.5 * slope)
+
+
+# -- named benchmarks with walls (issue #5) ------------------------------------------
+
+def poiseuille_velocity(y: np.ndarray, t: float, force: float, nu: float, width: float,
+                        terms: int = 200) -> np.ndarray:
+    """Start-up plane Poiseuille flow between plates at y = 0 and y = width (Morris,
+    Fox & Zhu 1997, eq. 21, with the sign that makes u > 0 along the force):
+
+    u(y, t) = F/(2 nu) y (L - y) - sum_n 4 F L^2 / (nu pi^3 (2n+1)^3)
+              sin((2n+1) pi y / L) exp(-(2n+1)^2 pi^2 nu t / L^2).
+    """
+    y = np.asarray(y, dtype=np.float64)
+    L = width
+    u = 0.5 * force / nu * y * (L - y)
+    for n in range(terms):
+        k = 2 * n + 1
+        decay = np.exp(-(k * np.pi / L) ** 2 * nu * t)
+        if decay < 1e-300:
+            break
+        u -= 4.0 * force * L * L / (nu * np.pi ** 3 * k ** 3) * np.sin(k * np.pi * y / L) * decay
+    return u
+
+
+def poiseuille_errors(comm, x: np.ndarray, v: np.ndarray, t: float, force: float, nu: float,
+                      lower: float, width: float) -> dict[str, float]:
+    """Relative L2 errors of u(y) against the series at time t and against the steady
+    parabola, and the transverse velocity relative to the peak (collective)."""
+    y = x[:, 1] - lower
+    exact = poiseuille_velocity(y, t, force, nu, width)
+    steady = 0.5 * force / nu * y * (width - y)
+    sums = global_sum(comm, np.array([np.sum((v[:, 0] - exact) ** 2), np.sum(exact ** 2),
+                                      np.sum((v[:, 0] - steady) ** 2), np.sum(steady ** 2)]))
+    max_v = global_max(comm, float(np.max(np.abs(v[:, 1]), initial=0.0)))
+    peak = 0.125 * force * width ** 2 / nu
+    return {
+        "poiseuille_l2_error": float(np.sqrt(sums[0] / sums[1])) if sums[1] > 0 else float("nan"),
+        "poiseuille_steady_l2_error": float(np.sqrt(sums[2] / sums[3])),
+        "poiseuille_max_transverse_velocity": max_v / peak,
+    }
+
+
+def shepard_interpolate(comm, points: np.ndarray, x: np.ndarray, values: np.ndarray,
+                        volume: np.ndarray, h: float) -> np.ndarray:
+    """SPH Shepard interpolation f(p) = sum_j V_j f_j W(p - x_j) / sum_j V_j W(p - x_j)
+    over the owned particles of every rank (collective; brute force over points,
+    meant for a few hundred probe points).  NaN where no particle is within 3h."""
+    from . import kernel
+    points = np.asarray(points, dtype=np.float64)
+    dim = points.shape[1]
+    values = np.asarray(values, dtype=np.float64).reshape(len(x), -1)
+    k = values.shape[1]
+    local = np.zeros((len(points), k + 1))
+    for n, p in enumerate(points):
+        r = np.sqrt(np.sum((x - p) ** 2, axis=1))
+        w = volume * kernel.value(r, h, dim)
+        local[n, :k] = w @ values
+        local[n, k] = w.sum()
+    total = global_sum(comm, local.ravel()).reshape(local.shape)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return total[:, :k] / total[:, k:]
+
+
+def read_columns(path: str) -> dict[str, np.ndarray]:
+    """A CSV file with '#' comment lines and one header row, as named float columns."""
+    with open(path) as stream:
+        lines = [ln.strip() for ln in stream if ln.strip() and not ln.lstrip().startswith("#")]
+    names = [c.strip() for c in lines[0].split(",")]
+    rows = [[float(c) if c.strip() else np.nan for c in ln.split(",")] for ln in lines[1:]]
+    data = np.array(rows, dtype=np.float64)
+    return {name: data[:, i] for i, name in enumerate(names)}
+
+
+def cavity_errors(comm, x: np.ndarray, v: np.ndarray, volume: np.ndarray, h: float,
+                  reference: dict[str, np.ndarray], lower: np.ndarray,
+                  length: np.ndarray) -> dict[str, float]:
+    """Max deviations from Ghia et al. (1982) on the centrelines of a square cavity
+    (collective): u on the vertical centreline x = 1/2 at the tabulated y, v on the
+    horizontal one at the tabulated x, Shepard-interpolated over the particles given
+    (the caller adds the wall ghosts); the wall points (y or x = 0, 1) are left out."""
+    y_ref, u_ref = reference["y"], reference["u"]
+    xs_ref, v_ref = reference["x"], reference["v"]
+    keep_u = np.isfinite(y_ref) & (y_ref > 0) & (y_ref < 1)
+    keep_v = np.isfinite(xs_ref) & (xs_ref > 0) & (xs_ref < 1)
+    y_ref, u_ref = y_ref[keep_u], u_ref[keep_u]
+    xs_ref, v_ref = xs_ref[keep_v], v_ref[keep_v]
+    vertical = lower + length * np.stack([np.full(len(y_ref), 0.5), y_ref], axis=1)
+    horizontal = lower + length * np.stack([xs_ref, np.full(len(xs_ref), 0.5)], axis=1)
+    both = shepard_interpolate(comm, np.concatenate((vertical, horizontal)), x, v, volume, h)
+    u_sim = both[:len(y_ref), 0]
+    v_sim = both[len(y_ref):, 1]
+    return {
+        "cavity_max_u_deviation": float(np.max(np.abs(u_sim - u_ref))),
+        "cavity_max_v_deviation": float(np.max(np.abs(v_sim - v_ref))),
+        "cavity_centreline_u": [float(a) for a in u_sim],
+        "cavity_centreline_v": [float(a) for a in v_sim],
+    }

@@ -126,3 +126,24 @@ def pressure_laplacian(g: PairGeometry, volume: np.ndarray, rho: np.ndarray,
     """Apply eq. (8) to a pressure field (for tests and diagnostics)."""
     c = pressure_laplacian_coefficients(g, volume, rho)
     return g.sum_over_j(c * (p[g.j] - p[g.i]))
+
+
+def corrected_gradients(g: PairGeometry, volume: np.ndarray) -> PairGeometry:
+    """The pair geometry with the kernel gradients of Bonet & Lok (1999):
+    grad~_i W_ij = L_i grad_i W_ij,  L_i = [sum_j V_j grad_i W_ij (x_j - x_i)^T]^(-1),
+
+    so that the gradient (6) and the divergence built on it are exact for linear
+    fields, at walls and in a disordered particle cloud alike.  Only for (6) and its
+    divergence: the Laplacians (7)-(8) keep x_ij . grad W of the plain kernel (a
+    symmetric PPE).  Where the matrix is singular (a particle with too few
+    neighbours) L_i is the identity.
+    """
+    moment = -g.sum_over_j(volume[g.j][:, None, None] * g.grad_w[:, :, None] * g.dx[:, None, :])
+    det = np.linalg.det(moment) if len(moment) else np.zeros(0)
+    scale = np.abs(np.einsum("ijj->i", moment)) ** g.dim if len(moment) else np.zeros(0)
+    ok = np.abs(det) > 1e-8 * np.maximum(scale, 1e-300)
+    inverse = np.broadcast_to(np.eye(g.dim), moment.shape).copy()
+    if ok.any():
+        inverse[ok] = np.linalg.inv(moment[ok])
+    grad = np.einsum("pbc,pc->pb", inverse[g.i], g.grad_w)
+    return PairGeometry(g.i, g.j, g.dx, g.r, grad, g.n_owned, g.h, g.dim)

@@ -30,6 +30,8 @@ from .timing import Timers, max_over_ranks
 from .xdmf import XdmfIndex
 from .walls import Walls, outside_walls
 
+STEADY_WINDOW = 1.0   # default of time.steady_window
+
 DIAGNOSTIC_COLUMNS = ["step", "time", "dt", "ksp_iterations", "max_speed",
                       "kinetic_energy", "max_shift", "neighbour_rebuilds"]
 
@@ -331,7 +333,7 @@ class Simulation:
         w = time.steady_window (KE(t - w): the last recorded value at or before t - w).
         Called after the step, before KE(t) is appended to the history."""
         tolerance = self.case.time.steady_tolerance
-        window = self.case.time.steady_window
+        window = self.case.time.steady_window or STEADY_WINDOW
         if not tolerance or self.time < window * (1 - 1e-12):
             return
         k = int(np.searchsorted(self.history_time, self.time - window, side="right")) - 1

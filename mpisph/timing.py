@@ -17,7 +17,7 @@ step against milliseconds of work.
 """
 from __future__ import annotations
 
-from time import perf_counter
+from time import perf_counter, process_time
 
 import numpy as np
 
@@ -64,16 +64,16 @@ class Timers:
 
     ``PETSc`` (the petsc4py module) registers one log event per phase; without
     it only the Python accumulator runs.  ``step_marks``, when set to a list
-    (the benchmark does), receives ``(perf_counter(), seconds per phase)`` at
-    every ``mark_step``, so that a window of steps can be measured apart from
-    set-up and warm-up.
+    (the benchmark does), receives ``(perf_counter(), process_time(), seconds
+    per phase)`` at every ``mark_step``, so that a window of steps can be
+    measured apart from set-up and warm-up.
     """
 
     def __init__(self, comm, PETSc=None):
         self.comm = comm
         self.seconds = [0.0] * len(PHASES)
         self.started = perf_counter()
-        self.step_marks: list[tuple[float, list[float]]] | None = None
+        self.step_marks: list[tuple[float, float, list[float]]] | None = None
         self._stack: list[int] = []
         self._since = 0.0
         self._phases = {
@@ -104,7 +104,7 @@ class Timers:
     def mark_step(self) -> None:
         """Record the end of a step's computation, if ``step_marks`` is a list."""
         if self.step_marks is not None:
-            self.step_marks.append((perf_counter(), list(self.seconds)))
+            self.step_marks.append((perf_counter(), process_time(), list(self.seconds)))
 
     def reset(self) -> None:
         """Zero the accumulator and restart the wall clock (local)."""
@@ -124,12 +124,19 @@ class Timers:
         """Wall seconds and seconds per phase (with ``other``) between two step marks (local)."""
         if self.step_marks is None or last >= len(self.step_marks):
             raise ValueError(f"step mark {last} was not recorded")
-        t0, s0 = self.step_marks[first]
-        t1, s1 = self.step_marks[last]
+        t0, _, s0 = self.step_marks[first]
+        t1, _, s1 = self.step_marks[last]
         seconds = dict(zip(PHASES, (b - a for a, b in zip(s0, s1))))
         wall = t1 - t0
         seconds[OTHER] = max(0.0, wall - sum(seconds.values()))
         return wall, seconds
+
+    def cpu_window(self, first: int, last: int) -> float:
+        """CPU seconds of this process between two step marks (local): unlike wall
+        time, barely changed by other jobs sharing the cores."""
+        if self.step_marks is None or last >= len(self.step_marks):
+            raise ValueError(f"step mark {last} was not recorded")
+        return self.step_marks[last][1] - self.step_marks[first][1]
 
 
 def max_over_ranks(comm, seconds: dict[str, float]) -> dict[str, float]:

@@ -4,9 +4,11 @@
 #
 #   sh runs/bench_scaling.sh [OUTDIR] [RANKS...]       (default: out/bench_scaling, 1 2)
 #
-# Each run keeps the fastest of REPEAT (default 3) runs of STEPS (default 5)
-# measured steps; the table gives the parallel efficiency T1 / (R T_R) and the
-# share of the step spent in halo exchange + migration.  As root, export
+# REPEAT (default 3) rounds, each running every rank count and case once with
+# STEPS (default 5) measured steps: interleaving the rank counts exposes them
+# alike to other jobs on shared cores.  The table keeps the fastest round of
+# each configuration and gives the parallel efficiency T1 / (R T_R) and the
+# share of the step in halo exchange + migration.  As root, export
 # OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1 first.
 set -eu
 cd "$(dirname "$0")/.."
@@ -18,13 +20,17 @@ STEPS=${STEPS:-5}
 REPEAT=${REPEAT:-3}
 mkdir -p "$OUT"
 files=""
-for n in $RANKS; do
-    for case in "2 250000" "3 100000"; do
-        set -- $case
-        json="$OUT/tg${1}d_${2}_np${n}.json"
-        mpirun -n "$n" "$PYTHON" -m mpisph.bench --dim "$1" --sizes "$2" \
-            --steps "$STEPS" --repeat "$REPEAT" --json "$json"
-        files="$files $json"
+round=1
+while [ "$round" -le "$REPEAT" ]; do
+    for n in $RANKS; do
+        for case in "2 250000" "3 100000"; do
+            set -- $case
+            json="$OUT/tg${1}d_${2}_np${n}_round${round}.json"
+            mpirun -n "$n" "$PYTHON" -m mpisph.bench --dim "$1" --sizes "$2" \
+                --steps "$STEPS" --json "$json"
+            files="$files $json"
+        done
     done
+    round=$((round + 1))
 done
 "$PYTHON" -m mpisph.bench --scaling-report $files | tee "$OUT/scaling.md"

@@ -383,15 +383,15 @@ def test_invalid_toml_message_is_one_line_with_position(tmp_path):
 
 def test_registered_section_is_validated_and_documented(tmp_path, monkeypatch):
     monkeypatch.setattr(case_module, "SCHEMA", dict(SCHEMA))
-    register_section("checkpoint", Section("Restart files.", {
-        "every": Key("int", "checkpoint interval in steps", default=0),
+    register_section("probes", Section("Probe points.", {
+        "every": Key("int", "probe interval in steps", default=0),
     }))
-    path = write_case(tmp_path, TAYLOR_GREEN + "\n[checkpoint]\nevery = 10\n")
-    assert load_case(path).checkpoint.every == 10
-    assert load_case(write_case(tmp_path, TAYLOR_GREEN, "b.toml")).checkpoint.every == 0
-    with pytest.raises(CaseError, match="did you mean 'checkpoint.every'"):
-        load_case(path, ["checkpoint.evry=3"])
-    assert "### `[checkpoint]`" in reference_markdown()
+    path = write_case(tmp_path, TAYLOR_GREEN + "\n[probes]\nevery = 10\n")
+    assert load_case(path).probes.every == 10
+    assert load_case(write_case(tmp_path, TAYLOR_GREEN, "b.toml")).probes.every == 0
+    with pytest.raises(CaseError, match="did you mean 'probes.every'"):
+        load_case(path, ["probes.evry=3"])
+    assert "### `[probes]`" in reference_markdown()
     with pytest.raises(ValueError):
         register_section("time", Section("again"))
 

@@ -161,3 +161,22 @@ def test_number_density_on_lattice(comm):
     c = periodic_cloud(comm, 2, 32)
     density = ops.kernel_sum(c.geometry)
     assert np.abs(density * c.dx ** 2 - 1.0).max() < 1e-4     # measured 6.3e-5 at h = dx
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_bonet_lok_corrected_gradient_is_exact_for_linear_fields(comm, dim):
+    """[consistency] gradient_correction: on a perturbed, non-periodic cloud (edges with
+    half a kernel) the corrected gradient of a linear field is exact to round-off,
+    while the plain form (6) is off by O(1) at the edges."""
+    c = periodic_cloud(comm, dim, 8 if dim == 3 else 20, perturb=0.2, periodic=False)
+    a = np.array([2.0, -3.0, 0.5])[:dim]
+    f = c.x @ a
+    corrected = ops.gradient(ops.corrected_gradients(c.geometry, c.volume), c.volume, f)
+    plain = ops.gradient(c.geometry, c.volume, f)
+    np.testing.assert_allclose(corrected, np.broadcast_to(a, corrected.shape), atol=1e-10)
+    assert comm.allreduce(np.abs(plain - a).max(initial=0.0), op=mpi_max()) > 0.5
+
+
+def mpi_max():
+    from mpi4py import MPI
+    return MPI.MAX

@@ -1,0 +1,261 @@
+"""Solid walls (METHOD.md §5, issue #5): ghost particles mirrored across the box faces,
+built by the halo on any rank count; Poiseuille flow against the Morris et al. (1997)
+series; the same wall run on 1, 2 and 3 ranks."""
+import io
+import json
+import os
+import subprocess
+
+import numpy as np
+import pytest
+
+from mpisph import operators as ops
+from mpisph.case import load_case, parse_case
+from mpisph.decomposition import Decomposition, global_rows
+from mpisph.domain import Box
+from mpisph.errors import CaseError
+from mpisph.kernel import SUPPORT
+from mpisph.metrics import poiseuille_velocity
+from mpisph.neighbours import find_pairs
+from mpisph.particles import ParticleSet
+from mpisph.ppe import assemble_csr
+from mpisph.simulation import Simulation, lattice_chunk
+from mpisph.walls import FREESLIP, NOSLIP, PERIODIC, Walls, clip_shift
+
+from conftest import PETSc, PYTHON, REPO
+
+POISEUILLE = os.path.join(REPO, "runs", "poiseuille.toml")
+LID = np.array([0.7, 0.0, 0.3])   # tangential velocity of the moving upper y wall (3D: x, z)
+
+
+def wall_cloud(comm, kinds, n):
+    """A cell-centred lattice in the unit box with the given face kinds; every owned
+    particle has v = (1 + id, 2 + id, ...) / N so that each copy is traceable."""
+    dim = len(kinds)
+    box = Box(np.zeros(dim), np.ones(dim), tuple(k[0] == PERIODIC for k in kinds))
+    velocity = np.zeros((dim, 2, dim))
+    if kinds[1][1] == NOSLIP:
+        velocity[1, 1] = LID[:dim] * (np.arange(dim) != 1)
+    walls = Walls(tuple(kinds), velocity)
+    dx = 1.0 / n
+    x, ids = lattice_chunk(comm, box, dx)
+    v = (ids[:, None] + 1.0 + np.arange(dim)[None, :]) / n ** dim
+    decomposition = Decomposition(comm, box, SUPPORT * dx, min_width=dx, walls=walls)
+    decomposition.partition(x)
+    owned = decomposition.migrate(ParticleSet({"x": x, "v": v, "id": ids}))
+    halo = decomposition.build_halo(owned["x"])
+    rows = global_rows(comm, len(owned))
+    return dict(
+        box=box, walls=walls, dx=dx, n_owned=len(owned),
+        x=np.concatenate((owned["x"], halo.exchange_positions(owned["x"]))),
+        v=np.concatenate((owned["v"], halo.exchange_velocity(owned["v"]))),
+        ids=np.concatenate((owned["id"], halo.exchange(owned["id"]))),
+        rows=np.concatenate((rows, halo.exchange(rows))),
+        all_x=np.concatenate(comm.allgather(owned["x"])),
+        all_v=np.concatenate(comm.allgather(owned["v"])),
+        all_ids=np.concatenate(comm.allgather(owned["id"])),
+        all_rows=np.concatenate(comm.allgather(rows)))
+
+
+def expected_copy(c, partner_x, partner_v, copy_x):
+    """The mirror map and velocity rule, independently of walls.py: the walls applied one
+    after the other, averaged over the orders (they differ at a moving wall's corner)."""
+    import itertools
+    dim = len(partner_x)
+    orders = list(itertools.permutations(range(dim)))
+    return sum(_mirrored_velocity(c, partner_x, partner_v, copy_x, order)
+               for order in orders) / len(orders)
+
+
+def _mirrored_velocity(c, partner_x, partner_v, copy_x, order):
+    v = partner_v.copy()
+    for a in order:
+        if np.isclose(copy_x[a], partner_x[a], atol=1e-12):
+            continue
+        if c["box"].periodic[a]:
+            assert np.isclose(abs(copy_x[a] - partner_x[a]), 1.0, atol=1e-12)
+            continue
+        side = 0 if copy_x[a] < 0 else 1
+        assert np.isclose(copy_x[a], 2.0 * side - partner_x[a], atol=1e-12), "mirror position"
+        kind = c["walls"].kinds[a][side]
+        if kind == NOSLIP:
+            v = 2.0 * c["walls"].velocity[a, side] - v
+        else:
+            assert kind == FREESLIP
+            v[a] = -v[a]
+    return v
+
+
+KINDS_2D = [(FREESLIP, FREESLIP), (NOSLIP, NOSLIP)]
+KINDS_3D = [(NOSLIP, NOSLIP), (NOSLIP, NOSLIP), (PERIODIC, PERIODIC)]
+
+
+@pytest.mark.mpi3
+@pytest.mark.parametrize("kinds,n", [(KINDS_2D, 12), (KINDS_3D, 8)], ids=["2d", "3d"])
+def test_ghosts_mirror_positions_velocities_and_rows(comm, kinds, n):
+    """Every halo copy is its partner shifted (periodic) or mirrored across one, two
+    (corner: ghost of a ghost) or three walls, with the no-slip (2 u_wall - v, a moving
+    wall included) or free-slip (normal part mirrored) velocity and the partner's row."""
+    c = wall_cloud(comm, kinds, n)
+    by_id = np.argsort(c["all_ids"])
+    partner = by_id[np.searchsorted(c["all_ids"][by_id], c["ids"])]
+    ghosts = 0
+    corners = 0
+    for k in range(c["n_owned"], len(c["x"])):
+        p = partner[k]
+        want = expected_copy(c, c["all_x"][p], c["all_v"][p], c["x"][k])
+        np.testing.assert_allclose(c["v"][k], want, rtol=0, atol=1e-14)
+        assert c["rows"][k] == c["all_rows"][p]
+        outside = np.sum((c["x"][k] < 0) | (c["x"][k] > 1))
+        ghosts += outside > 0
+        corners += outside > 1
+    totals = comm.allreduce(np.array([ghosts, corners]))
+    assert totals[0] > 0 and totals[1] > 0
+
+
+@pytest.mark.mpi3
+@pytest.mark.parametrize("kinds,n", [(KINDS_2D, 12), (KINDS_3D, 8),
+                                     ([(NOSLIP, FREESLIP), (PERIODIC, PERIODIC)], 10)],
+                         ids=["2d", "3d", "mixed"])
+def test_ghosts_complete_the_lattice_up_to_the_walls(comm, kinds, n):
+    """On a cell-centred lattice the ghosts continue the lattice across every wall and
+    corner, so every particle, next to a wall or a corner or not, has the kernel sum
+    of an infinite lattice (a missing or doubled ghost changes it)."""
+    c = wall_cloud(comm, kinds, n)
+    pairs = find_pairs(c["x"], c["n_owned"], SUPPORT * c["dx"])
+    g = ops.PairGeometry.from_pairs(pairs, c["x"], c["dx"])
+    density = ops.kernel_sum(g) * c["dx"] ** len(kinds)
+    interior = ops.kernel_sum(ops.PairGeometry.from_pairs(
+        *_infinite_lattice(len(kinds), c["dx"]))) * c["dx"] ** len(kinds)
+    np.testing.assert_allclose(density, interior[0], rtol=1e-12)
+
+
+def _infinite_lattice(dim, dx):
+    r = np.arange(-4, 5) * dx
+    x = np.stack(np.meshgrid(*([r] * dim), indexing="ij"), axis=-1).reshape(-1, dim)
+    x = np.concatenate((np.zeros((1, dim)), x[np.any(x != 0, axis=1)]))
+    return find_pairs(x, 1, SUPPORT * dx), x, dx
+
+
+@pytest.mark.mpi3
+def test_neumann_ghosts_keep_rows_summing_to_zero(comm):
+    """The ghost's PPE unknown is its partner's: no extra column, each row sums to zero."""
+    c = wall_cloud(comm, KINDS_2D, 12)
+    pairs = find_pairs(c["x"], c["n_owned"], SUPPORT * c["dx"])
+    g = ops.PairGeometry.from_pairs(pairs, c["x"], c["dx"])
+    volume = np.full(len(c["x"]), c["dx"] ** 2)
+    coefficients = ops.pressure_laplacian_coefficients(g, volume, np.ones(len(c["x"])))
+    first = int(c["rows"][0]) if c["n_owned"] else 0
+    indptr, indices, values = assemble_csr(g, coefficients, c["rows"], first)
+    assert indices.max() < 144
+    sums = np.add.reduceat(values, indptr[:-1]) if len(values) else np.zeros(0)
+    np.testing.assert_allclose(sums, 0.0, atol=1e-10 * np.abs(values).max())
+
+
+def test_shift_is_clipped_inside_the_walls():
+    x = np.array([[0.05, 0.5], [0.5, 0.99], [0.5, 0.001]])
+    delta = np.array([[-0.2, 0.0], [0.0, 0.5], [0.0, -0.1]])
+    low, high = np.array([-np.inf, 0.0]), np.array([np.inf, 1.0])
+    out = x + clip_shift(x, delta, low, high, 0.01)
+    np.testing.assert_allclose(out, [[-0.15, 0.5], [0.5, 0.99], [0.5, 0.001]])
+
+
+def test_wall_settings_are_checked():
+    text = open(POISEUILLE).read()
+    with pytest.raises(CaseError, match="walls.lower.*axis x is periodic"):
+        parse_case(text.replace('lower = ["periodic", "noslip"]', 'lower = ["noslip", "noslip"]'))
+    with pytest.raises(CaseError, match="tangential"):
+        parse_case(text + '', overrides=["walls.velocity_ymax=[1.0, 0.5]"])
+    with pytest.raises(CaseError, match="only no-slip walls move"):
+        parse_case(text, overrides=["walls.upper=[\"periodic\", \"freeslip\"]",
+                                    "walls.velocity_ymax=[1.0, 0.0]"])
+    case = parse_case(text, overrides=["walls.velocity_ymax=[2.0, 0.0]"])
+    walls = Walls.from_case(case)
+    assert walls.kinds == ((PERIODIC, PERIODIC), (NOSLIP, NOSLIP))
+    np.testing.assert_array_equal(walls.velocity[1, 1], [2.0, 0.0])
+
+
+def test_series_solution_starts_at_rest_and_reaches_the_parabola():
+    y = np.linspace(0, 1, 41)
+    assert np.max(np.abs(poiseuille_velocity(y, 0.0, 8.0, 1.0, 1.0))) < 1e-5
+    np.testing.assert_allclose(poiseuille_velocity(y, 5.0, 8.0, 1.0, 1.0), 4 * y * (1 - y),
+                               atol=1e-12)
+
+
+@pytest.mark.serial
+def test_poiseuille_transient_matches_the_series(comm, mpi_tmp_path):
+    """30 particles across, t = 0.02 (144 steps): relative L2 error of u(y) vs the series
+    0.51% (measured); no transverse flow, no particle through a wall."""
+    case = load_case(POISEUILLE, ["time.end=0.02"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        summary = sim.run()
+    m = summary["metrics"]
+    assert summary["steps"] == 144
+    assert m["poiseuille_l2_error"] < 0.007
+    assert m["poiseuille_max_transverse_velocity"] < 1e-4
+
+
+@pytest.mark.serial
+def test_walls_give_the_same_run_on_1_2_and_3_ranks(tmp_path):
+    """A lid-driven box (no-slip, moving lid and free-slip walls, corners) for 10 steps:
+    final x, v, p by id agree to 1e-8 absolute + 1e-12 relative on 1, 2 and 3 ranks."""
+    from mpisph.io import read_snapshot
+    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
+               OMPI_MCA_rmaps_base_oversubscribe="1")
+    overrides = ["particles.spacing=0.05", "time.end=0.05", "time.dt=0.005",
+                 "time.steady_tolerance=1e-12", "output.every=0", "walls.lower=[\"freeslip\", \"noslip\"]"]
+    results = {}
+    for n in (1, 2, 3):
+        out = tmp_path / f"run{n}"
+        args = ["mpirun", "-n", str(n), PYTHON, "-m", "mpisph",
+                os.path.join(REPO, "runs", "lid_driven_cavity.toml"), "-o", str(out)]
+        for item in overrides:
+            args += ["--set", item]
+        done = subprocess.run(args, capture_output=True, text=True, cwd=REPO, env=env,
+                              timeout=120)
+        assert done.returncode == 0, done.stderr
+        data = read_snapshot(str(out / "snapshots" / "step_0000010.h5"))
+        order = np.argsort(data["id"])
+        results[n] = {k: data[k][order] for k in ("x", "v", "p")}
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["steps"] == 10
+    for n in (2, 3):
+        for k in ("x", "v", "p"):
+            np.testing.assert_allclose(results[n][k], results[1][k], rtol=1e-12, atol=1e-8,
+                                       err_msg=f"{k} on {n} ranks")
+
+
+@pytest.mark.serial
+def test_cavity_stops_at_the_steady_state(comm, mpi_tmp_path):
+    """A coarse cavity (dx = 1/20) stops once the kinetic energy changes by less than
+    1e-2 per unit time over a window of 1, long before time.end (measured: t = 6.39);
+    centreline deviations from Ghia et al. measured 0.024 (u) and 0.022 (v)."""
+    case = load_case(os.path.join(REPO, "runs", "lid_driven_cavity.toml"),
+                     ["particles.spacing=0.05", "time.steady_tolerance=1e-2", "output.every=0"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        summary = sim.run()
+    m = summary["metrics"]
+    assert m["steady"] and m["steady_relative_change"] < 1e-2
+    assert 1.0 < summary["time"] < 20.0
+    assert m["cavity_max_u_deviation"] < 0.035 and m["cavity_max_v_deviation"] < 0.035
+
+
+def test_a_particle_beyond_a_wall_stops_the_run(comm, mpi_tmp_path):
+    """The check after every step: SolverError naming the step, the particle id and its
+    position, raised on every rank."""
+    from mpisph.errors import SolverError
+    case = load_case(POISEUILLE, ["time.end=0.001"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        p = sim.particles
+        target = int(comm.allreduce(int(p["id"].min(initial=10 ** 9)), op=_mpi_min()))
+        mine = np.flatnonzero(p["id"] == target)
+        if len(mine):
+            p["x"][mine[0], 1] = 1.0 + 1e-3
+        with pytest.raises(SolverError, match=rf"particle id {target} left the box through a "
+                                              r"wall at step 0 \(t = 0\): at \(.*, 1\.001\)"):
+            sim.check_finite()
+
+
+def _mpi_min():
+    from mpi4py import MPI
+    return MPI.MIN
