@@ -259,6 +259,30 @@ class Simulation:
             raise CaseError(f"{self.case.path}: cannot choose a time step (no flow, viscosity or force): set time.dt")
         return min(limits)
 
+    def write_failure_snapshot(self, step: int) -> str:
+        """Collective: the state at a numerical failure, for diagnosis; returns a note on it."""
+        path = os.path.join(self.outdir, "snapshots", f"failure_step_{step:07d}.h5")
+        try:
+            fields = {k: self.particles[k] for k in ("x", "v", "p", "rho", "mass", "id", "phase", "phi")}
+            io.write_snapshot(self.comm, path, fields, {"time": self.time, "step": step,
+                                                        "dim": self.dim, "case": self.case.name})
+        except Exception as exc:   # the failure report must not be lost to a second one
+            return f"no failure snapshot ({type(exc).__name__})"
+        return f"state written to {path}"
+
+    def warn_ksp_growth(self, iterations: int) -> None:
+        """Warn once when BoomerAMG's iteration count has doubled since the first steps."""
+        history = self.ksp_iterations
+        if getattr(self, "_ksp_warned", False) or len(history) < 20 or iterations <= 10:
+            return
+        early = float(np.median(history[:10]))
+        if iterations > 2.0 * max(early, 1.0):
+            self._ksp_warned = True
+            if self.comm.rank == 0:
+                print(f"mpisph: warning: step {self.step}: the pressure solve took {iterations} "
+                      f"KSP iterations, against {early:.0f} in the first steps: the particle "
+                      f"distribution or the time step may be degrading", file=sys.stderr, flush=True)
+
     def warn_fixed_dt(self) -> None:
         """Warn once, on rank 0, when a fixed dt exceeds the stability limits (collective)."""
         dt = self.case.time.dt
@@ -397,16 +421,21 @@ class Simulation:
                 "mass": p["mass"], "rho": p["rho"], "mu": p["mu"],
                 "row": global_rows(self.comm, len(p)),
             })
-            if self.case.flow.prescribed:
-                report = self._prescribed_step(dt, shift)
-            else:
-                report = projection_step(p, self.neighbourhood, self.solver, dt, self.body_force,
-                                         self.step + 1, shift, interface=self.interface,
-                                         wall_limits=self._shift_limits(),
-                                         gradient_correction=self.case.consistency.gradient_correction)
-            self.step += 1
-            self.time = self.step * dt if n_fixed is not None else self.time + dt
-            self.check_finite()
+            failing_step = self.step + 1
+            try:
+                if self.case.flow.prescribed:
+                    report = self._prescribed_step(dt, shift)
+                else:
+                    report = projection_step(p, self.neighbourhood, self.solver, dt, self.body_force,
+                                             self.step + 1, shift, interface=self.interface,
+                                             wall_limits=self._shift_limits(),
+                                             gradient_correction=self.case.consistency.gradient_correction)
+                self.step += 1
+                self.time = self.step * dt if n_fixed is not None else self.time + dt
+                self.check_finite()
+            except SolverError as err:   # collective: every rank is here
+                raise SolverError(f"{err}; {self.write_failure_snapshot(failing_step)}") from None
+            self.warn_ksp_growth(report.ksp_iterations)
             interface_row = self._interface_diagnostics(report.phase_changes)
             self.ksp_iterations.append(report.ksp_iterations)
             ke = self.kinetic_energy()

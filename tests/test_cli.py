@@ -136,3 +136,15 @@ def test_nan_initial_field_is_refused(tmp_path):
     assert result.returncode in (2, 3), result.stderr
     assert "NaN" in result.stderr or "non-finite" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_numerical_failure_leaves_a_diagnostic_snapshot(tmp_path):
+    out = tmp_path / "blow"
+    result = mpisph(CASE, "-o", str(out), "--set", "time.dt=0.5", "--set", "particles.spacing=0.05")
+    assert result.returncode == 3, result.stderr
+    line = result.stderr.strip().splitlines()[-1]
+    assert "step 1:" in line and "state written to" in line
+    from mpisph.io import read_snapshot
+    snap = read_snapshot(str(out / "snapshots" / "failure_step_0000001.h5"))
+    assert snap["attrs"]["step"] == 1 and len(snap["id"]) == 400
+    assert (out / "snapshots" / "step_0000000.h5").exists()      # the last good output is kept
