@@ -16,7 +16,8 @@ work, ``Timers.mark_step``).  ``--repeat K`` keeps the fastest of K runs.
 Reported per size: particles, ranks, wall seconds per step (slowest rank) and
 CPU seconds per step (the busiest rank: less sensitive to other jobs on shared
 cores, but it counts MPI's busy waiting), particle-steps per second per rank, the time per phase (``timing.PHASES`` and
-``other``, each the maximum over ranks, and its share of their sum), KSP
+``other``, each the maximum over ranks, and its share of their sum; in wall
+and in CPU seconds), KSP
 iterations per step, and the peak resident memory summed over ranks per
 particle (``ru_maxrss``, its high-water mark reset before each run through
 /proc/self/clear_refs where Linux allows it, after returning free heap memory
@@ -141,9 +142,10 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int) -> dict:
         with open(os.devnull, "w") as quiet, \
                 Simulation(comm, case, outdir, PETSc, overwrite=True, out=quiet) as sim:
             sim.timers.step_marks = []
+            sim.timers.track_cpu()
             sim.run()
             wall, seconds = sim.timers.window(WARMUP_STEPS - 1, WARMUP_STEPS + steps - 1)
-            cpu = sim.timers.cpu_window(WARMUP_STEPS - 1, WARMUP_STEPS + steps - 1)
+            cpu, cpu_seconds = sim.timers.cpu_window(WARMUP_STEPS - 1, WARMUP_STEPS + steps - 1)
             its = sim.ksp_iterations[WARMUP_STEPS:WARMUP_STEPS + steps]
             n = sim.n_global
             rebuilds = sim.neighbourhood.rebuilds
@@ -156,6 +158,7 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int) -> dict:
     wall = comm.allreduce(wall, op=MPI.MAX)
     cpu = comm.allreduce(cpu, op=MPI.MAX)
     seconds = max_over_ranks(comm, seconds)
+    cpu_seconds = max_over_ranks(comm, cpu_seconds)
     return {
         "case": case.name,
         "dim": case.dimension,
@@ -171,6 +174,8 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int) -> dict:
         "particle_steps_per_second_per_rank": n * steps / wall / comm.size if wall > 0 else 0.0,
         "phase_seconds_per_step": {k: v / steps for k, v in seconds.items()},
         "phase_fractions": fractions(seconds),
+        "phase_cpu_seconds_per_step": {k: v / steps for k, v in cpu_seconds.items()},
+        "phase_cpu_fractions": fractions(cpu_seconds),
         "ksp_iterations_per_step": float(np.mean(its)) if its else 0.0,
         "neighbour_rebuilds": rebuilds,
         "peak_rss_bytes": peak,
@@ -226,8 +231,9 @@ def format_row(r: dict) -> str:
             f"{r['peak_rss_bytes_per_particle']:>10.0f}  {shares}")
 
 
-def markdown_table(results: list[dict]) -> str:
-    """The results as a markdown table (for the README)."""
+def markdown_table(results: list[dict], shares: str = "phase_fractions") -> str:
+    """The results as a markdown table (for the README); phase shares from ``shares``
+    (``phase_fractions``: wall time, ``phase_cpu_fractions``: CPU time)."""
     head = ["case", "N", "ranks", "s/step", "CPU s/step", "particle-steps/s/rank",
             "KSP its/step", "peak RSS B/particle", "(peak - baseline) B/particle", *[f"{c} %" for c in PHASE_COLUMNS.values()]]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -237,7 +243,7 @@ def markdown_table(results: list[dict]) -> str:
                  f"{r['particle_steps_per_second_per_rank']:.3g}",
                  f"{r['ksp_iterations_per_step']:.1f}", f"{r['peak_rss_bytes_per_particle']:.0f}",
                  f"{r.get('incremental_rss_bytes_per_particle', float('nan')):.0f}",
-                 *[f"{100 * r['phase_fractions'][k]:.1f}" for k in PHASE_COLUMNS]]
+                 *[f"{100 * r[shares][k]:.1f}" for k in PHASE_COLUMNS]]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -335,7 +341,9 @@ def main(argv: list[str] | None = None) -> int:
     report["command_line"] = " ".join(["python", "-m", "mpisph.bench", *(argv or sys.argv[1:])])
     if comm.rank == 0:
         if args.markdown:
-            print(markdown_table(report["results"]))
+            print("\nphase shares of wall time:\n" + markdown_table(report["results"]))
+            print("\nphase shares of CPU time:\n"
+                  + markdown_table(report["results"], "phase_cpu_fractions"))
         if args.json:
             with open(args.json, "w") as stream:
                 json.dump(report, stream, indent=2)

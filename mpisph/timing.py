@@ -63,19 +63,24 @@ class Timers:
     """Exclusive wall seconds per phase on this rank, plus optional step marks.
 
     ``PETSc`` (the petsc4py module) registers one log event per phase; without
-    it only the Python accumulator runs.  ``step_marks``, when set to a list
-    (the benchmark does), receives ``(perf_counter(), process_time(), seconds
-    per phase)`` at every ``mark_step``, so that a window of steps can be
-    measured apart from set-up and warm-up.
+    it only the Python accumulator runs.  ``track_cpu()`` adds a CPU-time
+    accumulator per phase (``process_time``; the benchmark uses it because
+    wall time on cores shared with other jobs depends on when the process was
+    descheduled).  ``step_marks``, when set to a list (the benchmark does),
+    receives ``(perf_counter(), process_time(), seconds per phase, CPU seconds
+    per phase or None)`` at every ``mark_step``, so that a window of steps can
+    be measured apart from set-up and warm-up.
     """
 
     def __init__(self, comm, PETSc=None):
         self.comm = comm
         self.seconds = [0.0] * len(PHASES)
+        self.cpu_seconds: list[float] | None = None
         self.started = perf_counter()
-        self.step_marks: list[tuple[float, float, list[float]]] | None = None
+        self.step_marks: list[tuple[float, float, list[float], list[float] | None]] | None = None
         self._stack: list[int] = []
         self._since = 0.0
+        self._cpu_since = 0.0
         self._phases = {
             name: _Phase(self, k, PETSc.Log.Event(label) if PETSc is not None else None)
             for k, (name, label) in enumerate(PHASES.items())
@@ -89,54 +94,82 @@ class Timers:
             raise ValueError(f"unknown timing phase {name!r}; phases are "
                              f"{', '.join(PHASES)}") from None
 
+    def track_cpu(self) -> None:
+        """Also accumulate CPU seconds per phase (call outside every phase)."""
+        if self._stack:
+            raise RuntimeError("track_cpu() inside a timing phase")
+        self.cpu_seconds = [0.0] * len(PHASES)
+
     def _enter(self, index: int) -> None:
         now = perf_counter()
+        cpu = self.cpu_seconds
+        if cpu is not None:
+            cpu_now = process_time()
         if self._stack:
-            self.seconds[self._stack[-1]] += now - self._since
+            top = self._stack[-1]
+            self.seconds[top] += now - self._since
+            if cpu is not None:
+                cpu[top] += cpu_now - self._cpu_since
         self._stack.append(index)
         self._since = now
+        if cpu is not None:
+            self._cpu_since = cpu_now
 
     def _exit(self, index: int) -> None:
         now = perf_counter()
-        self.seconds[self._stack.pop()] += now - self._since
+        top = self._stack.pop()
+        self.seconds[top] += now - self._since
         self._since = now
+        cpu = self.cpu_seconds
+        if cpu is not None:
+            cpu_now = process_time()
+            cpu[top] += cpu_now - self._cpu_since
+            self._cpu_since = cpu_now
 
     def mark_step(self) -> None:
         """Record the end of a step's computation, if ``step_marks`` is a list."""
         if self.step_marks is not None:
-            self.step_marks.append((perf_counter(), process_time(), list(self.seconds)))
+            cpu = list(self.cpu_seconds) if self.cpu_seconds is not None else None
+            self.step_marks.append((perf_counter(), process_time(), list(self.seconds), cpu))
 
     def reset(self) -> None:
-        """Zero the accumulator and restart the wall clock (local)."""
+        """Zero the accumulators and restart the wall clock (local)."""
         self.seconds = [0.0] * len(PHASES)
+        if self.cpu_seconds is not None:
+            self.cpu_seconds = [0.0] * len(PHASES)
         self.started = perf_counter()
         if self.step_marks is not None:
             self.step_marks = []
 
     def totals(self, wall: float | None = None) -> dict[str, float]:
         """This rank's seconds per phase; with ``wall``, also ``other`` = wall - their sum."""
-        out = dict(zip(PHASES, self.seconds))
-        if wall is not None:
-            out[OTHER] = max(0.0, wall - sum(self.seconds))
-        return out
+        return _with_other(self.seconds, wall)
+
+    def _marks(self, first: int, last: int):
+        if self.step_marks is None or not (0 <= first <= last < len(self.step_marks)):
+            raise ValueError(f"step marks {first} and {last} were not recorded")
+        return self.step_marks[first], self.step_marks[last]
 
     def window(self, first: int, last: int) -> tuple[float, dict[str, float]]:
         """Wall seconds and seconds per phase (with ``other``) between two step marks (local)."""
-        if self.step_marks is None or last >= len(self.step_marks):
-            raise ValueError(f"step mark {last} was not recorded")
-        t0, _, s0 = self.step_marks[first]
-        t1, _, s1 = self.step_marks[last]
-        seconds = dict(zip(PHASES, (b - a for a, b in zip(s0, s1))))
-        wall = t1 - t0
-        seconds[OTHER] = max(0.0, wall - sum(seconds.values()))
-        return wall, seconds
+        (t0, _, s0, _), (t1, _, s1, _) = self._marks(first, last)
+        return t1 - t0, _with_other([b - a for a, b in zip(s0, s1)], t1 - t0)
 
-    def cpu_window(self, first: int, last: int) -> float:
-        """CPU seconds of this process between two step marks (local): unlike wall
-        time, barely changed by other jobs sharing the cores."""
-        if self.step_marks is None or last >= len(self.step_marks):
-            raise ValueError(f"step mark {last} was not recorded")
-        return self.step_marks[last][1] - self.step_marks[first][1]
+    def cpu_window(self, first: int, last: int) -> tuple[float, dict[str, float] | None]:
+        """CPU seconds between two step marks and, with ``track_cpu``, CPU seconds per
+        phase (with ``other``) (local).  Unlike wall time, barely changed by other
+        jobs sharing the cores; MPI's busy waiting counts."""
+        (_, c0, _, p0), (_, c1, _, p1) = self._marks(first, last)
+        if p0 is None or p1 is None:
+            return c1 - c0, None
+        return c1 - c0, _with_other([b - a for a, b in zip(p0, p1)], c1 - c0)
+
+
+def _with_other(seconds: list[float], total: float | None) -> dict[str, float]:
+    out = dict(zip(PHASES, seconds))
+    if total is not None:
+        out[OTHER] = max(0.0, total - sum(seconds))
+    return out
 
 
 def max_over_ranks(comm, seconds: dict[str, float]) -> dict[str, float]:

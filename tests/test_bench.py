@@ -30,8 +30,10 @@ def test_benchmark_reports_every_key_and_phase_shares_sum_to_one(dim, n_target, 
     assert result["ranks"] == COMM.size
     assert result["steps"] == 1
     assert set(result["phase_fractions"]) == set(PHASES) | {OTHER}
-    assert sum(result["phase_fractions"].values()) == pytest.approx(1.0, abs=1e-9)
-    assert all(f >= 0 for f in result["phase_fractions"].values())
+    for shares in ("phase_fractions", "phase_cpu_fractions"):
+        assert set(result[shares]) == set(PHASES) | {OTHER}
+        assert sum(result[shares].values()) == pytest.approx(1.0, abs=1e-9)
+        assert all(f >= 0 for f in result[shares].values())
     assert result["seconds_per_step"] > 0
     assert result["ksp_iterations_per_step"] >= 1
     assert result["peak_rss_bytes_per_particle"] > 0
@@ -50,6 +52,7 @@ def test_tiled_lattice_keeps_the_spacing_and_tiles_the_box():
 
 def test_timers_are_exclusive_and_add_up_to_the_wall_time():
     timers = Timers(COMM)
+    timers.track_cpu()
     timers.step_marks = []
     timers.mark_step()
     with timers.phase("operators"):
@@ -61,6 +64,9 @@ def test_timers_are_exclusive_and_add_up_to_the_wall_time():
     assert set(seconds) == set(PHASES) | {OTHER}
     assert seconds["operators"] > 0 and seconds["halo_exchange"] >= 0
     assert sum(seconds.values()) == pytest.approx(wall, rel=1e-9)
+    cpu, cpu_seconds = timers.cpu_window(0, 1)
+    assert set(cpu_seconds) == set(seconds)
+    assert sum(cpu_seconds.values()) == pytest.approx(cpu, rel=1e-9)
     with pytest.raises(ValueError, match="unknown timing phase"):
         timers.phase("pressure")
 
