@@ -423,17 +423,21 @@ def write_json(comm, path: str, obj: Any) -> None:
     (``TypeError`` for an unserialisable object) on every rank.
     """
     def write() -> None:
-        text = json.dumps(obj, indent=2, default=_json_default) + "\n"
-        tmp = path + ".tmp"
-        try:
-            with open(tmp, "w") as out:
-                out.write(text)
-                out.flush()
-                os.fsync(out.fileno())
-            os.replace(tmp, path)
-        except OSError:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
+        write_text_atomic(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
 
     _on_root(comm, write, f"{path}: cannot write JSON")
+
+
+def write_text_atomic(path: str, text: str) -> None:
+    """Write ``text`` to ``path + ".tmp"``, fsync, rename: ``path`` is never half-written."""
+    tmp = path + ".tmp"
+    try:
+        with open(tmp, "w") as out:
+            out.write(text)
+            out.flush()
+            os.fsync(out.fileno())
+        os.replace(tmp, path)
+    except OSError:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise

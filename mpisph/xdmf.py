@@ -91,17 +91,7 @@ def render(entries: list[Entry]) -> str:
 
 
 def _write_text(path: str, text: str) -> None:
-    tmp = path + ".tmp"
-    try:
-        with open(tmp, "w") as out:
-            out.write(text)
-            out.flush()
-            os.fsync(out.fileno())
-        os.replace(tmp, path)
-    except OSError:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    io.write_text_atomic(path, text)
 
 
 def snapshot_entry(outdir: str, path: str) -> Entry:
