@@ -6,24 +6,24 @@
 
 Each size builds a ``Simulation`` of runs/taylor_green.toml (2D) or
 runs/taylor_green_3d.toml (3D) whose box is the case's (cubic) box tiled m
-times per axis, with ``round(N^(1/d))`` particles per axis: the spacing stays near the
-case's, so dt, h and the neighbour count per particle are the validated case's
-at every size.  It runs one warm-up step, then ``--steps`` measured steps
-(set-up, the warm-up and the snapshots are not measured; the measured window
-runs from the end of the warm-up step's work to the end of the last step's
-work, ``Timers.mark_step``).  ``--repeat K`` keeps the fastest of K runs.
+times per axis, with ``round(N^(1/d))`` particles per axis: the spacing stays
+near the case's, so dt, h and the neighbour count per particle are the
+validated case's at every size.  It runs one warm-up step, then ``--steps``
+measured steps (set-up, the warm-up and the snapshots are not measured; the
+window runs from the end of the warm-up step's work to the end of the last
+step's work, ``Timers.mark_step``).  ``--repeat K`` keeps the fastest of K runs.
 
 Reported per size: particles, ranks, wall seconds per step (slowest rank) and
 CPU seconds per step (the busiest rank: less sensitive to other jobs on shared
-cores, but it counts MPI's busy waiting), particle-steps per second per rank, the time per phase (``timing.PHASES`` and
-``other``, each the maximum over ranks, and its share of their sum; in wall
-and in CPU seconds), KSP
+cores, but it counts MPI's busy waiting), particle-steps per second per rank,
+the time per phase (``timing.PHASES`` and ``other``, each the maximum over
+ranks, and its share of their sum; in wall and in CPU seconds), KSP
 iterations per step, and the peak resident memory summed over ranks per
 particle (``ru_maxrss``, its high-water mark reset before each run through
 /proc/self/clear_refs where Linux allows it, after returning free heap memory
 with malloc_trim; the resident set before the run is reported too, as
-``baseline``, and (peak - baseline) / N as the incremental memory per particle).
-With ``--repeat``, memory figures are the largest over the runs.
+``baseline``, and (peak - baseline) / N as the incremental memory per
+particle).  With ``--repeat``, memory figures are the largest over the runs.
 
 ``--scaling-report`` reads the JSON of runs at different rank counts (the
 fastest of several files of one configuration) and prints the parallel
