@@ -54,5 +54,8 @@ def _collect_petsc_objects():
     COMM.barrier()
 
 
+# Open MPI refuses root and more ranks than cores unless told (tests that launch mpirun)
+MPI_ENV = {"OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
+           "OMPI_MCA_rmaps_base_oversubscribe": "1"}
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PYTHON = sys.executable

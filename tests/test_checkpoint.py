@@ -29,13 +29,11 @@ from mpisph.errors import CaseError, OutputError
 from mpisph.io import read_snapshot, snapshot_path
 from mpisph.simulation import Simulation
 
-from conftest import PETSc, PYTHON, REPO
+from conftest import MPI_ENV, PETSc, PYTHON, REPO
 from test_xdmf import read_series
 
 TAYLOR_GREEN = os.path.join(REPO, "runs", "taylor_green.toml")
 REVERSED_VORTEX = os.path.join(REPO, "runs", "reversed_vortex.toml")
-MPI_ENV = {"OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
-           "OMPI_MCA_rmaps_base_oversubscribe": "1"}
 GRACEFUL = os.path.join(REPO, "runs", "slurm", "mpirun-graceful")
 SBATCH = os.path.join(REPO, "runs", "slurm", "mpisph.sbatch")
 # a small Taylor-Green run, solved tightly so that other rank counts agree to ~1e-12

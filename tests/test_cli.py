@@ -7,12 +7,10 @@ import time
 
 import pytest
 
-from conftest import PYTHON, REPO
+from conftest import MPI_ENV, PYTHON, REPO
 
 pytestmark = pytest.mark.serial   # each test launches its own processes
 CASE = os.path.join(REPO, "runs", "taylor_green.toml")
-MPI_ENV = {"OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
-           "OMPI_MCA_rmaps_base_oversubscribe": "1"}
 
 
 def mpisph(*args, cwd=None, timeout=120, env=None):

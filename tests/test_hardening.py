@@ -26,7 +26,7 @@ from hypothesis.errors import InvalidArgument
 from hypothesis import HealthCheck, given, note, settings
 from hypothesis import strategies as st
 
-from conftest import PYTHON, REPO
+from conftest import MPI_ENV, PYTHON, REPO
 from mpisph import resources
 from mpisph.case import SCHEMA, Key, load_case, parse_case
 from mpisph.errors import CaseError
@@ -37,8 +37,6 @@ with open(CASE, encoding="utf-8") as _stream:
     VALID_TEXT = _stream.read()
 VALID = tomllib.loads(VALID_TEXT)
 SOURCE = "case.toml"          # how parse_case names the text in messages
-MPI_ENV = {"OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
-           "OMPI_MCA_rmaps_base_oversubscribe": "1"}
 
 CLI_EXAMPLES = max(15, settings.default.max_examples // 10)
 """Command-line examples (one process each): 15 in CI, a tenth of the in-process count nightly."""

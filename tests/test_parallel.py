@@ -11,11 +11,9 @@ from mpisph.io import read_snapshot, snapshot_path
 from mpisph.parallel import global_count
 from mpisph.simulation import Simulation
 
-from conftest import PETSc, PYTHON, REPO
+from conftest import MPI_ENV, PETSc, PYTHON, REPO
 
 CASE = os.path.join(REPO, "runs", "taylor_green.toml")
-MPI_ENV = {"OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
-           "OMPI_MCA_rmaps_base_oversubscribe": "1"}
 
 
 def by_id(snapshot):
