@@ -502,7 +502,7 @@ SCHEMA: dict[str, Section] = {
                         "\"poiseuille\" (profile error vs the Morris et al. 1997 series; "
                         "plates normal to y, force along x), \"lid_driven_cavity\" (centreline "
                         "velocities vs analytic.reference)", default=None,
-                        choices=("poiseuille", "lid_driven_cavity"), default_doc="unset"),
+                        choices=("poiseuille", "lid_driven_cavity", "hydrostatic"), default_doc="unset"),
             "reference": Key("str", "reference data file of the benchmark, relative to the "
                              "case file (lid_driven_cavity: columns of Ghia et al. 1982)",
                              default=None, default_doc="unset"),

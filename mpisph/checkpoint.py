@@ -418,6 +418,7 @@ def simulation_state(sim, dt: float) -> tuple[dict, dict, dict]:
         "field_order": list(particles.fields),
         "phase_changes_total": int(getattr(sim, "phase_changes_total", 0)),
         "neighbour_rebuilds": int(sim.neighbourhood.rebuilds),
+        "peak_speed": float(getattr(sim, "peak_speed", 0.0)),
         "steady": bool(getattr(sim, "steady", False)),
         "steady_change": getattr(sim, "steady_change", None),
         "wall_seconds": float(sim.checkpoints.wall_seconds()),
@@ -550,6 +551,7 @@ class Checkpoint:
                             for s, row in zip(d["history/area_step"], d["history/area"])]
         sim.phase_changes_total = int(a["phase_changes_total"])
         sim.neighbourhood.rebuilds = int(a["neighbour_rebuilds"])
+        sim.peak_speed = float(a.get("peak_speed", 0.0))
         if hasattr(sim, "steady"):
             sim.steady = bool(a["steady"])
         if a.get("steady_change") is not None:

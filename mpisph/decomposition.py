@@ -133,6 +133,8 @@ class Halo:
         self.velocity_offset = (np.zeros_like(self.send_shift) if velocity_offset is None
                                 else np.ascontiguousarray(velocity_offset, dtype=np.float64))
         self.mirrored = bool(np.any(self.send_sign != 1.0))
+        # the same on every rank (the images are the case's): collective branches test it
+        self.has_wall_images = send_sign is not None
         self.send_counts = np.asarray(send_counts, dtype=np.int64)
         self.send_displs = _displacements(self.send_counts)
         self.recv_counts = _alltoall_counts(comm, self.send_counts)
@@ -168,6 +170,22 @@ class Halo:
         if self.mirrored:
             return self._send([v[self.send_index] * self.velocity_sign + self.velocity_offset])[0]
         return self._send([v[self.send_index]])[0]
+
+    def exchange_pressure_offset(self, x_owned: np.ndarray, rho_owned: np.ndarray,
+                                 force: np.ndarray) -> np.ndarray:
+        """Per halo copy, rho F . (x_ghost - x) summed over the axes it is mirrored across:
+        the hydrostatic jump from a fluid particle to its wall ghost (walls.py), zero for
+        inter-rank and periodic copies.  Collective (every rank calls it, as for
+        ``exchange``); no message when there are no wall ghosts or no force.
+        """
+        force = np.asarray(force, dtype=np.float64)
+        if not self.has_wall_images or not np.any(force):
+            return np.zeros(self.n)
+        x = np.asarray(x_owned, dtype=np.float64)[self.send_index]
+        mirrored_axes = self.send_sign == -1.0
+        jump = np.where(mirrored_axes, x * self.send_sign + self.send_shift - x, 0.0)
+        offset = np.asarray(rho_owned, dtype=np.float64)[self.send_index] * (jump @ force)
+        return self._send([offset])[0]
 
     def exchange_fields(self, particles: ParticleSet,
                         names: Iterable[str]) -> dict[str, np.ndarray]:

@@ -62,6 +62,16 @@ class Neighbourhood:
         with self.timers.phase("halo_exchange"):
             return np.concatenate((v_owned, self.halo.exchange_velocity(v_owned)))
 
+    def ghost_pressure_offset(self, x_owned: np.ndarray, force: np.ndarray) -> np.ndarray:
+        """Owned + halo: 0 for owned and plain halo copies, rho F . (x_ghost - x) for a
+        wall ghost, so that p_ghost = p + offset makes dp/dn = rho F . n at a wall, the
+        normal momentum balance of a fluid at rest (collective)."""
+        rho = self.constants["rho"]
+        n = len(x_owned)
+        with self.timers.phase("halo_exchange"):
+            return np.concatenate((np.zeros(n), self.halo.exchange_pressure_offset(
+                x_owned, rho[:n], force)))
+
     def geometry(self, x_owned: np.ndarray) -> ops.PairGeometry:
         """Pair geometry at new owned positions (collective: refreshes halo positions)."""
         with self.timers.phase("halo_exchange"):
@@ -84,6 +94,21 @@ class Neighbourhood:
             x_all = self._search_x
         with self.timers.phase("operators"):
             return ops.PairGeometry.from_pairs(self.pairs, x_all, self.h)
+
+
+def _with_halo_predicted(nb: Neighbourhood, v_star: np.ndarray, body_force: np.ndarray,
+                         dt: float) -> np.ndarray:
+    """v* (11) on owned + halo particles.  A wall ghost follows the wall rule for
+    v^n + dt (viscous term) and takes the body-force part dt F unmirrored: the force
+    acts on both sides of the wall alike, and the wall's reaction to it is the
+    hydrostatic ghost pressure (``ghost_pressure_offset``), so a fluid at rest under
+    gravity has div v* = 0 instead of a source layer at the walls."""
+    kick = dt * np.asarray(body_force, dtype=np.float64)
+    n = len(v_star)
+    v_all = nb.with_halo_velocity(v_star - kick)
+    v_all[:n] = v_star
+    v_all[n:] += kick
+    return v_all
 
 
 @dataclass
@@ -132,6 +157,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     # a rebuild of the halo changes the halo part of every array: fetch after geometry()
     mass, rho, row = (nb.constants[k] for k in ("mass", "rho", "row"))
     volume = mass / rho
+    offset = nb.ghost_pressure_offset(x_star, body_force)
     with timers.phase("operators"):
         coefficients = ops.pressure_laplacian_coefficients(g, volume, rho)
     first_row = int(row[0]) if n else 0
@@ -140,14 +166,15 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     solver.set_matrix(indptr, indices, values, n_global=nb.n_global)
     with timers.phase("operators"):
         gc = ops.corrected_gradients(g, volume) if gradient_correction else g
-        div_v_star = ops.divergence(gc, volume, nb.with_halo_velocity(v_star))
-    # A = -L, so A p = -(1/dt) div v*
-    p_new, iterations = solver.solve(-div_v_star / dt, state["p"], step)
+        div_v_star = ops.divergence(gc, volume, _with_halo_predicted(nb, v_star, body_force, dt))
+        # A = -L, so A p = -(1/dt) div v*; a ghost's pressure is its partner's unknown
+        # plus the hydrostatic offset, which moves to the right-hand side
+        rhs = -div_v_star / dt + g.sum_over_j(coefficients * offset[g.j])
+    p_new, iterations = solver.solve(rhs, state["p"], step)
 
     with timers.phase("operators"):
         # (13): project the velocity
-        grad_p = ops.gradient(gc, volume, nb.with_halo(p_new))
-        v_new = v_star - dt * grad_p / rho[:n, None]
+        v_new = v_star - dt * ops.pressure_acceleration(gc, volume, rho, nb.with_halo(p_new) + offset)
         # (14)
         x_new = x_n + 0.5 * dt * (v_new + v_n)
     max_shift = 0.0
@@ -162,7 +189,8 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
                 delta = clip_shift(x_new, delta, *wall_limits)
             gc = ops.corrected_gradients(g, volume) if gradient_correction else g
             grad_v = ops.gradient(gc, volume, nb.with_halo_velocity(v_new))
-            grad_p = ops.gradient(gc, volume, nb.with_halo(p_new))
+            p_all = nb.with_halo(p_new) + nb.ghost_pressure_offset(x_new, body_force)
+            grad_p = ops.gradient(gc, volume, p_all)
             v_new = shifting.taylor_correct(v_new, grad_v, delta)
             p_new = shifting.taylor_correct(p_new, grad_p, delta)
             x_new = x_new + delta

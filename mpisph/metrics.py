@@ -139,3 +139,19 @@ def cavity_errors(comm, x: np.ndarray, v: np.ndarray, volume: np.ndarray, h: flo
         "cavity_centreline_u": [float(a) for a in u_sim],
         "cavity_centreline_v": [float(a) for a in v_sim],
     }
+
+
+def pressure_errors(comm, p: np.ndarray, exact: np.ndarray, volume: np.ndarray) -> dict[str, float]:
+    """Relative L2 and Linf errors of the pressure against ``exact``, each with its
+    volume-weighted mean removed (the PPE fixes p only up to a constant with a null
+    space).  Collective: sums over the owned particles of every rank."""
+    total_volume, p_sum, exact_sum = global_sum(comm, [np.sum(volume), np.sum(volume * p),
+                                                       np.sum(volume * exact)])
+    ref = exact - exact_sum / total_volume
+    dp = (p - p_sum / total_volume) - ref
+    error2, ref2 = global_sum(comm, [np.sum(volume * dp * dp), np.sum(volume * ref * ref)])
+    peak_error = global_max(comm, np.max(np.abs(dp), initial=0.0))
+    peak_ref = global_max(comm, np.max(np.abs(ref), initial=0.0))
+    nan = float("nan")
+    return {"pressure_l2_relative": float(np.sqrt(error2 / ref2)) if ref2 > 0 else nan,
+            "pressure_linf_relative": peak_error / peak_ref if peak_ref > 0 else nan}

@@ -96,6 +96,24 @@ def divergence(g: PairGeometry, volume: np.ndarray, v: np.ndarray) -> np.ndarray
     return g.sum_over_j(volume[g.j] * np.einsum("ij,ij->i", dv, g.grad_w))
 
 
+def pressure_acceleration(g: PairGeometry, volume: np.ndarray, rho: np.ndarray,
+                          p: np.ndarray) -> np.ndarray:
+    """((1/rho) grad p)_i of the projection (13), in the difference form (6) with the
+    density averaged across the pair as in the Laplacian (8):
+
+    ((1/rho) grad p)_i = sum_j V_j (2 / (rho_i + rho_j)) (p_j - p_i) grad_i W_ij.
+
+    For one density this is (6) divided by rho.  Across a density jump it is the
+    gradient whose divergence is (8), so a hydrostatic pressure (grad p = rho F in
+    each phase) gives (1/rho) grad p = F on both sides of the interface; dividing (6)
+    by rho_i instead mixes the two phases' slopes in the first rows and accelerates
+    a fluid at rest there.
+    """
+    i, j = g.i, g.j
+    weight = volume[j] * (2.0 / (rho[i] + rho[j])) * (p[j] - p[i])
+    return g.sum_over_j(weight[:, None] * g.grad_w)
+
+
 def viscous_acceleration(g: PairGeometry, mass: np.ndarray, rho: np.ndarray,
                          mu: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Morris et al. (1997) viscous term, eq. (7), with rho_i rho_j (METHOD.md §3):

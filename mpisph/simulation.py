@@ -53,6 +53,15 @@ def lattice_chunk(comm, box, spacing: float, offset: float = 0.5) -> tuple[np.nd
     return x, ids
 
 
+def effective_viscosity(phases) -> float:
+    """The largest diffusivity of the viscous term (7): (mu_a + mu_b) / (2 rho_a) for a
+    particle of phase a with neighbours of phase b (mu / rho = nu in one phase).  A light
+    phase beside a much more viscous heavy one diffuses momentum at the pair's mean
+    viscosity over its own density, far faster than either nu: the explicit step must
+    resolve that (METHOD.md §4's 0.125 h^2 / nu_max with this nu_max)."""
+    return max((a.viscosity + b.viscosity) / (2.0 * a.density) for a in phases for b in phases)
+
+
 def lattice_cell_volume(case) -> float:
     """Volume of one cell of the initial lattice (the box tiled exactly, see ``lattice_chunk``)."""
     box = case.box
@@ -159,6 +168,7 @@ class Simulation:
         self.step = 0
         self.steady = False          # time.steady_tolerance reached
         self.steady_change = float("nan")
+        self.peak_speed = 0.0        # max over the run of the largest particle speed
         self.history_time: list[float] = []
         self.history_ke: list[float] = []
         self.ksp_iterations: list[int] = []
@@ -246,7 +256,9 @@ class Simulation:
         t = self.case.time
         max_speed = max(max_speed, float(np.max(np.linalg.norm(self.walls.velocity, axis=-1),
                                                 initial=0.0)))
-        nu_max = max(ph.viscosity / ph.density for ph in self.case.phases)
+        # without an interface every particle is of the first phase
+        phases = self.case.phases if two_phase.has_interface(self.case) else self.case.phases[:1]
+        nu_max = effective_viscosity(phases)
         limits = []
         if max_speed > 0:
             limits.append(t.cfl * self.h / max_speed)
@@ -399,6 +411,7 @@ class Simulation:
             self.write_snapshot()
             self.history_time.append(self.time)
             self.history_ke.append(self.kinetic_energy())
+            self.peak_speed = self.max_speed()
             if self.interface is not None:
                 self.diagnostics.write_row({"step": 0, "time": self.time,
                                             "max_speed": self.max_speed(),
@@ -442,10 +455,12 @@ class Simulation:
             self._check_steady(ke, dt)
             self.history_time.append(self.time)
             self.history_ke.append(ke)
+            speed = self.max_speed()
+            self.peak_speed = max(self.peak_speed, speed)
             with self.timers.phase("output"):
                 self.diagnostics.write_row({
                     "step": self.step, "time": self.time, "dt": dt,
-                    "ksp_iterations": report.ksp_iterations, "max_speed": self.max_speed(),
+                    "ksp_iterations": report.ksp_iterations, "max_speed": speed,
                     "kinetic_energy": ke, "max_shift": report.max_shift,
                     "neighbour_rebuilds": self.neighbourhood.rebuilds,
                     **interface_row,
@@ -501,6 +516,10 @@ class Simulation:
         if analytic.velocity is not None:
             out.update(metrics.velocity_errors(self.comm, self.particles["x"], self.particles["v"],
                                                analytic.velocity, self.time))
+        if analytic.pressure is not None:
+            p = self.particles
+            out.update(metrics.pressure_errors(self.comm, p["p"], evaluate(analytic.pressure, p["x"], self.time),
+                                               p["mass"] / p["rho"]))
         if analytic.decay_rate is not None:
             exact = float(evaluate(analytic.decay_rate, np.zeros((1, self.dim)))[0])
             measured = metrics.decay_rate(np.array(self.history_time), np.array(self.history_ke))
@@ -665,7 +684,20 @@ def _with_wall_ghosts(sim: "Simulation") -> tuple[np.ndarray, np.ndarray, np.nda
             np.concatenate((volume, gvol[mine])))
 
 
-BENCHMARKS = {"poiseuille": _poiseuille_metrics, "lid_driven_cavity": _cavity_metrics}
+def _hydrostatic_metrics(sim: "Simulation") -> dict:
+    """A fluid at rest under gravity: the largest speed over the run over sqrt(|F| H),
+    H the box height along the force (the pressure errors come from analytic.pressure)."""
+    force = sim.body_force
+    if not np.any(force):
+        raise CaseError(f"{sim.case.path}: analytic.kind = \"hydrostatic\" needs a body force "
+                        "(forces.acceleration)")
+    axis = int(np.argmax(np.abs(force)))
+    scale = math.sqrt(float(np.linalg.norm(force)) * float(sim.box.length[axis]))
+    return {"max_speed_over_run": sim.peak_speed, "max_speed_over_run_relative": sim.peak_speed / scale}
+
+
+BENCHMARKS = {"poiseuille": _poiseuille_metrics, "lid_driven_cavity": _cavity_metrics,
+              "hydrostatic": _hydrostatic_metrics}
 """analytic.kind -> the function of the Simulation giving its summary metrics (collective)."""
 
 
