@@ -108,6 +108,9 @@ def _number(value: float) -> str:
 
 
 POSITIVE = Range(0.0, None, low_inclusive=False)
+DT_FLOOR_FRACTION = 1e-6
+"""Default of time.dt_min, relative to the first adaptive step: a collapse by a factor
+of a million is a blow-up (or a particle flung out), not a flow to follow."""
 NON_NEGATIVE = Range(0.0, None)
 UNIT_INTERVAL = Range(0.0, 1.0, low_inclusive=False)  # (0, 1]
 
@@ -358,6 +361,8 @@ def _check_time(sections, fail) -> None:
     time = sections["time"]
     if time.dt is not None and time.dt > time.end:
         raise fail("time.dt", f"must be <= time.end ({_number(time.end)}), got {_number(time.dt)}")
+    if time.dt is not None and time.dt_min is not None and time.dt < time.dt_min:
+        raise fail("time.dt", f"= {_number(time.dt)} is below time.dt_min = {_number(time.dt_min)}")
 
 
 def _check_phases(sections, fail) -> None:
@@ -438,6 +443,11 @@ SCHEMA: dict[str, Section] = {
             "dt": Key("float", "fixed time step (<= end); unset: from the CFL, viscous and "
                       "force limits", default=None, range=POSITIVE, fixed=True,
                       default_doc="unset"),
+            "dt_min": Key("float", "floor of the adaptive step: a step below it stops the run "
+                          "(exit 3) naming the limit and the particle that set it",
+                          default=None, range=POSITIVE,
+                          default_doc=f"unset: {DT_FLOOR_FRACTION:g} × the first adaptive step "
+                                      "(after a restart: the first step after it)"),
             "cfl": Key("float", "CFL factor of the adaptive step", default=0.25,
                        range=UNIT_INTERVAL),
             "viscous_factor": Key("float", "viscous factor of the adaptive step", default=0.125,

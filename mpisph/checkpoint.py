@@ -38,7 +38,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import ctypes
-import errno
 import glob
 import json
 import os
@@ -70,8 +69,6 @@ checkpoint write (1: the first), after the .tmp file is complete, before the ren
 _STATE_SECTIONS = ("domain", "particles", "phases", "walls")
 _NAME = re.compile(r"^step_(\d+)\.h5$")
 _SNAPSHOT_ATTR_LIMIT = 48_000   # HDF5 attributes must stay below 64 kB
-# bytes of HDF5 metadata (object headers, attributes) beyond the arrays: a generous guess
-_HDF5_OVERHEAD, _HDF5_OVERHEAD_PER_DATASET = 64 * 1024, 8 * 1024
 
 
 # -- file names --------------------------------------------------------------
@@ -266,23 +263,12 @@ def write_file(comm, path: str, distributed: Mapping[str, np.ndarray],
     encoded, shapes = comm.bcast((encoded, shapes), root=0)
     local_bytes = sum(np.asarray(a).nbytes for a in distributed.values())
     size = (comm.allreduce(local_bytes) + sum(np.asarray(a).nbytes for a in replicated.values())
-            + _HDF5_OVERHEAD + _HDF5_OVERHEAD_PER_DATASET * (len(distributed) + len(replicated)))
+            + io.HDF5_OVERHEAD + io.HDF5_OVERHEAD_PER_DATASET * (len(distributed) + len(replicated)))
     tmp = path + ".tmp"
 
     def probe() -> None:
-        # Find a full disk here, on rank 0, before any collective HDF5 call: a parallel
-        # HDF5 (1.10) file whose write failed cannot be closed and crashes the process
-        # at exit.  Some bytes, then the whole estimated size reserved where supported.
-        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-        with open(tmp, "wb") as stream:
-            stream.write(bytes(4096))
-            stream.flush()
-            os.fsync(stream.fileno())
-            try:
-                os.posix_fallocate(stream.fileno(), 0, size)
-            except OSError as exc:
-                if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
-                    raise
+        # a full disk found here, on rank 0, before any collective HDF5 call (io.py)
+        io.reserve_space(tmp, size)
     try:
         io._on_root(comm, probe, f"{path}: cannot write checkpoint")
     except OutputError:

@@ -38,10 +38,16 @@ class Neighbourhood:
         self.rebuilds = 0
         self.step = 0          # the step being taken, for messages
         self.halo = None
+        self.ids = None        # owned particles' ids, for failure messages
         self.timers = timers if timers is not None else Timers(self.comm)
 
-    def build(self, x_owned: np.ndarray, constants: dict[str, np.ndarray]) -> None:
-        """Collective: halo pattern, halo copies of the step's constant fields, pairs."""
+    def build(self, x_owned: np.ndarray, constants: dict[str, np.ndarray],
+              ids: np.ndarray | None = None) -> None:
+        """Collective: halo pattern, halo copies of the step's constant fields, pairs.
+
+        ``ids`` (owned particles' ids, optional) name a particle in failure messages."""
+        if ids is not None:
+            self.ids = ids
         with self.timers.phase("halo_exchange"):
             self.halo = self.decomposition.build_halo(x_owned)
             self.constants = {name: np.concatenate((a, self.halo.exchange(a)))
@@ -50,6 +56,19 @@ class Neighbourhood:
         with self.timers.phase("neighbour_search"):
             self.pairs = find_pairs(self._search_x, len(x_owned), SUPPORT * self.h + self.skin)
         self.n_global = global_count(self.comm, len(x_owned))
+
+    def _furthest(self, x_all: np.ndarray, n_owned: int) -> str:
+        """Collective: ", particle id N from (...) to (...)" of the owned particle that
+        moved furthest since the search, over all ranks ("" without ids)."""
+        ids = self.ids
+        local = (-1.0, "")
+        if ids is not None and len(ids) == n_owned and n_owned:
+            moved = np.sum((x_all[:n_owned] - self._search_x[:n_owned]) ** 2, axis=1)
+            k = int(np.argmax(moved))
+            start = ", ".join(f"{c:.6g}" for c in self._search_x[k])
+            end = ", ".join(f"{c:.6g}" for c in x_all[k])
+            local = (float(moved[k]), f", particle id {int(ids[k])} from ({start}) to ({end})")
+        return max(self.comm.allgather(local), key=lambda item: item[0])[1]
 
     def with_halo(self, owned: np.ndarray) -> np.ndarray:
         """Owned values followed by their halo copies (collective)."""
@@ -75,8 +94,8 @@ class Neighbourhood:
             # within one step no particle moves past its neighbours' support: the step
             # is unstable, and a search at such positions could exhaust memory
             raise SolverError(f"step {self.step}: particles moved {largest / self.h:.3g} h within the step "
-                              f"(more than the kernel support 3h): the time step is too large "
-                              f"or the run has blown up")
+                              f"(more than the kernel support 3h{self._furthest(x_all, len(x_owned))}): "
+                              f"the time step is too large or the run has blown up")
         if rebuild:
             self.rebuilds += 1
             constants_owned = {k: a[:len(x_owned)] for k, a in self.constants.items()}

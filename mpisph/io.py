@@ -18,6 +18,7 @@ killed mid-write never leaves a truncated snapshot or JSON file behind.
 from __future__ import annotations
 
 import csv
+import errno
 import glob
 import json
 import os
@@ -128,6 +129,35 @@ def prepare_output_dir(comm, outdir: str, overwrite: bool, restart: bool = False
     _on_root(comm, prepare, f"{outdir}: cannot use as output directory")
 
 
+# bytes of HDF5 metadata (object headers, attributes) beyond the arrays: a generous guess
+HDF5_OVERHEAD, HDF5_OVERHEAD_PER_DATASET = 64 * 1024, 8 * 1024
+
+
+def reserve_space(path: str, size: int) -> None:
+    """Create ``path`` and find a full disk before any collective write (serial).
+
+    Writes and syncs some bytes, then reserves ``size`` bytes where the file system
+    supports it (``posix_fallocate``); raises OSError (ENOSPC, EDQUOT, EFBIG, EACCES...)
+    if the file cannot be created or the space is not there.
+    """
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "wb") as stream:
+        stream.write(bytes(4096))
+        stream.flush()
+        os.fsync(stream.fileno())
+        try:
+            os.posix_fallocate(stream.fileno(), 0, size)
+        except OSError as exc:
+            if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+                raise
+
+
+def _remove_file(path: str) -> None:
+    """Remove ``path`` if it is a file or a link (a directory in its way stays)."""
+    if os.path.islink(path) or os.path.isfile(path):
+        os.remove(path)
+
+
 def snapshot_path(outdir: str, step: int) -> str:
     """``OUTDIR/snapshots/step_NNNNNNN.h5`` for time step ``step``."""
     return os.path.join(outdir, "snapshots", f"step_{int(step):07d}.h5")
@@ -223,13 +253,18 @@ def write_snapshot(comm, path: str, fields: Mapping[str, np.ndarray],
     _on_root(comm, encode, f"{path}: cannot encode snapshot attributes")
     attrs_encoded = comm.bcast(attrs_encoded, root=0)
     tmp = path + ".tmp"
+    size = (comm.allreduce(sum(np.asarray(a).nbytes for a in fields.values()))
+            + HDF5_OVERHEAD + HDF5_OVERHEAD_PER_DATASET * len(layout))
 
-    # Rank 0 first finds out whether the file can be created at all, so that
-    # the collective open below is only entered when it can be expected to work.
-    def probe() -> None:
-        with open(tmp, "wb"):
-            pass
-    _on_root(comm, probe, f"{path}: cannot write snapshot")
+    # Rank 0 first finds out whether the file can be created and the disk has room
+    # (reserve_space), so that the collective open below is only entered when it
+    # can be expected to work: a parallel HDF5 file whose write failed on a full
+    # disk cannot be closed and crashes the process at exit.
+    try:
+        _on_root(comm, lambda: reserve_space(tmp, size), f"{path}: cannot write snapshot")
+    except OutputError:
+        _on_root(comm, lambda: _remove_file(tmp), f"{tmp}: cannot remove")
+        raise
 
     def cleanup() -> None:
         if os.path.exists(tmp):

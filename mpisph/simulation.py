@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import signal
 import sys
 import time as wallclock
 
@@ -19,6 +20,7 @@ from . import interface as two_phase
 from . import io
 from . import metrics
 from .decomposition import Decomposition, global_rows
+from .case import DT_FLOOR_FRACTION
 from .errors import CaseError, SolverError
 from .integrator import Neighbourhood, prescribed_step, projection_step
 from .kernel import SUPPORT
@@ -120,16 +122,24 @@ def _initial_interface(case, fields: dict, cell_volume: float) -> None:
     fields["mass"] = model.particle_mass[phase]
 
 
+INJECT_FAULT = "MPISPH_INJECT_FAULT"
+"""Fault injection (tests): ``RANK:STEP`` makes rank RANK raise InjectedFault as step STEP
+begins; ``RANK:STEP:kill`` makes it SIGKILL itself there instead."""
+
+
 class InjectedFault(RuntimeError):
     """Raised on one rank by MPISPH_INJECT_FAULT=RANK:STEP (fault-injection tests)."""
 
 
-def _injected_fault() -> tuple[int, int] | None:
-    spec = os.environ.get("MPISPH_INJECT_FAULT")
+def _injected_fault() -> tuple[int, int, str] | None:
+    spec = os.environ.get(INJECT_FAULT)
     if not spec:
         return None
-    rank, _, step = spec.partition(":")
-    return int(rank), int(step or 1)
+    rank, _, rest = spec.partition(":")
+    step, _, mode = rest.partition(":")
+    if mode not in ("", "raise", "kill"):
+        raise CaseError(f"{INJECT_FAULT}={spec}: the mode must be 'raise' or 'kill'")
+    return int(rank), int(step or 1), mode or "raise"
 
 
 class Simulation:
@@ -162,6 +172,8 @@ class Simulation:
         self.history_time: list[float] = []
         self.history_ke: list[float] = []
         self.ksp_iterations: list[int] = []
+        self._dt_reference: float | None = None   # the first adaptive step (time.dt_min)
+        self._stepping = False       # the step loop has begun: a failure is numerical
         self.timers = Timers(comm, PETSc)   # wall seconds per phase, PETSc log events
         self.metadata = checkpoint.run_metadata(comm, PETSc, case, command_line)
 
@@ -238,8 +250,9 @@ class Simulation:
             return None
         return max(1, round(self.case.time.end / self.case.time.dt))
 
-    def stable_dt(self, max_speed: float) -> float:
-        """min(C_cfl h / v_max, 0.125 h^2 / nu_max, 0.25 sqrt(h / |F|)), METHOD.md §4.
+    def dt_limits(self, max_speed: float) -> dict[str, float]:
+        """The adaptive step's limits by name: C_cfl h / v_max, 0.125 h^2 / nu_max,
+        0.25 sqrt(h / |F|), METHOD.md §4 (those that apply).
 
         v_max is at least the fastest wall's speed (a moving lid drives a fluid at rest).
         """
@@ -247,17 +260,56 @@ class Simulation:
         max_speed = max(max_speed, float(np.max(np.linalg.norm(self.walls.velocity, axis=-1),
                                                 initial=0.0)))
         nu_max = max(ph.viscosity / ph.density for ph in self.case.phases)
-        limits = []
+        limits = {}
         if max_speed > 0:
-            limits.append(t.cfl * self.h / max_speed)
+            limits["CFL"] = t.cfl * self.h / max_speed
         if nu_max > 0:
-            limits.append(t.viscous_factor * self.h ** 2 / nu_max)
+            limits["viscous"] = t.viscous_factor * self.h ** 2 / nu_max
         force = float(np.linalg.norm(self.body_force))
         if force > 0:
-            limits.append(t.force_factor * math.sqrt(self.h / force))
+            limits["body-force"] = t.force_factor * math.sqrt(self.h / force)
+        return limits
+
+    def stable_dt(self, max_speed: float) -> float:
+        """min(C_cfl h / v_max, 0.125 h^2 / nu_max, 0.25 sqrt(h / |F|)), METHOD.md §4."""
+        limits = self.dt_limits(max_speed)
         if not limits:
             raise CaseError(f"{self.case.path}: cannot choose a time step (no flow, viscosity or force): set time.dt")
-        return min(limits)
+        return min(limits.values())
+
+    def check_dt_floor(self, dt: float, max_speed: float) -> None:
+        """Collective: SolverError when the adaptive step is below time.dt_min (default:
+        DT_FLOOR_FRACTION times the first adaptive step), naming the step, the limit that
+        set it and, for the CFL limit, the fastest particle."""
+        floor = self.case.time.dt_min
+        if floor is None:
+            if self._dt_reference is None:
+                self._dt_reference = dt
+            floor = DT_FLOOR_FRACTION * self._dt_reference
+        if dt >= floor:
+            return
+        limits = self.dt_limits(max_speed)
+        name = min(limits, key=limits.get)
+        where = ""
+        if name == "CFL":
+            speed, ident, pos = self.fastest_particle()
+            where = f": particle id {ident} at ({pos}) moves at {speed:.6g}"
+        source = "time.dt_min" if self.case.time.dt_min is not None else \
+            f"{DT_FLOOR_FRACTION:g} x the first step {self._dt_reference:.4g}"
+        raise SolverError(f"step {self.step + 1} (t = {self.time:.6g}): the time step {dt:.4g} "
+                          f"is below its floor {floor:.4g} ({source}), set by the {name} "
+                          f"limit{where}")
+
+    def fastest_particle(self) -> tuple[float, int, str]:
+        """Collective: (speed, id, formatted position) of the fastest particle of all ranks."""
+        v = self.particles["v"]
+        local = (-1.0, -1, "")
+        if len(v):
+            speed = np.sqrt(np.sum(v * v, axis=1))
+            k = int(np.argmax(speed))
+            local = (float(speed[k]), int(self.particles["id"][k]),
+                     ", ".join(f"{c:.6g}" for c in self.particles["x"][k]))
+        return max(self.comm.allgather(local), key=lambda item: item[0])
 
     def write_failure_snapshot(self, step: int) -> str:
         """Collective: the state at a numerical failure, for diagnosis; returns a note on it."""
@@ -301,6 +353,7 @@ class Simulation:
         if self.case.time.dt is not None:
             return self.case.time.dt
         dt = self.stable_dt(max_speed)
+        self.check_dt_floor(dt, max_speed)
         remaining = self.case.time.end - self.time
         if dt >= remaining * (1 - 1e-12):
             return remaining
@@ -407,10 +460,17 @@ class Simulation:
         self.checkpoints.start()
         n_fixed = self.n_fixed_steps()
         fault = _injected_fault()
+        self._stepping = True
         while not self.finished():
-            if fault and fault == (self.comm.rank, self.step + 1):
+            if fault and fault[:2] == (self.comm.rank, self.step + 1):
+                if fault[2] == "kill":      # a rank that dies without a word
+                    os.kill(os.getpid(), signal.SIGKILL)
                 raise InjectedFault(f"fault injected at step {self.step + 1}")
-            dt = self.next_dt(self.max_speed())
+            failing_step = self.step + 1
+            try:
+                dt = self.next_dt(self.max_speed())
+            except SolverError as err:   # collective: the floor is decided from global figures
+                raise SolverError(f"{err}; {self.write_failure_snapshot(failing_step)}") from None
             with self.timers.phase("halo_exchange"):
                 if self.decomposition.needs_rebalance(len(self.particles)):
                     self.particles = self.decomposition.rebalance(self.particles)
@@ -420,8 +480,7 @@ class Simulation:
             self.neighbourhood.build(p["x"], {
                 "mass": p["mass"], "rho": p["rho"], "mu": p["mu"],
                 "row": global_rows(self.comm, len(p)),
-            })
-            failing_step = self.step + 1
+            }, ids=p["id"])
             try:
                 if self.case.flow.prescribed:
                     report = self._prescribed_step(dt, shift)
@@ -532,14 +591,26 @@ class Simulation:
                 + [f"volume_{n}" for n in names] + [f"area_{n}" for n in names])
 
     def _prescribed_velocity(self, x: np.ndarray, t: float) -> np.ndarray:
-        if len(x) == 0:
-            return np.zeros((0, self.dim))
-        return np.stack([evaluate(e, x, t) for e in self.case.flow.velocity], axis=1)
+        """Collective: flow.velocity at (x, t).  NaN/inf on any rank stops every rank: a
+        CaseError before the run starts, a SolverError naming the step once it runs."""
+        v, message = np.zeros((len(x), self.dim)), None
+        if len(x):
+            try:
+                v = np.stack([evaluate(e, x, t) for e in self.case.flow.velocity], axis=1)
+            except CaseError as err:
+                message = str(err)
+        message = first_failure(self.comm, message)
+        if message is None:
+            return v
+        if self._stepping:
+            raise SolverError(f"step {self.step + 1}: {message}")
+        raise CaseError(message)
 
     def _prescribed_step(self, dt: float, shift: float | None):
         """One RK4 step in flow.velocity, reversed (u -> -u) after step flow.reverse_at."""
         reverse_at = self.case.flow.reverse_at
         sign = -1.0 if reverse_at and self.step + 1 > reverse_at else 1.0
+        self.neighbourhood.step = self.step + 1          # for its failure messages
         return prescribed_step(self.particles, self.neighbourhood, self._prescribed_velocity,
                                self.time, dt, sign, shift, interface=self.interface,
                                wall_limits=self._shift_limits())
