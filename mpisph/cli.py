@@ -53,9 +53,13 @@ wins), e.g. -ksp_monitor, -ksp_type cg, -ksp_rtol 1e-12,
 -pc_hypre_boomeramg_strong_threshold 0.5, -log_view.
 
 exit codes: 0 done or stopped with a checkpoint, 1 internal error, 2 bad case file
-or command line, 3 numerical failure (NaN, diverging solver), 4 output error,
-5 unusable rank count.
+or command line, 3 numerical failure (NaN, diverging solver, dt below its floor,
+a particle through a wall), 4 output error (unwritable, full disk), 5 unusable rank
+count, 130 interrupted twice; under mpirun a rank killed by signal N: 128 + N.
 """
+
+INTERRUPTED = 130
+"""Exit code of a second Ctrl-C (128 + SIGINT), after which no checkpoint is written."""
 
 MPISPH_OPTIONS = ["--output", "--set", "--overwrite", "--restart", "--help", "--version"]
 
@@ -180,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         comm.Abort(err.exit_code)
     except KeyboardInterrupt:
         _print_error(f"rank {comm.rank}: interrupted")
-        comm.Abort(130)
+        comm.Abort(INTERRUPTED)
     except Exception as err:  # a bug or an unforeseen fault on this rank only
         if os.environ.get("MPISPH_DEBUG"):
             traceback.print_exc()

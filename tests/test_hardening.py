@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import datetime
+import glob
 import math
 import os
 import re
@@ -21,6 +22,7 @@ import tomllib
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import pytest
 from hypothesis.errors import InvalidArgument
 from hypothesis import HealthCheck, given, note, settings
@@ -642,6 +644,215 @@ def test_rank_killed_mid_run_ends_the_whole_job(tmp_path):
         except ProcessLookupError:
             pass
         job.wait()
+
+
+# ---------------------------------------------------------------------------
+# Every failure mode on two ranks: exit code, one line naming the cause, no traceback,
+# within a time bound, and the outputs written before the failure intact and loadable
+# ---------------------------------------------------------------------------
+
+POISEUILLE = os.path.join(REPO, "runs", "poiseuille.toml")
+FAULT_SECONDS = 30.0
+"""Time bound of one failing run on 2 ranks (measured 3-5 s; the machine is shared)."""
+TINY = ["--set", "particles.spacing=0.1", "--set", "output.every=2", "--set", "checkpoint.every=2"]
+"""10 x 10 particles, a snapshot and a checkpoint every second step."""
+ADAPTIVE_TEXT = re.sub(r"(?m)^dt = .*\n", "", VALID_TEXT)
+"""Taylor-Green with the adaptive step (time.dt unset)."""
+MPIRUN_NOISE = ("Traceback", "PETSC ERROR", "Segmentation", "core dumped")
+
+
+@dataclass
+class Failure:
+    code: int
+    error: str            # the one mpisph error line (empty for a killed rank)
+    stderr: str
+    outdir: str
+    seconds: float
+
+
+def fail_on_two_ranks(tmp_path, *args, case: str = CASE, env: dict | None = None,
+                      outdir=None) -> Failure:
+    """Run ``mpirun -n 2 python -m mpisph CASE -o OUT ARGS`` that must fail; check the
+    time bound and that it ends with at most one mpisph error line and no crash report."""
+    outdir = str(outdir or tmp_path / "out")
+    started = time.monotonic()
+    result = run_mpirun(2, case, "-o", outdir, *args, env=env, timeout=2 * FAULT_SECONDS)
+    seconds = time.monotonic() - started
+    assert seconds < FAULT_SECONDS, f"{seconds:.1f} s\n{result.stderr}"
+    assert result.returncode != 0, result.stderr
+    errors = error_lines(result.stderr)
+    assert len(errors) <= 1, result.stderr
+    assert not any(word in result.stderr for word in MPIRUN_NOISE), result.stderr
+    mine = [line for line in result.stderr.splitlines() if line.startswith("mpisph:")]
+    assert all(line in errors or line.startswith("mpisph: warning: ") for line in mine), mine
+    return Failure(result.returncode, errors[0] if errors else "", result.stderr, outdir, seconds)
+
+
+def failed_step(failure: Failure, code: int, pattern: str) -> int:
+    """The step the one error line names; the line must match ``pattern`` (a regex whose
+    group 'step' is the step) and the exit code must be ``code``."""
+    assert failure.code == code, failure.stderr
+    match = re.search(pattern, failure.error)
+    assert match, failure.error
+    return int(match.group("step"))
+
+
+def assert_outputs_intact(outdir: str, before: int, particles: int = 100,
+                          failure_snapshot: bool = True) -> None:
+    """Every snapshot and checkpoint of a step < ``before`` loads with its step and all
+    particles; no temporary file is left; the newest checkpoint is the last one due
+    (every second step) and a restart could open it."""
+    from mpisph import checkpoint
+    from mpisph.io import read_snapshot
+    from conftest import COMM
+    snapshots = sorted(glob.glob(os.path.join(outdir, "snapshots", "step_*.h5")))
+    steps = [int(re.search(r"step_(\d+)", p).group(1)) for p in snapshots]
+    assert steps == list(range(0, before, 2)), steps
+    for path, step in zip(snapshots, steps):
+        snap = read_snapshot(path)
+        assert snap["attrs"]["step"] == step and sorted(snap["id"]) == list(range(particles))
+    assert not glob.glob(os.path.join(outdir, "*", "*.tmp")), os.listdir(outdir)
+    saved = checkpoint.list_checkpoints(outdir)
+    due = [s for s in range(2, before, 2)][-2:]          # checkpoint.keep = 2 (default)
+    assert [s for s, _ in saved] == due, saved
+    if saved:
+        newest = checkpoint.Checkpoint.open(COMM, saved[-1][1])
+        assert newest.step == due[-1] and newest.attrs["n_global"] == particles
+    failures = glob.glob(os.path.join(outdir, "snapshots", "failure_step_*.h5"))
+    if failure_snapshot:
+        assert failures == [os.path.join(outdir, "snapshots", f"failure_step_{before:07d}.h5")]
+        snap = read_snapshot(failures[0])
+        assert snap["attrs"]["step"] == before and len(snap["id"]) == particles
+    else:
+        assert failures == []
+
+
+def adaptive_case(tmp_path) -> str:
+    path = tmp_path / "adaptive.toml"
+    path.write_text(ADAPTIVE_TEXT)
+    return str(path)
+
+
+@pytest.mark.serial
+def test_two_ranks_a_time_step_far_too_large_stops_at_its_step(tmp_path):
+    failure = fail_on_two_ranks(tmp_path, *TINY, "--set", "time.dt=0.05")
+    step = failed_step(failure, 3, r"at step (?P<step>\d+): KSP cg DIVERGED_\w+ \(-\d+\) after "
+                                   r"\d+ iterations .*; state written to \S+failure_step_\d+\.h5$")
+    assert step > 2                      # it ran a while: there is something to keep
+    assert_outputs_intact(failure.outdir, step)
+
+
+@pytest.mark.serial
+def test_two_ranks_the_ksp_iteration_limit_stops_the_run(tmp_path):
+    failure = fail_on_two_ranks(tmp_path, *TINY, "--set", "solver.max_it=1",
+                                "--set", "solver.rtol=1e-12")
+    step = failed_step(failure, 3, r"pressure solve failed at step (?P<step>1): KSP cg "
+                                   r"DIVERGED_MAX_IT \(-3\) after 1 iterations")
+    assert_outputs_intact(failure.outdir, step)
+
+
+@pytest.mark.serial
+def test_two_ranks_an_adaptive_step_below_its_floor_names_the_fastest_particle(tmp_path):
+    # a uniform stream along x accelerating as exp(30 t), fastest where sin(2 pi y) = 1:
+    # the CFL step 0.25 h / v falls below 0.01 once v > 2.5, at step 3
+    failure = fail_on_two_ranks(tmp_path, *TINY, "--set", "checkpoint.every=1",
+                                "--set", "time.dt_min=0.01", "--set", "flow.prescribed=true",
+                                "--set", 'flow.velocity=["exp(30*t)*(1 + 0.5*sin(2*pi*y))", "0"]',
+                                case=adaptive_case(tmp_path))
+    match = re.fullmatch(r"mpisph: error: step (?P<step>3) \(t = [\d.]+\): the time step "
+                         r"(?P<dt>[\d.e-]+) is below its floor 0\.01 \(time\.dt_min\), set by "
+                         r"the CFL limit: particle id (?P<id>\d+) at \((?P<x>[\d.e-]+), "
+                         r"(?P<y>[\d.e-]+)\) moves at (?P<speed>[\d.]+); state written to "
+                         r"\S+failure_step_0000003\.h5", failure.error)
+    assert match and failure.code == 3, failure.error
+    assert float(match["dt"]) == pytest.approx(0.25 * 0.1 / float(match["speed"]), rel=1e-3)
+    assert 2.5 < float(match["speed"]) and abs(float(match["y"]) - 0.25) < 0.06  # sin(2 pi y) ~ 1
+    from mpisph.io import read_snapshot
+    snap = read_snapshot(os.path.join(failure.outdir, "snapshots", "failure_step_0000003.h5"))
+    speed = np.linalg.norm(snap["v"], axis=1)
+    assert speed[list(snap["id"]).index(int(match["id"]))] == pytest.approx(speed.max())
+    from mpisph import checkpoint
+    assert [s for s, _ in checkpoint.list_checkpoints(failure.outdir)] == [1, 2]
+
+
+@pytest.mark.serial
+def test_two_ranks_nan_from_a_case_expression_mid_run_names_step_key_and_place(tmp_path):
+    # finite until t = 0.0126, between steps 5 and 6 (dt = 0.0025): NaN at step 6
+    failure = fail_on_two_ranks(tmp_path, *TINY, "--set", "flow.prescribed=true",
+                                "--set", 'flow.velocity=["sqrt(0.0126 - t)", "0"]')
+    step = failed_step(failure, 3, r"^mpisph: error: step (?P<step>6): --set: flow\.velocity\[0\]: "
+                                   r"evaluates to NaN/inf at \(x, y\) = \([\d.e-]+, [\d.e-]+\), "
+                                   r"t = 0\.01\d+; state written to")
+    assert_outputs_intact(failure.outdir, step)
+
+
+@pytest.mark.serial
+def test_two_ranks_nan_initial_expression_is_refused_before_any_output(tmp_path):
+    failure = fail_on_two_ranks(tmp_path, *TINY, "--set", 'initial.pressure="log(x - 0.5)"')
+    assert failure.code == 2
+    assert re.fullmatch(r"mpisph: error: \S+/taylor_green\.toml: --set: initial\.pressure: evaluates to NaN/inf at "
+                        r"\(x, y\) = \([\d.e-]+, [\d.e-]+\)", failure.error), failure.error
+    assert not os.path.exists(failure.outdir)
+
+
+@pytest.mark.serial
+def test_two_ranks_a_particle_through_a_wall_names_it(tmp_path):
+    # no-slip plates at y = 0 and 1; the fluid is carried down at speed 1, unshifted:
+    # the lowest row (y = 0.05) crosses y = 0 during step 5 (dt = 0.012), to y = -0.01
+    failure = fail_on_two_ranks(tmp_path, *TINY, "--set", "domain.upper=[1.0, 1.0]",
+                                "--set", "time.dt=0.012", "--set", "shifting.enabled=false",
+                                "--set", "flow.prescribed=true", "--set", 'flow.velocity=["0", "-1"]',
+                                case=POISEUILLE)
+    step = failed_step(failure, 3, r"^mpisph: error: particle id (?P<id>\d+) left the box through "
+                                   r"a wall at step (?P<step>5) \(t = 0\.06\): at \(0\.\d+, "
+                                   r"-0\.01\d*\); state written to")
+    ident = int(re.search(r"particle id (\d+)", failure.error).group(1))
+    assert ident % 10 == 0               # the row nearest the wall (ids run along y fastest)
+    assert_outputs_intact(failure.outdir, step)
+
+
+@pytest.mark.serial
+def test_two_ranks_a_rank_that_raises_ends_the_job_naming_it(tmp_path):
+    failure = fail_on_two_ranks(tmp_path, *TINY, env={"MPISPH_INJECT_FAULT": "1:5"})
+    assert failure.code == 1
+    assert failure.error == ("mpisph: error: rank 1: internal error: InjectedFault: fault "
+                             "injected at step 5 (set MPISPH_DEBUG=1 for the traceback)")
+    assert_outputs_intact(failure.outdir, 5, failure_snapshot=False)
+
+
+@pytest.mark.serial
+def test_two_ranks_a_rank_killed_ends_the_job_with_128_plus_the_signal(tmp_path):
+    failure = fail_on_two_ranks(tmp_path, *TINY, env={"MPISPH_INJECT_FAULT": "1:5:kill"})
+    assert failure.code == 128 + signal.SIGKILL, failure.stderr
+    assert failure.error == ""           # the rank says nothing; mpirun names it
+    assert re.search(r"process rank 1 .* exited on signal 9 \(Killed\)", failure.stderr), \
+        failure.stderr
+    assert_outputs_intact(failure.outdir, 5, failure_snapshot=False)
+
+
+@pytest.mark.serial
+def test_two_ranks_an_unwritable_output_directory_exits_4_before_any_work(tmp_path):
+    regular = tmp_path / "file"
+    regular.write_text("not a directory\n")
+    failure = fail_on_two_ranks(tmp_path, *TINY, outdir=regular / "out")
+    assert failure.code == 4
+    assert re.fullmatch(rf"mpisph: error: {re.escape(str(regular))}/out: cannot use as output "
+                        r"directory: Not a directory", failure.error), failure.error
+    assert regular.read_text() == "not a directory\n"
+
+
+@pytest.mark.serial
+def test_two_ranks_a_full_disk_at_a_snapshot_exits_4_and_keeps_the_earlier_outputs(tmp_path):
+    # the snapshot of step 4 goes to a .tmp name that is /dev/full (ENOSPC on write):
+    # found on rank 0 before the collective HDF5 open, which would crash at exit
+    outdir = tmp_path / "out"
+    (outdir / "snapshots").mkdir(parents=True)
+    (outdir / "snapshots" / "step_0000004.h5.tmp").symlink_to("/dev/full")
+    failure = fail_on_two_ranks(tmp_path, *TINY)
+    assert failure.code == 4
+    assert failure.error == (f"mpisph: error: {outdir}/snapshots/step_0000004.h5: cannot write "
+                             "snapshot: No space left on device")
+    assert_outputs_intact(str(outdir), 4, failure_snapshot=False)
 
 
 # ---------------------------------------------------------------------------
