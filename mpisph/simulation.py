@@ -150,6 +150,7 @@ class Simulation:
                  restart: checkpoint.Checkpoint | None = None,
                  stop: checkpoint.StopRequest | None = None):
         self.comm = comm
+        self.fault = _injected_fault()   # MPISPH_INJECT_FAULT, checked before any output
         # restart: continue from this checkpoint; stop: the flag the signal handlers set
         self.restart = restart
         self.checkpoints = checkpoint.Schedule(comm, case, outdir, stop, restart)
@@ -459,7 +460,7 @@ class Simulation:
                                             **self._interface_diagnostics(0)})
         self.checkpoints.start()
         n_fixed = self.n_fixed_steps()
-        fault = _injected_fault()
+        fault = self.fault
         self._stepping = True
         while not self.finished():
             if fault and fault[:2] == (self.comm.rank, self.step + 1):

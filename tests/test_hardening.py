@@ -855,6 +855,46 @@ def test_two_ranks_a_full_disk_at_a_snapshot_exits_4_and_keeps_the_earlier_outpu
     assert_outputs_intact(str(outdir), 4, failure_snapshot=False)
 
 
+def test_the_default_dt_floor_is_a_millionth_of_the_first_step(comm, mpi_tmp_path):
+    """In-process on every rank count: a particle flung to 1e7 collapses the CFL step below
+    1e-6 of the first one; every rank raises the same line, naming that particle."""
+    import io as textio
+    from conftest import PETSc
+    from mpisph.errors import SolverError
+    from mpisph.simulation import Simulation
+    case = parse_case(ADAPTIVE_TEXT, SOURCE, ["particles.spacing=0.1"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=textio.StringIO()) as sim:
+        first = sim.next_dt(sim.max_speed())
+        assert first == pytest.approx(0.25 * 0.1 / sim.max_speed())
+        mine = np.flatnonzero(sim.particles["id"] == 37)
+        sim.particles["v"][mine] = [1e7, 0.0]
+        with pytest.raises(SolverError) as info:
+            sim.next_dt(sim.max_speed())
+    message = str(info.value)
+    assert comm.allgather(message) == [message] * comm.size
+    floor = f"{1e-6 * first:.4g}"
+    assert re.fullmatch(rf"step 1 \(t = 0\): the time step 2\.5e-09 is below its floor {floor} "
+                        rf"\(1e-06 x the first step {first:.4g}\), set by the CFL limit: particle "
+                        r"id 37 at \(0\.3, 0\.7\) moves at 1e\+07", message), message
+
+
+@pytest.mark.serial
+def test_a_fixed_dt_below_the_floor_is_a_case_error():
+    message = refusal(VALID_TEXT, ("time.dt_min=0.01",))
+    assert message.endswith("'time.dt' = 0.0025 is below time.dt_min = 0.01"), message
+    assert outcome(VALID_TEXT, ("time.dt_min=0.001",)) is None
+
+
+@pytest.mark.serial
+def test_an_unknown_fault_injection_mode_is_refused(tmp_path):
+    result = run_mpisph(CASE, "-o", str(tmp_path / "out"), *TINY,
+                        env={"MPISPH_INJECT_FAULT": "0:2:explode"})
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.splitlines() == ["mpisph: error: MPISPH_INJECT_FAULT=0:2:explode: the "
+                                          "mode must be 'raise' or 'kill'"]
+    assert not (tmp_path / "out").exists()
+
+
 # ---------------------------------------------------------------------------
 # The memory guard
 # ---------------------------------------------------------------------------
