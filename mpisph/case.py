@@ -443,17 +443,17 @@ SCHEMA: dict[str, Section] = {
             "dt": Key("float", "fixed time step (<= end); unset: from the CFL, viscous and "
                       "force limits", default=None, range=POSITIVE, fixed=True,
                       default_doc="unset"),
-            "dt_min": Key("float", "floor of the adaptive step: a step below it stops the run "
-                          "(exit 3) naming the limit and the particle that set it",
-                          default=None, range=POSITIVE,
-                          default_doc=f"unset: {DT_FLOOR_FRACTION:g} × the first adaptive step "
-                                      "(after a restart: the first step after it)"),
             "cfl": Key("float", "CFL factor of the adaptive step", default=0.25,
                        range=UNIT_INTERVAL),
             "viscous_factor": Key("float", "viscous factor of the adaptive step", default=0.125,
                                   range=UNIT_INTERVAL),
             "force_factor": Key("float", "body-force factor of the adaptive step", default=0.25,
                                 range=UNIT_INTERVAL),
+            "dt_min": Key("float", "floor of the adaptive step: a step below it stops the run "
+                          "(exit 3) naming the limit and the particle that set it",
+                          default=None, range=POSITIVE,
+                          default_doc=f"unset: {DT_FLOOR_FRACTION:g} × the first adaptive step "
+                                      "(after a restart: the first step after it)"),
             "max_steps": Key("int", "stop after this many steps (0: no limit)", default=0,
                              range=NON_NEGATIVE),
             "steady_tolerance": Key("float", "stop before time.end once the relative change of "
