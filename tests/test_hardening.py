@@ -740,6 +740,11 @@ def test_two_ranks_a_time_step_far_too_large_stops_at_its_step(tmp_path):
                                    r"\d+ iterations .*; state written to \S+failure_step_\d+\.h5$")
     assert step > 2                      # it ran a while: there is something to keep
     assert_outputs_intact(failure.outdir, step)
+    # warned once (rank 0), with the figures: CFL 0.25 h / v_max, h = 0.1, v_max = sin(0.4 pi)
+    warnings = [line for line in failure.stderr.splitlines() if line.startswith("mpisph: warning")]
+    limit = 0.25 * 0.1 / math.sin(0.4 * math.pi)
+    assert warnings == [f"mpisph: warning: time.dt = 0.05 exceeds the CFL/viscous/force limit "
+                        f"{limit:.4g} (METHOD.md §4); the run may be inaccurate or unstable"]
 
 
 @pytest.mark.serial
@@ -876,6 +881,26 @@ def test_the_default_dt_floor_is_a_millionth_of_the_first_step(comm, mpi_tmp_pat
     assert re.fullmatch(rf"step 1 \(t = 0\): the time step 2\.5e-09 is below its floor {floor} "
                         rf"\(1e-06 x the first step {first:.4g}\), set by the CFL limit: particle "
                         r"id 37 at \(0\.3, 0\.7\) moves at 1e\+07", message), message
+
+
+def test_growing_ksp_iterations_are_warned_once_on_rank_0(comm, mpi_tmp_path, capsys):
+    import io as textio
+    from conftest import PETSc
+    from mpisph.simulation import Simulation
+    case = parse_case(VALID_TEXT, SOURCE, ["particles.spacing=0.1"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=textio.StringIO()) as sim:
+        sim.ksp_iterations = [5] * 20
+        sim.step = 21
+        capsys.readouterr()
+        sim.warn_ksp_growth(10)              # at most 10 iterations: never a warning
+        sim.ksp_iterations.append(10)
+        assert capsys.readouterr().err == ""
+        sim.warn_ksp_growth(11)              # more than twice the first steps' median
+        sim.warn_ksp_growth(40)
+    err = capsys.readouterr().err
+    expected = ("mpisph: warning: step 21: the pressure solve took 11 KSP iterations, against 5 "
+                "in the first steps: the particle distribution or the time step may be degrading\n")
+    assert err == (expected if comm.rank == 0 else "")
 
 
 @pytest.mark.serial
