@@ -1,7 +1,9 @@
 """Hardening (issue #9): whatever the case file says, the run ends with one line and the
 documented exit code -- broken and random case files (property-based, mutations of
 runs/taylor_green.toml), a time step far too large, an unwritable output directory, a
-rank killed mid-run -- and the memory guard refuses a case before allocating it.
+rank killed mid-run -- and the memory guard refuses a case before allocating it.  Every
+failure mode also runs as a real ``mpirun -n 2`` job (``test_two_ranks_*``) that must end
+within FAULT_SECONDS with its exit code and one line, the earlier outputs loadable.
 
 Example counts come from the Hypothesis profile (tests/conftest.py): "ci" (default)
 is derandomized and bounded; MPISPH_HYPOTHESIS_PROFILE=nightly runs many more.
