@@ -511,8 +511,12 @@ SCHEMA: dict[str, Section] = {
             "kind": Key("str", "a named benchmark whose metrics go into summary.json: "
                         "\"poiseuille\" (profile error vs the Morris et al. 1997 series; "
                         "plates normal to y, force along x), \"lid_driven_cavity\" (centreline "
-                        "velocities vs analytic.reference)", default=None,
-                        choices=("poiseuille", "lid_driven_cavity", "hydrostatic"), default_doc="unset"),
+                        "velocities vs analytic.reference), \"hydrostatic\" (the largest speed "
+                        "over the run / sqrt(|F| H); pressure errors from analytic.pressure), "
+                        "\"two_layer_poiseuille\" (profile error vs the steady two-layer "
+                        "solution; plates normal to y, force along x, phase 0 below)", default=None,
+                        choices=("poiseuille", "lid_driven_cavity", "hydrostatic",
+                                 "two_layer_poiseuille"), default_doc="unset"),
             "reference": Key("str", "reference data file of the benchmark, relative to the "
                              "case file (lid_driven_cavity: columns of Ghia et al. 1982)",
                              default=None, default_doc="unset"),

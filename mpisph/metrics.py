@@ -84,6 +84,37 @@ def poiseuille_errors(comm, x: np.ndarray, v: np.ndarray, t: float, force: float
     }
 
 
+def two_layer_poiseuille_velocity(y: np.ndarray, force: float, width: float, interface: float,
+                                  mu: tuple[float, float], rho: tuple[float, float]) -> np.ndarray:
+    """Steady flow of two layers between no-slip plates at y = 0 and y = width, the
+    lower layer (y < interface = a) of viscosity mu[0] and density rho[0], driven by a
+    body force F per unit mass along the plates:
+
+    mu_k u_k'' = -rho_k F,  u_1(0) = u_2(L) = 0,  u_1(a) = u_2(a),  mu_1 u_1'(a) = mu_2 u_2'(a),
+    u_1 = -rho_1 F y^2 / (2 mu_1) + A_1 y,  u_2 = -rho_2 F (y - L)^2 / (2 mu_2) + A_2 (y - L).
+    """
+    (mu1, mu2), (rho1, rho2), a, L, F = mu, rho, interface, width, force
+    # continuity and the stress balance at y = a, linear in (A_1, A_2)
+    matrix = np.array([[a, -(a - L)], [mu1, -mu2]])
+    rhs = np.array([rho1 * F * a ** 2 / (2 * mu1) - rho2 * F * (a - L) ** 2 / (2 * mu2),
+                    rho1 * F * a - rho2 * F * (a - L)])
+    A1, A2 = np.linalg.solve(matrix, rhs)
+    y = np.asarray(y, dtype=np.float64)
+    lower = -rho1 * F * y ** 2 / (2 * mu1) + A1 * y
+    upper = -rho2 * F * (y - L) ** 2 / (2 * mu2) + A2 * (y - L)
+    return np.where(y < a, lower, upper)
+
+
+def profile_errors(comm, x: np.ndarray, v: np.ndarray, exact: np.ndarray, prefix: str) -> dict[str, float]:
+    """Relative L2 error of u = v[:, 0] against ``exact`` (per particle) and the largest
+    transverse speed over the largest exact speed (collective)."""
+    error2, exact2 = global_sum(comm, [np.sum((v[:, 0] - exact) ** 2), np.sum(exact ** 2)])
+    peak = global_max(comm, float(np.max(np.abs(exact), initial=0.0)))
+    transverse = global_max(comm, float(np.max(np.abs(v[:, 1:]), initial=0.0)))
+    return {f"{prefix}_l2_error": float(np.sqrt(error2 / exact2)) if exact2 > 0 else float("nan"),
+            f"{prefix}_max_transverse_velocity": transverse / peak if peak > 0 else float("nan")}
+
+
 def shepard_interpolate(comm, points: np.ndarray, x: np.ndarray, values: np.ndarray,
                         volume: np.ndarray, h: float) -> np.ndarray:
     """SPH Shepard interpolation f(p) = sum_j V_j f_j W(p - x_j) / sum_j V_j W(p - x_j)

@@ -768,8 +768,40 @@ def _hydrostatic_metrics(sim: "Simulation") -> dict:
     return {"max_speed_over_run": sim.peak_speed, "max_speed_over_run_relative": sim.peak_speed / scale}
 
 
+def _two_layer_poiseuille_metrics(sim: "Simulation") -> dict:
+    """Two layers between plates normal to y, force along x: the profile error against
+    metrics.two_layer_poiseuille_velocity, the interface height where the initial level
+    set crosses zero on the channel's mid-line x = const."""
+    case, box = sim.case, sim.box
+    if not two_phase.has_interface(case):
+        raise CaseError(f"{case.path}: analytic.kind = \"two_layer_poiseuille\" needs two "
+                        "phases and interface.level_set")
+    y = np.linspace(box.lower[1], box.upper[1], 100001)
+    line = np.zeros((len(y), sim.dim))
+    line[:] = box.lower + 0.5 * box.length
+    line[:, 1] = y
+    phi = two_phase.initial_level_set(case, line)
+    crossing = np.flatnonzero(np.diff(phi < 0))
+    if len(crossing) != 1 or phi[0] >= 0:
+        raise CaseError(f"{case.path}: analytic.kind = \"two_layer_poiseuille\" needs the "
+                        "first phase below one flat interface (phi < 0 at the lower plate)")
+    k = int(crossing[0])
+    height = float(y[k] - phi[k] * (y[k + 1] - y[k]) / (phi[k + 1] - phi[k])) - box.lower[1]
+    lower, upper = case.phases
+    exact = metrics.two_layer_poiseuille_velocity(
+        sim.particles["x"][:, 1] - box.lower[1], float(sim.body_force[0]), float(box.length[1]),
+        height, (lower.viscosity, upper.viscosity), (lower.density, upper.density))
+    out = metrics.profile_errors(sim.comm, sim.particles["x"], sim.particles["v"], exact,
+                                 "two_layer_poiseuille")
+    out["interface_height"] = height
+    out["steady_relative_change"] = sim.steady_change
+    out["steady"] = bool(sim.steady)
+    return out
+
+
 BENCHMARKS = {"poiseuille": _poiseuille_metrics, "lid_driven_cavity": _cavity_metrics,
-              "hydrostatic": _hydrostatic_metrics}
+              "hydrostatic": _hydrostatic_metrics,
+              "two_layer_poiseuille": _two_layer_poiseuille_metrics}
 """analytic.kind -> the function of the Simulation giving its summary metrics (collective)."""
 
 
