@@ -514,12 +514,21 @@ SCHEMA: dict[str, Section] = {
                         "velocities vs analytic.reference), \"hydrostatic\" (the largest speed "
                         "over the run / sqrt(|F| H); pressure errors from analytic.pressure), "
                         "\"two_layer_poiseuille\" (profile error vs the steady two-layer "
-                        "solution; plates normal to y, force along x, phase 0 below)", default=None,
+                        "solution; plates normal to y, force along x, phase 0 below), "
+                        "\"rayleigh_taylor\" (bubble and spike tips over time, the growth "
+                        "rate of the fundamental mode, per-phase area errors; gravity along "
+                        "the last axis)", default=None,
                         choices=("poiseuille", "lid_driven_cavity", "hydrostatic",
-                                 "two_layer_poiseuille"), default_doc="unset"),
+                                 "two_layer_poiseuille", "rayleigh_taylor"), default_doc="unset"),
             "reference": Key("str", "reference data file of the benchmark, relative to the "
                              "case file (lid_driven_cavity: columns of Ghia et al. 1982)",
                              default=None, default_doc="unset"),
+            "growth_fit_start": Key("float", "rayleigh_taylor: the fundamental mode's growth "
+                                    "rate is fitted (amplitude = c sinh(n t)) from this time ...",
+                                    default=None, range=NON_NEGATIVE, default_doc="unset (no fit)"),
+            "growth_fit_end": Key("float", "... to this time, and compared with linear theory "
+                                  "(instability.linear_growth_rate)", default=None,
+                                  range=NON_NEGATIVE, default_doc="unset"),
         },
         optional=True),
 }

@@ -379,6 +379,8 @@ def simulation_state(sim, dt: float) -> tuple[dict, dict, dict]:
         "history/kinetic_energy": np.asarray(sim.history_ke, dtype=np.float64),
         "history/ksp_iterations": np.asarray(sim.ksp_iterations, dtype=np.int64),
         "case_text": np.frombuffer(sim.case.text.encode(), dtype=np.uint8),
+        "history/probe": (np.asarray(sim.history_probe, dtype=np.float64)
+                          if getattr(sim, "history_probe", None) else np.zeros((0, 4))),
     }
     volumes = getattr(sim, "history_volume", [])
     areas = getattr(sim, "history_area", [])
@@ -538,6 +540,8 @@ class Checkpoint:
         sim.phase_changes_total = int(a["phase_changes_total"])
         sim.neighbourhood.rebuilds = int(a["neighbour_rebuilds"])
         sim.peak_speed = float(a.get("peak_speed", 0.0))
+        if "history/probe" in d:
+            sim.history_probe = [np.array(row) for row in d["history/probe"]]
         if hasattr(sim, "steady"):
             sim.steady = bool(a["steady"])
         if a.get("steady_change") is not None:

@@ -2,7 +2,9 @@
 
 Writes ``OUTDIR/figures/particles.png`` (up to five snapshots; phases coloured in a
 two-phase run, speed otherwise) and ``OUTDIR/figures/history.png`` (kinetic energy,
-and for each phase V_n = V/V_0 of eq. (24) beside the geometric area A/A_0).
+and for each phase V_n = V/V_0 of eq. (24) beside the geometric area A/A_0); for a
+Rayleigh-Taylor run ``rayleigh_taylor.png`` (phases at t = 1, 3, 5 and the tips over
+time), and for a case with ``analytic.pressure`` ``pressure.png`` (p against height).
 Needs matplotlib (Debian's python3-matplotlib).
 """
 from __future__ import annotations
@@ -91,6 +93,88 @@ def history_figure(outdir: str, path: str) -> None:
     plt.close(fig)
 
 
+def _run_case(outdir: str):
+    """The case of a run, rebuilt from the text and overrides summary.json records."""
+    import json
+    from .case import parse_case
+    with open(os.path.join(outdir, "summary.json")) as f:
+        run = json.load(f)["run"]
+    return parse_case(run["case_text"], run.get("case_path") or "<case>", run.get("case_overrides") or ())
+
+
+def snapshots_near(outdir: str, times) -> list[dict]:
+    """The snapshot closest in time to each of ``times`` (in order, without repeats)."""
+    paths = sorted(glob.glob(os.path.join(outdir, "snapshots", "step_*.h5")))
+    snaps = [read_snapshot(p) for p in paths]
+    picks = []
+    for t in times:
+        best = min(range(len(snaps)), key=lambda k: abs(snaps[k]["attrs"]["time"] - t))
+        if best not in picks:
+            picks.append(best)
+    return [snaps[k] for k in picks]
+
+
+def rayleigh_taylor_figure(outdir: str, path: str) -> None:
+    """The phases at the snapshots nearest t = 1, 3, 5 and the bubble and spike tips
+    (diagnostics.csv) over time."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = read_diagnostics(outdir)
+    snaps = snapshots_near(outdir, (1.0, 3.0, 5.0))
+    fig, axes = plt.subplots(1, len(snaps) + 1, figsize=(2.4 * len(snaps) + 4.5, 4.4),
+                             gridspec_kw={"width_ratios": [1] * len(snaps) + [2.2]})
+    for ax, snap in zip(axes, snaps):
+        x = snap["x"]
+        for p in np.unique(snap["phase"])[::-1]:
+            sel = snap["phase"] == p
+            ax.scatter(x[sel, 0], x[sel, 1], s=max(0.3, 1.2e4 / len(x)), linewidths=0,
+                       c=PHASE_COLOURS[int(p) % 4])
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(f"t = {snap['attrs']['time']:.2f}", fontsize=9)
+    ax = axes[-1]
+    keep = np.isfinite(d["bubble_tip"])
+    ax.plot(d["time"][keep], d["bubble_tip"][keep], label="bubble tip (highest light particle)")
+    ax.plot(d["time"][keep], d["spike_tip"][keep], label="spike tip (lowest heavy particle)")
+    ax.set_xlabel("t")
+    ax.set_ylabel("y")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def pressure_profile_figure(outdir: str, path: str) -> None:
+    """The last snapshot's pressure against the height, beside analytic.pressure (both
+    with the mean removed: the PPE fixes p up to a constant)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from .simulation import evaluate
+
+    case = _run_case(outdir)
+    snap = read_snapshot(sorted(glob.glob(os.path.join(outdir, "snapshots", "step_*.h5")))[-1])
+    x, p = snap["x"], snap["p"]
+    volume = snap["mass"] / snap["rho"]
+    exact = evaluate(case.analytic.pressure, x, snap["attrs"]["time"])
+    mean = lambda f: np.sum(volume * f) / np.sum(volume)
+    up = x.shape[1] - 1
+    order = np.argsort(x[:, up])
+    fig, ax = plt.subplots(figsize=(4.5, 4.2))
+    ax.plot(p - mean(p), x[:, up], ".", ms=2, label="mpisph particles")
+    ax.plot((exact - mean(exact))[order], x[order, up], "k-", lw=1, label="analytic.pressure")
+    ax.set_xlabel("p - mean(p)")
+    ax.set_ylabel("height")
+    ax.set_title(f"{case.name}, t = {snap['attrs']['time']:.3g}", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1 or argv[0].startswith("-"):
@@ -105,7 +189,16 @@ def main(argv: list[str] | None = None) -> int:
     os.makedirs(figures, exist_ok=True)
     particles_figure(outdir, os.path.join(figures, "particles.png"))
     history_figure(outdir, os.path.join(figures, "history.png"))
-    print(f"figures: {figures}/particles.png, {figures}/history.png")
+    written = [f"{figures}/particles.png", f"{figures}/history.png"]
+    if "bubble_tip" in read_diagnostics(outdir):
+        rayleigh_taylor_figure(outdir, os.path.join(figures, "rayleigh_taylor.png"))
+        written.append(f"{figures}/rayleigh_taylor.png")
+    if os.path.exists(os.path.join(outdir, "summary.json")):
+        case = _run_case(outdir)
+        if case.analytic is not None and case.analytic.pressure is not None:
+            pressure_profile_figure(outdir, os.path.join(figures, "pressure.png"))
+            written.append(f"{figures}/pressure.png")
+    print("figures: " + ", ".join(written))
     return 0
 
 

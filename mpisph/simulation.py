@@ -16,6 +16,7 @@ import time as wallclock
 import numpy as np
 
 from . import checkpoint
+from . import instability
 from . import interface as two_phase
 from . import io
 from . import metrics
@@ -180,6 +181,7 @@ class Simulation:
         self.steady = False          # time.steady_tolerance reached
         self.steady_change = float("nan")
         self.peak_speed = 0.0        # max over the run of the largest particle speed
+        self.history_probe: list[np.ndarray] = []   # rows of instability.PROBE_COLUMNS
         self.history_time: list[float] = []
         self.history_ke: list[float] = []
         self.ksp_iterations: list[int] = []
@@ -466,11 +468,12 @@ class Simulation:
             self.history_time.append(self.time)
             self.history_ke.append(self.kinetic_energy())
             self.peak_speed = self.max_speed()
+            probe_row = self._record_probe()
             if self.interface is not None:
                 self.diagnostics.write_row({"step": 0, "time": self.time,
-                                            "max_speed": self.max_speed(),
+                                            "max_speed": self.peak_speed,
                                             "kinetic_energy": self.history_ke[-1],
-                                            **self._interface_diagnostics(0)})
+                                            **self._interface_diagnostics(0), **probe_row})
         self.checkpoints.start()
         n_fixed = self.n_fixed_steps()
         fault = self.fault
@@ -517,13 +520,14 @@ class Simulation:
             self.history_ke.append(ke)
             speed = self.max_speed()
             self.peak_speed = max(self.peak_speed, speed)
+            probe_row = self._record_probe()
             with self.timers.phase("output"):
                 self.diagnostics.write_row({
                     "step": self.step, "time": self.time, "dt": dt,
                     "ksp_iterations": report.ksp_iterations, "max_speed": speed,
                     "kinetic_energy": ke, "max_shift": report.max_shift,
                     "neighbour_rebuilds": self.neighbourhood.rebuilds,
-                    **interface_row,
+                    **interface_row, **probe_row,
                 })
             self.timers.mark_step()   # the step's work is done; its snapshot follows
             every = self.case.output.every
@@ -603,9 +607,30 @@ class Simulation:
         self.phase_counts = model.initial_counts.copy()
         return model
 
+    def _probing(self) -> bool:
+        analytic = self.case.analytic
+        return analytic is not None and analytic.kind == "rayleigh_taylor"
+
+    def _record_probe(self) -> dict:
+        """Collective: append this step's instability.probe row (Rayleigh-Taylor cases);
+        returns its columns for diagnostics.csv ({} otherwise)."""
+        if not self._probing() or self.interface is None:
+            return {}
+        p = self.particles
+        light = int(np.argmin(self.interface.density))
+        row = instability.probe(self.comm, p["x"], p["v"], p["mass"] / p["rho"], p["phase"], light,
+                                self.box.lower, self.box.length, self.time)
+        self.history_probe.append(row)
+        return dict(zip(instability.PROBE_COLUMNS[1:], (float(r) for r in row[1:])))
+
     def _interface_columns(self) -> list[str]:
         if not two_phase.has_interface(self.case):
             return []
+        if self._probing():
+            return self._interface_columns_only() + list(instability.PROBE_COLUMNS[1:])
+        return self._interface_columns_only()
+
+    def _interface_columns_only(self) -> list[str]:
         names = [ph.name for ph in self.case.phases]
         return (["phase_changes"] + [f"count_{n}" for n in names]
                 + [f"volume_{n}" for n in names] + [f"area_{n}" for n in names])
@@ -799,9 +824,47 @@ def _two_layer_poiseuille_metrics(sim: "Simulation") -> dict:
     return out
 
 
+def _rayleigh_taylor_metrics(sim: "Simulation") -> dict:
+    """Tips at t = 1, 2, ... and at the end, per-phase area errors and, with
+    analytic.growth_fit_start/end, the fitted growth rate of the fundamental mode against
+    instability.linear_growth_rate (equal kinematic viscosities; A, g, k from the case)."""
+    case, box = sim.case, sim.box
+    history = np.array(sim.history_probe)
+    if sim.interface is None or not len(history):
+        raise CaseError(f"{case.path}: analytic.kind = \"rayleigh_taylor\" needs two phases "
+                        "and interface.level_set")
+    out = instability.tips_at(history, range(1, int(math.floor(sim.time + 1e-9)) + 1))
+    out["bubble_tip_final"], out["spike_tip_final"] = float(history[-1, 1]), float(history[-1, 2])
+    out["history_time"] = history[:, 0].tolist()
+    out["history_bubble_tip"] = history[:, 1].tolist()
+    out["history_spike_tip"] = history[:, 2].tolist()
+    if sim.history_area:
+        first, last = sim.history_area[0][1], sim.history_area[-1][1]
+        for k, name in enumerate(sim.interface.names):
+            out[f"area_error_{name}"] = float(abs(last[k] - first[k]) / first[k]) if first[k] else float("nan")
+    analytic = case.analytic
+    if analytic.growth_fit_start is not None and analytic.growth_fit_end is not None:
+        window = (history[:, 0] >= analytic.growth_fit_start) & (history[:, 0] <= analytic.growth_fit_end)
+        measured = instability.fit_growth_rate(history[window, 0], history[window, 3])
+        density, viscosity = sim.interface.density, sim.interface.viscosity
+        heavy, light = float(density.max()), float(density.min())
+        nu = viscosity / density
+        gravity = float(np.linalg.norm(sim.body_force))
+        wavenumber = 2.0 * math.pi / float(box.length[0])
+        depth = 0.5 * float(box.length[-1])   # the interface at mid-height
+        theory = (instability.linear_growth_rate((heavy - light) / (heavy + light), gravity,
+                                                 wavenumber, float(nu.mean()), depth)
+                  if np.allclose(nu, nu[0]) else float("nan"))
+        out["growth_rate_measured"] = measured
+        out["growth_rate_linear_theory"] = theory
+        out["growth_rate_relative_error"] = abs(measured - theory) / theory if theory else float("nan")
+    return out
+
+
 BENCHMARKS = {"poiseuille": _poiseuille_metrics, "lid_driven_cavity": _cavity_metrics,
               "hydrostatic": _hydrostatic_metrics,
-              "two_layer_poiseuille": _two_layer_poiseuille_metrics}
+              "two_layer_poiseuille": _two_layer_poiseuille_metrics,
+              "rayleigh_taylor": _rayleigh_taylor_metrics}
 """analytic.kind -> the function of the Simulation giving its summary metrics (collective)."""
 
 
