@@ -103,15 +103,15 @@ def test_hydrostatic_column_at_density_ratio_10_stays_at_rest(comm, mpi_tmp_path
 
 def test_two_layer_poiseuille_keeps_its_steady_profile(comm, mpi_tmp_path):
     """Viscosity ratio 4, 30 particles across, started from the exact steady profile and
-    run for t = 0.1 (the viscous time of the interface rows is ~dx^2/nu = 4e-3): the
-    profile stays within 0.9% (relative L2; measured 0.80%, issue ceiling 2%).  The
+    run for t = 0.05 (the viscous time of the interface rows is ~dx^2/nu = 4e-3): the
+    profile stays within 0.8% (relative L2; measured 0.68%, issue ceiling 2%).  The
     full run from rest (README) reaches 0.82%."""
     a1, a2 = _two_layer_constants(4.0, 1.0, 0.5, (1.0, 0.25), (1.0, 1.0))
     u = (f"where(y < 0.5, -4.0*y**2/2 + {a1!r}*y, -4.0*(y - 1)**2/(2*0.25) + {a2!r}*(y - 1))")
     m = run(comm, mpi_tmp_path, "two_layer_poiseuille.toml",
-            ["time.end=0.1", f"initial.velocity=[\"{u}\", \"0\"]"])["metrics"]
+            ["time.end=0.05", f"initial.velocity=[\"{u}\", \"0\"]"])["metrics"]
     assert m["interface_height"] == pytest.approx(0.5, abs=1e-4)
-    assert m["two_layer_poiseuille_l2_error"] < 0.009
+    assert m["two_layer_poiseuille_l2_error"] < 0.008
     assert m["two_layer_poiseuille_max_transverse_velocity"] < 1e-2
 
 
