@@ -746,6 +746,12 @@ register_section("consistency", Section(
                                    "the gradient and divergence (eqs. 6, 12, 13, 17): exact "
                                    "for linear fields; the Laplacians (7)-(8) are unchanged",
                                    default=False),
+        "pressure_gradient": Key("str", "(1/rho) grad p in the projection (13): "
+                                 "\"density_averaged\" = sum_j V_j 2/(rho_i + rho_j) (p_j - p_i) "
+                                 "grad W, consistent with the Laplacian (8) across a density "
+                                 "jump; \"own_density\" = (6) divided by rho_i (the same for "
+                                 "one density)", default="density_averaged",
+                                 choices=("density_averaged", "own_density")),
     }))
 
 

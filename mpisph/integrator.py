@@ -142,7 +142,8 @@ class StepReport:
 def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
                     body_force: np.ndarray, step: int,
                     shift_coefficient: float | None, interface=None,
-                    wall_limits=None, gradient_correction: bool = False) -> StepReport:
+                    wall_limits=None, gradient_correction: bool = False,
+                    own_density_gradient: bool = False) -> StepReport:
     """Advance ``state`` (a ParticleSet of owned particles) by one step of size dt.
 
     (10) x* = x^n + dt v^n
@@ -156,6 +157,9 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     ``wall_limits`` = (low, high, clearance) the shift is clipped inside the walls.
     ``gradient_correction``: the gradients and divergences (6), (12), (13), (17) use
     the Bonet & Lok (1999) corrected kernel gradients (``ops.corrected_gradients``).
+    (13) takes (1/rho) grad p in the density-averaged form (``ops.pressure_acceleration``),
+    or with ``own_density_gradient`` as (6) divided by rho_i.  A wall ghost's pressure is
+    its partner's plus rho F . (x_ghost - x) (``Neighbourhood.ghost_pressure_offset``).
     """
     x_n = state["x"]
     v_n = state["v"]
@@ -193,7 +197,11 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
 
     with timers.phase("operators"):
         # (13): project the velocity
-        v_new = v_star - dt * ops.pressure_acceleration(gc, volume, rho, nb.with_halo(p_new) + offset)
+        p_all = nb.with_halo(p_new) + offset
+        if own_density_gradient:
+            v_new = v_star - dt * ops.gradient(gc, volume, p_all) / rho[:n, None]
+        else:
+            v_new = v_star - dt * ops.pressure_acceleration(gc, volume, rho, p_all)
         # (14)
         x_new = x_n + 0.5 * dt * (v_new + v_n)
     max_shift = 0.0

@@ -505,7 +505,8 @@ class Simulation:
                     report = projection_step(p, self.neighbourhood, self.solver, dt, self.body_force,
                                              self.step + 1, shift, interface=self.interface,
                                              wall_limits=self._shift_limits(),
-                                             gradient_correction=self.case.consistency.gradient_correction)
+                                             gradient_correction=self.case.consistency.gradient_correction,
+                                             own_density_gradient=self.case.consistency.pressure_gradient == "own_density")
                 self.step += 1
                 self.time = self.step * dt if n_fixed is not None else self.time + dt
                 self.check_finite()

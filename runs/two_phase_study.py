@@ -1,0 +1,121 @@
+"""Dynamic two-phase validation (issue #7): runs every case in full and prints the
+README's tables; the figures go to docs/figures/.
+
+    .venv/bin/python runs/two_phase_study.py [--ranks N] [--out DIR]    # about 20 min on 1 rank
+
+Each run is ``mpirun -n N python -m mpisph CASE -o DIR/<label> --set ...``; its
+summary.json holds the figures and ``python -m mpisph.plot`` draws it.
+"""
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REPO = os.path.dirname(HERE)
+FIGURES = os.path.join(REPO, "docs", "figures")
+MPI_ENV = {"OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
+           "OMPI_MCA_rmaps_base_oversubscribe": "1"}
+
+
+def ratio(r):
+    return [f"phases.heavy.density={r}", f"parameters.rho_heavy={r}"]
+
+
+HYDROSTATIC = [
+    ("ratio 2", ratio(2)),
+    ("ratio 10", ratio(10)),
+    ("ratio 100", ratio(100)),
+    ("ratio 10, (6)/rho_i in (13)", ratio(10) + ["consistency.pressure_gradient=\"own_density\""]),
+    ("ratio 10, no shifting", ratio(10) + ["shifting.enabled=false"]),
+]
+TWO_LAYER = [
+    ("mu_A/mu_B = 4, rho_A = rho_B = 1", []),
+    ("mu_A/mu_B = 4, rho_A = 2, rho_B = 1", ["phases.A.density=2"]),
+]
+LINEAR = [
+    ("dx = 1/50", []),
+    ("dx = 1/100", ["particles.spacing=0.01", "parameters.dx=0.01"]),
+]
+
+
+def run(case: str, label: str, overrides: list[str], ranks: int, out: str) -> dict | str:
+    outdir = os.path.join(out, case.replace(".toml", ""), label.replace(" ", "_").replace("/", "-"))
+    args = ["mpirun", "-n", str(ranks), sys.executable, "-m", "mpisph", os.path.join(HERE, case),
+            "-o", outdir, "--overwrite"]
+    for item in overrides:
+        args += ["--set", item]
+    done = subprocess.run(args, capture_output=True, text=True, cwd=REPO,
+                          env=dict(os.environ, **MPI_ENV))
+    if done.returncode != 0:
+        return (done.stderr.strip().splitlines() or ["failed"])[-1][:90]
+    subprocess.run([sys.executable, "-m", "mpisph.plot", outdir], cwd=REPO, capture_output=True)
+    summary = json.load(open(os.path.join(outdir, "summary.json")))
+    summary["outdir"] = outdir
+    return summary
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ranks", type=int, default=1)
+    parser.add_argument("--out", default=os.path.join(REPO, "out", "two_phase_study"))
+    a = parser.parse_args()
+    os.makedirs(FIGURES, exist_ok=True)
+
+    print("| two_phase_hydrostatic.toml, t = 2 | pressure L2 | pressure Linf | max speed / sqrt(gH) | steps |")
+    print("| --- | --- | --- | --- | --- |")
+    for label, overrides in HYDROSTATIC:
+        s = run("two_phase_hydrostatic.toml", label, overrides, a.ranks, a.out)
+        if isinstance(s, str):
+            print(f"| {label} | failed: {s} | | | |", flush=True)
+            continue
+        m = s["metrics"]
+        print(f"| {label} | {100 * m['pressure_l2_relative']:.2f}% | {100 * m['pressure_linf_relative']:.2f}% | "
+              f"{m['max_speed_over_run_relative']:.2e} | {s['steps']} |", flush=True)
+        if label == "ratio 10":
+            shutil.copy(os.path.join(s["outdir"], "figures", "pressure.png"),
+                        os.path.join(FIGURES, "hydrostatic_pressure.png"))
+
+    print("\n| two_layer_poiseuille.toml, from rest to steady | profile L2 error | t (steady) | steps |")
+    print("| --- | --- | --- | --- |")
+    for label, overrides in TWO_LAYER:
+        s = run("two_layer_poiseuille.toml", label, overrides, a.ranks, a.out)
+        if isinstance(s, str):
+            print(f"| {label} | failed: {s} | | |", flush=True)
+            continue
+        m = s["metrics"]
+        print(f"| {label} | {100 * m['two_layer_poiseuille_l2_error']:.2f}% | {s['time']:.2f} | {s['steps']} |",
+              flush=True)
+
+    s = run("rayleigh_taylor.toml", "full", [], a.ranks, a.out)
+    print("\n| rayleigh_taylor.toml (50 x 100) | t = 1 | t = 2 | t = 3 | t = 4 | t = 5 |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    if isinstance(s, str):
+        print(f"| failed: {s} | | | | | |")
+    else:
+        m = s["metrics"]
+        print("| bubble tip y | " + " | ".join(f"{m[f'bubble_tip_t{t}']:.3f}" for t in range(1, 6)) + " |")
+        print("| spike tip y | " + " | ".join(f"{m[f'spike_tip_t{t}']:.3f}" for t in range(1, 6)) + " |")
+        print(f"\narea error at t = 5: light {100 * m['area_error_light']:.2f}%, heavy "
+              f"{100 * m['area_error_heavy']:.2f}%; V_n - 1: {m['max_volume_deviation']:.1e}; "
+              f"{m['phase_changes_total']} phase changes; {s['steps']} steps, "
+              f"{s['wall_seconds']:.0f} s on {s['ranks']} rank(s)")
+        shutil.copy(os.path.join(s["outdir"], "figures", "rayleigh_taylor.png"),
+                    os.path.join(FIGURES, "rayleigh_taylor.png"))
+
+    print("\n| rayleigh_taylor_linear.toml | growth rate n | linear theory | error |")
+    print("| --- | --- | --- | --- |")
+    for label, overrides in LINEAR:
+        s = run("rayleigh_taylor_linear.toml", label, overrides, a.ranks, a.out)
+        if isinstance(s, str):
+            print(f"| {label} | failed: {s} | | |", flush=True)
+            continue
+        m = s["metrics"]
+        print(f"| {label} | {m['growth_rate_measured']:.3f} | {m['growth_rate_linear_theory']:.3f} | "
+              f"{100 * m['growth_rate_relative_error']:.1f}% |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
