@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 NP ?= 2
 CASE ?= runs/reversed_vortex.toml
 OUT ?= out/$(basename $(notdir $(CASE)))
-APT_PACKAGES := openmpi-bin python3-petsc4py python3-mpi4py python3-h5py-mpi python3-matplotlib python3-venv python3-pip python3-meshio
+APT_PACKAGES := openmpi-bin python3-petsc4py python3-mpi4py python3-h5py-mpi python3-matplotlib python3-venv python3-pip python3-meshio python3-numba
 # Open MPI refuses root and more ranks than cores unless told; harmless otherwise.
 MPIRUN := OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1 OMPI_MCA_rmaps_base_oversubscribe=1 mpirun
 PYTEST := $(PY) -m pytest -q -p no:cacheprovider

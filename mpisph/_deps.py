@@ -69,3 +69,8 @@ def h5py():
     os.environ.setdefault("H5PY_ALWAYS_USE_MPI", "1")
     mod = _require("h5py", "python3-h5py-mpi")
     return mod
+
+
+def numba():
+    """Return numba, which compiles the pair kernels (``mpisph._compiled``)."""
+    return _require("numba", "python3-numba")

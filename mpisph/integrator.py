@@ -83,7 +83,7 @@ class Neighbourhood:
             self.build(x_owned, constants_owned)
             x_all = self._search_x
         with self.timers.phase("operators"):
-            return ops.PairGeometry.from_pairs(self.pairs, x_all, self.h)
+            return ops.pair_geometry(self.pairs, x_all, self.h)
 
 
 @dataclass

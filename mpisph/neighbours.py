@@ -7,24 +7,31 @@ owned + halo positions, the same code on one rank and on many.
 The search returns every ordered pair (i, j), i an owned particle, j any owned
 or halo particle, j != i, |x_i - x_j| < radius, sorted by i (CSR order).  The
 radius may exceed the kernel support by a skin, so that the list stays valid
-while particles move within a step (``PairGeometry`` re-measures and masks).
+while particles move within a step (the pair geometry re-measures and masks).
+
+``find_pairs`` is compiled (``_compiled.find_pairs``: a counting-sorted cell
+list, j in cell order within a row); ``find_pairs_numpy`` is the vectorised
+numpy reference (j ascending within a row).  Both give the same pairs.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+
+from . import _compiled
 
 
 @dataclass
 class PairList:
-    """Neighbour pairs of the owned particles, sorted by ``i``.
+    """Neighbour pairs of the owned particles as CSR rows.
 
-    ``i`` indexes owned particles (0 <= i < n_owned), ``j`` owned + halo
-    particles; ``row_start`` is the CSR pointer over ``i`` (length n_owned + 1).
+    ``j`` (int32) indexes owned + halo particles; ``row_start`` is the CSR
+    pointer over the owned particles (length n_owned + 1); ``i``, the owned
+    index of every pair (0 <= i < n_owned), is expanded from it on first use.
     """
 
-    i: np.ndarray
     j: np.ndarray
     row_start: np.ndarray
     n_owned: int
@@ -32,7 +39,11 @@ class PairList:
     radius: float
 
     def __len__(self) -> int:
-        return len(self.i)
+        return len(self.j)
+
+    @cached_property
+    def i(self) -> np.ndarray:
+        return np.repeat(np.arange(self.n_owned, dtype=np.int64), np.diff(self.row_start))
 
 
 def _cell_coordinates(x: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
@@ -45,7 +56,26 @@ CELLS_PER_RADIUS = 2
 side radius and their 3^d neighbours, for the same pairs."""
 
 
+def _empty(n_owned: int, n_total: int, radius: float) -> PairList:
+    return PairList(np.zeros(0, dtype=np.int32), np.zeros(n_owned + 1, dtype=np.int64),
+                    n_owned, n_total, radius)
+
+
 def find_pairs(x: np.ndarray, n_owned: int, radius: float) -> PairList:
+    """All pairs (i owned, j in x) with 0 < |x_i - x_j| < radius, or i != j at r = 0.
+
+    ``x`` holds owned positions first (rows < n_owned), then halo positions.
+    Compiled; the same pairs as ``find_pairs_numpy``, j in cell order within a row.
+    """
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    n_total = len(x)
+    if n_owned == 0 or n_total < 2:
+        return _empty(n_owned, n_total, radius)
+    row_start, j = _compiled.find_pairs(x, n_owned, float(radius), CELLS_PER_RADIUS)
+    return PairList(j, row_start, n_owned, n_total, radius)
+
+
+def find_pairs_numpy(x: np.ndarray, n_owned: int, radius: float) -> PairList:
     """All pairs (i owned, j in x) with 0 < |x_i - x_j| < radius, or i != j at r = 0.
 
     ``x`` holds owned positions first (rows < n_owned), then halo positions.
@@ -56,9 +86,7 @@ def find_pairs(x: np.ndarray, n_owned: int, radius: float) -> PairList:
     x = np.asarray(x, dtype=np.float64)
     n_total, dim = x.shape
     if n_owned == 0 or n_total < 2:
-        empty = np.zeros(0, dtype=np.int64)
-        return PairList(empty, empty, np.zeros(n_owned + 1, dtype=np.int64),
-                        n_owned, n_total, radius)
+        return _empty(n_owned, n_total, radius)
     reach = CELLS_PER_RADIUS
     origin = x.min(axis=0) - 1e-12
     coords = _cell_coordinates(x, origin, radius / reach)
@@ -111,7 +139,7 @@ def find_pairs(x: np.ndarray, n_owned: int, radius: float) -> PairList:
         i = j = np.zeros(0, dtype=np.int64)
     row_start = np.zeros(n_owned + 1, dtype=np.int64)
     np.cumsum(np.bincount(i, minlength=n_owned), out=row_start[1:])
-    return PairList(i, j, row_start, n_owned, n_total, radius)
+    return PairList(j.astype(np.int32), row_start, n_owned, n_total, radius)
 
 
 def brute_force_pairs(x: np.ndarray, n_owned: int, radius: float) -> tuple[np.ndarray, np.ndarray]:

@@ -1,16 +1,24 @@
-"""SPH operators on pair arrays (paper eqs. 6-8), pure numpy, no MPI.
+"""SPH operators on pair arrays (paper eqs. 6-8), no MPI.
 
-Every operator sums over the pairs (i owned, j owned or halo) of a
-``PairGeometry``; per-particle inputs are arrays over owned + halo particles
+Every operator sums over the pairs (i owned, j owned or halo) of a pair
+geometry; per-particle inputs are arrays over owned + halo particles
 (length ``n_total``), outputs are over owned particles (length ``n_owned``).
 Notation (METHOD.md): x_ij = x_i - x_j, V_j = m_j / rho_j, eta^2 = 0.01 h^2.
+
+Two geometries, one set of operators: ``PairGeometry`` stores x_ij, r_ij and
+grad W per pair and the operators below are pure numpy on it (the reference);
+``CompactGeometry`` (what the solver uses, ``pair_geometry``) stores only the
+pairs' CSR and the positions, and the operators hand it to the compiled
+kernels of ``_compiled``, which recompute x_ij, r_ij and W where they use them.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
+from . import _compiled as compiled
 from . import kernel
 from .neighbours import PairList
 
@@ -72,8 +80,84 @@ class PairGeometry:
         return np.einsum("ij,ij->i", self.dx, self.grad_w)
 
 
+class CompactGeometry:
+    """The pairs inside the kernel support as CSR (``row_start``, int32 ``j``), their
+    kernel factor ``factor`` = (dW/dr) / r (grad_i W_ij = factor x_ij) and the
+    positions: 12 bytes per pair.  The operators of this module run compiled on
+    it; ``i``, ``dx``, ``r`` and ``grad_w`` are computed on first use (numpy, for
+    diagnostics and tests), with the Bonet-Lok matrices applied if ``correction``
+    (n_owned, dim, dim) is set (``corrected_gradients``).
+    """
+
+    def __init__(self, x: np.ndarray, row_start: np.ndarray, j: np.ndarray, factor: np.ndarray,
+                 h: float, correction: np.ndarray | None = None):
+        self.x = x
+        self.row_start = row_start
+        self.j = j
+        self.factor = factor
+        self.n_owned = len(row_start) - 1
+        self.h = h
+        self.dim = x.shape[1]
+        self.correction = correction
+        self.a = kernel.normalisation(self.dim, h)
+
+    @classmethod
+    def from_pairs(cls, pairs: PairList, x: np.ndarray, h: float) -> "CompactGeometry":
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        cutoff = kernel.SUPPORT * h * (1.0 - SUPPORT_EDGE_TOLERANCE)
+        a = kernel.normalisation(x.shape[1], h)
+        return cls(x, *compiled.pair_geometry(x, pairs.row_start, pairs.j, cutoff, h, a), h)
+
+    def __len__(self) -> int:
+        return len(self.j)
+
+    @property
+    def eta2(self) -> float:
+        return ETA2_FACTOR * self.h * self.h
+
+    @property
+    def _correction(self) -> np.ndarray:
+        """The correction matrices, or an empty array (the kernels' 'none')."""
+        if self.correction is None:
+            return np.zeros((0, self.dim, self.dim))
+        return self.correction
+
+    @cached_property
+    def i(self) -> np.ndarray:
+        return np.repeat(np.arange(self.n_owned, dtype=np.int64), np.diff(self.row_start))
+
+    @cached_property
+    def dx(self) -> np.ndarray:
+        return self.x[self.i] - self.x[self.j]
+
+    @cached_property
+    def r(self) -> np.ndarray:
+        return np.sqrt(np.einsum("ij,ij->i", self.dx, self.dx))
+
+    @cached_property
+    def grad_w(self) -> np.ndarray:
+        grad = self.dx * self.factor[:, None]
+        if self.correction is not None:
+            grad = np.einsum("pbc,pc->pb", self.correction[self.i], grad)
+        return grad
+
+    sum_over_j = PairGeometry.sum_over_j
+    x_dot_grad_w = PairGeometry.x_dot_grad_w
+
+
+def pair_geometry(pairs: PairList, x: np.ndarray, h: float) -> CompactGeometry:
+    """The solver's pair geometry: pairs inside the support at positions ``x``."""
+    return CompactGeometry.from_pairs(pairs, x, h)
+
+
+def _f64(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
 def kernel_sum(g: PairGeometry) -> np.ndarray:
     """sum_j W_ij + W(0): the SPH number density of each owned particle."""
+    if isinstance(g, CompactGeometry):
+        return compiled.kernel_sum(g.x, g.row_start, g.j, g.h, g.a)
     return g.sum_over_j(kernel.value(g.r, g.h, g.dim)) + kernel.value(np.zeros(1), g.h, g.dim)[0]
 
 
@@ -83,6 +167,10 @@ def gradient(g: PairGeometry, volume: np.ndarray, f: np.ndarray) -> np.ndarray:
     ``f`` is a scalar (n_total,) -> result (n_owned, dim); or a vector
     (n_total, k) -> the Jacobian (n_owned, k, dim), entry [a, b] = d f_a / d x_b.
     """
+    if isinstance(g, CompactGeometry):
+        jac = compiled.jacobian_sums(g.x, g.row_start, g.j, g.factor, _f64(volume),
+                                     _f64(f.reshape(len(f), -1)), g._correction)
+        return jac[:, 0, :] if f.ndim == 1 else jac
     df = f[g.j] - f[g.i]
     vw = volume[g.j][:, None] * g.grad_w
     if f.ndim == 1:
@@ -92,6 +180,9 @@ def gradient(g: PairGeometry, volume: np.ndarray, f: np.ndarray) -> np.ndarray:
 
 def divergence(g: PairGeometry, volume: np.ndarray, v: np.ndarray) -> np.ndarray:
     """(div v)_i = sum_j V_j (v_j - v_i) . grad_i W_ij, the divergence in form (6)."""
+    if isinstance(g, CompactGeometry):
+        return compiled.divergence(g.x, g.row_start, g.j, g.factor, _f64(volume), _f64(v),
+                                   g._correction)
     dv = v[g.j] - v[g.i]
     return g.sum_over_j(volume[g.j] * np.einsum("ij,ij->i", dv, g.grad_w))
 
@@ -103,6 +194,9 @@ def viscous_acceleration(g: PairGeometry, mass: np.ndarray, rho: np.ndarray,
     ((1/rho) div(mu grad v))_i = sum_j m_j (mu_i + mu_j) (x_ij . grad_i W_ij)
                                  / (rho_i rho_j (r_ij^2 + eta^2)) v_ij.
     """
+    if isinstance(g, CompactGeometry):
+        return compiled.viscous_acceleration(g.x, g.row_start, g.j, g.factor, g.eta2,
+                                             _f64(mass), _f64(rho), _f64(mu), _f64(v))
     i, j = g.i, g.j
     coeff = (mass[j] * (mu[i] + mu[j]) * g.x_dot_grad_w()
              / (rho[i] * rho[j] * (g.r * g.r + g.eta2)))
@@ -117,6 +211,9 @@ def pressure_laplacian_coefficients(g: PairGeometry, volume: np.ndarray,
                               / (r_ij^2 + eta^2)  =  sum_j c_ij (p_j - p_i).
     Rows of the matrix (c_ij off the diagonal, -sum_j c_ij on it) sum to zero.
     """
+    if isinstance(g, CompactGeometry):
+        return compiled.pressure_laplacian_coefficients(g.x, g.row_start, g.j, g.factor,
+                                                        g.eta2, _f64(volume), _f64(rho))
     i, j = g.i, g.j
     return (-4.0 * volume[j] / (rho[i] + rho[j])) * g.x_dot_grad_w() / (g.r * g.r + g.eta2)
 
@@ -138,12 +235,18 @@ def corrected_gradients(g: PairGeometry, volume: np.ndarray) -> PairGeometry:
     symmetric PPE).  Where the matrix is singular (a particle with too few
     neighbours) L_i is the identity.
     """
-    moment = -g.sum_over_j(volume[g.j][:, None, None] * g.grad_w[:, :, None] * g.dx[:, None, :])
+    if isinstance(g, CompactGeometry):
+        moment = compiled.moment_matrices(g.x, g.row_start, g.j, g.factor, _f64(volume))
+    else:
+        moment = -g.sum_over_j(volume[g.j][:, None, None] * g.grad_w[:, :, None]
+                               * g.dx[:, None, :])
     det = np.linalg.det(moment) if len(moment) else np.zeros(0)
     scale = np.abs(np.einsum("ijj->i", moment)) ** g.dim if len(moment) else np.zeros(0)
     ok = np.abs(det) > 1e-8 * np.maximum(scale, 1e-300)
     inverse = np.broadcast_to(np.eye(g.dim), moment.shape).copy()
     if ok.any():
         inverse[ok] = np.linalg.inv(moment[ok])
+    if isinstance(g, CompactGeometry):
+        return CompactGeometry(g.x, g.row_start, g.j, g.factor, g.h, correction=inverse)
     grad = np.einsum("pbc,pc->pb", inverse[g.i], g.grad_w)
     return PairGeometry(g.i, g.j, g.dx, g.r, grad, g.n_owned, g.h, g.dim)

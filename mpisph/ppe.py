@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import CaseError, SolverError
-from .operators import PairGeometry
+from . import _compiled
+from .operators import CompactGeometry, PairGeometry
 from .timing import Timers
 
 
@@ -22,8 +23,12 @@ def assemble_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
     (A p)_i = sum_j c_ij (p_i - p_j): diagonal sum_j c_ij, off-diagonal -c_ij at
     column ``row_of[j]``.  Entries falling on the same column (a periodic image
     of a neighbour, or of i itself in a tiny box) are summed.  Columns are
-    sorted within each row, as PETSc's sequential AIJ requires.
+    sorted within each row, as PETSc's sequential AIJ requires.  Compiled for a
+    ``CompactGeometry`` (one pass, an insertion sort per row).
     """
+    if isinstance(g, CompactGeometry):
+        return _compiled.assemble_csr(g.row_start, g.j, np.ascontiguousarray(coefficients),
+                                      np.ascontiguousarray(row_of, dtype=np.int64), int(first_row))
     n = g.n_owned
     owned_rows = np.arange(n, dtype=np.int64)
     rows = np.concatenate((g.i, owned_rows))

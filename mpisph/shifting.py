@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .operators import PairGeometry
+from ._compiled import xu_shift_sum
+from .operators import CompactGeometry, PairGeometry
 
 
 def mean_neighbour_distance(g: PairGeometry) -> np.ndarray:
@@ -24,6 +25,8 @@ def xu_displacement(g: PairGeometry, coefficient: float, max_speed: float, dt: f
     n_ij = x_ij / r_ij points from j to i, so a crowded particle is pushed away
     from its neighbours.  Coincident pairs (r = 0) are skipped.
     """
+    if isinstance(g, CompactGeometry):   # compiled, one pass without per-pair arrays
+        return coefficient * max_speed * dt * xu_shift_sum(g.x, g.row_start, g.j)
     rbar = mean_neighbour_distance(g)
     with np.errstate(divide="ignore", invalid="ignore"):
         weight = np.where(g.r > 0.0, rbar[g.i] ** 2 / g.r ** 3, 0.0)   # (rbar^2/r^2) / r

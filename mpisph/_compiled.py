@@ -1,0 +1,406 @@
+"""Compiled (numba) pair kernels: neighbour search, pair geometry, operators, PPE rows.
+
+Each function is one pass over the CSR pairs (``row_start``, ``j``) of the owned
+particles, computing x_ij, r_ij and the Morris kernel (eq. 9) of a pair where
+it is used instead of storing them per pair: a pair costs 4 bytes (its int32
+``j``) instead of the ~100 bytes of numpy's ``PairGeometry`` and its
+temporaries.  The pure-numpy functions of ``neighbours``, ``operators``,
+``shifting`` and ``ppe`` are the reference; tests/test_compiled.py checks every
+kernel against them to 1e-12.  No fastmath (results stay within round-off of
+numpy's), no threads (one rank per core), ``cache=True`` (compiled once per
+source version, see the README for the first-call cost).
+
+Arrays only, no MPI, no PETSc; ``operators.CompactGeometry`` is the interface.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ._deps import numba
+
+njit = numba().njit
+
+
+# -- the Morris quintic, eq. (9), and the separation of a pair -----------------------
+
+@njit(cache=True, inline="always")
+def _w(r, inv_h, a):
+    R = r * inv_h
+    q3 = max(3.0 - R, 0.0)
+    q2 = max(2.0 - R, 0.0)
+    q1 = max(1.0 - R, 0.0)
+    return a * (q3 ** 5 - 6.0 * q2 ** 5 + 15.0 * q1 ** 5)
+
+
+@njit(cache=True, inline="always")
+def _dwdr(r, inv_h, a):
+    """dW/dr; x_ij . grad_i W_ij = r dW/dr and grad_i W_ij = x_ij dW/dr / r."""
+    R = r * inv_h
+    q3 = max(3.0 - R, 0.0)
+    q2 = max(2.0 - R, 0.0)
+    q1 = max(1.0 - R, 0.0)
+    q3 *= q3
+    q2 *= q2
+    q1 *= q1
+    return (-5.0 * a * inv_h) * (q3 * q3 - 6.0 * q2 * q2 + 15.0 * q1 * q1)
+
+
+@njit(cache=True, inline="always")
+def _dwdr_over_r(r, inv_h, a):
+    """(dW/dr) / r, zero at r = 0 (the kernel is flat at its centre)."""
+    if r <= 0.0:
+        return 0.0
+    return _dwdr(r, inv_h, a) / r
+
+
+@njit(cache=True, inline="always")
+def _separation(x, i, y, q, three):
+    """x_i - y_q as three components (the third 0 in 2D) and its squared length:
+    scalars, not a loop over a run-time dimension (twice as fast)."""
+    d0 = x[i, 0] - y[q, 0]
+    d1 = x[i, 1] - y[q, 1]
+    d2 = x[i, 2] - y[q, 2] if three else 0.0
+    return d0, d1, d2, d0 * d0 + d1 * d1 + d2 * d2
+
+
+# -- neighbour search --------------------------------------------------------------
+
+@njit(cache=True)
+def _scan_rows(x, xs, order, cell_id, begin, offsets, reach, r2max, first, row_start, j, count):
+    """Rows ``first``.. into ``j`` from ``count`` on; stops before a row that might
+    not fit (returns that row and the count; the caller grows ``j``)."""
+    n_owned = len(row_start) - 1
+    three = x.shape[1] == 3
+    capacity = len(j)
+    for i in range(first, n_owned):
+        ci = cell_id[i]
+        candidates = 0
+        for o in range(len(offsets)):
+            c = ci + offsets[o]
+            candidates += begin[c + reach + 1] - begin[c - reach]
+        if count + candidates > capacity:
+            return i, count
+        for o in range(len(offsets)):
+            c = ci + offsets[o]
+            for s in range(begin[c - reach], begin[c + reach + 1]):
+                d2 = _separation(x, i, xs, s, three)[3]
+                if d2 < r2max:
+                    q = order[s]
+                    if q != i:
+                        j[count] = q
+                        count += 1
+        row_start[i + 1] = count
+    return n_owned, count
+
+
+@njit(cache=True)
+def find_pairs(x, n_owned, radius, reach):
+    """(row_start int64 (n_owned + 1), j int32): every j != i with |x_i - x_j| < radius.
+
+    Cells of side radius / reach, counting-sorted; each owned particle scans the
+    (2 reach + 1)^d cells around its own, as (2 reach + 1)^(d-1) runs of the
+    sorted order.  Within a row, j comes in cell order.
+    """
+    n, dim = x.shape
+    cell = radius / reach
+    origin = np.empty(dim)
+    for k in range(dim):
+        origin[k] = x[:, k].min() - 1e-12
+    coords = np.empty((n, dim), dtype=np.int64)
+    ncell = np.zeros(dim, dtype=np.int64)
+    for p in range(n):
+        for k in range(dim):
+            c = np.int64(np.floor((x[p, k] - origin[k]) / cell))
+            coords[p, k] = c
+            if c + 1 > ncell[k]:
+                ncell[k] = c + 1
+    strides = np.empty(dim, dtype=np.int64)
+    n_cells = 1
+    for k in range(dim):
+        ncell[k] += 2 * reach
+        strides[k] = n_cells
+        n_cells *= ncell[k]
+    cell_id = np.empty(n, dtype=np.int64)
+    begin = np.zeros(n_cells + 1, dtype=np.int64)
+    for p in range(n):
+        c = 0
+        for k in range(dim):
+            c += (coords[p, k] + reach) * strides[k]
+        cell_id[p] = c
+        begin[c + 1] += 1
+    for c in range(n_cells):
+        begin[c + 1] += begin[c]
+    cursor = begin[:-1].copy()
+    order = np.empty(n, dtype=np.int64)
+    for p in range(n):
+        c = cell_id[p]
+        order[cursor[c]] = p
+        cursor[c] += 1
+    xs = np.empty((n, dim))
+    for s in range(n):
+        for k in range(dim):
+            xs[s, k] = x[order[s], k]
+    # cells (c - reach .. c + reach) along axis 0 are consecutive ids, their
+    # particles one run of the sorted order
+    width = 2 * reach + 1
+    n_off = width ** (dim - 1)
+    offsets = np.zeros(n_off, dtype=np.int64)
+    for o in range(n_off):
+        rest = o
+        for k in range(1, dim):
+            offsets[o] += (rest % width - reach) * strides[k]
+            rest //= width
+    row_start = np.zeros(n_owned + 1, dtype=np.int64)
+    j = np.empty(max(1024, 48 * n_owned), dtype=np.int32)
+    row, count = 0, 0
+    while True:
+        row, count = _scan_rows(x, xs, order, cell_id, begin, offsets, reach, radius * radius,
+                                row, row_start, j, count)
+        if row == n_owned:
+            break
+        grown = np.empty(2 * len(j), dtype=np.int32)
+        grown[:count] = j[:count]
+        j = grown
+    return row_start, j[:count].copy()
+
+
+@njit(cache=True)
+def pair_geometry(x, row_start, j, cutoff, h, a):
+    """The pairs with r < cutoff (the kernel support), same order, and their
+    kernel factor F = (dW/dr) / r (grad_i W_ij = F x_ij): (row_start, j, F)."""
+    n_owned = len(row_start) - 1
+    three = x.shape[1] == 3
+    inv_h = 1.0 / h
+    out_start = np.zeros(n_owned + 1, dtype=np.int64)
+    out_j = np.empty(len(j), dtype=np.int32)
+    factor = np.empty(len(j))
+    count = 0
+    for i in range(n_owned):
+        for p in range(row_start[i], row_start[i + 1]):
+            q = j[p]
+            r = np.sqrt(_separation(x, i, x, q, three)[3])
+            if r < cutoff:
+                out_j[count] = q
+                factor[count] = _dwdr_over_r(r, inv_h, a)
+                count += 1
+        out_start[i + 1] = count
+    return out_start, out_j[:count].copy(), factor[:count].copy()
+
+
+# -- operators (eqs. 6-8), each one pass over the pairs -----------------------------
+
+@njit(cache=True)
+def kernel_sum(x, row_start, j, h, a):
+    n_owned = len(row_start) - 1
+    three = x.shape[1] == 3
+    inv_h = 1.0 / h
+    out = np.empty(n_owned)
+    w0 = _w(0.0, inv_h, a)
+    for i in range(n_owned):
+        total = 0.0
+        for p in range(row_start[i], row_start[i + 1]):
+            total += _w(np.sqrt(_separation(x, i, x, j[p], three)[3]), inv_h, a)
+        out[i] = total + w0
+    return out
+
+
+@njit(cache=True)
+def jacobian_sums(x, row_start, j, factor, volume, f, correction):
+    """sum_j V_j (f_j - f_i) (x) grad_i W_ij, (n_owned, k, dim), eq. (6); times the
+    Bonet-Lok matrix L_i (``correction`` (n_owned, dim, dim), or empty: none)."""
+    n_owned = len(row_start) - 1
+    dim = x.shape[1]
+    three = dim == 3
+    nf = f.shape[1]
+    corrected = correction.shape[0] > 0
+    out = np.empty((n_owned, nf, dim))
+    if nf == 1 and not corrected:
+        # the scalar gradient: scalar accumulators (a third faster than an array)
+        for i in range(n_owned):
+            s0 = s1 = s2 = 0.0
+            for p in range(row_start[i], row_start[i + 1]):
+                q = j[p]
+                d0, d1, d2, _ = _separation(x, i, x, q, three)
+                df = (f[q, 0] - f[i, 0]) * (volume[q] * factor[p])
+                s0 += df * d0
+                s1 += df * d1
+                s2 += df * d2
+            out[i, 0, 0] = s0
+            out[i, 0, 1] = s1
+            if three:
+                out[i, 0, 2] = s2
+        return out
+    acc = np.empty((nf, 3))
+    for i in range(n_owned):
+        acc[:, :] = 0.0
+        for p in range(row_start[i], row_start[i + 1]):
+            q = j[p]
+            d0, d1, d2, _ = _separation(x, i, x, q, three)
+            vw = volume[q] * factor[p]
+            for c in range(nf):
+                df = (f[q, c] - f[i, c]) * vw
+                acc[c, 0] += df * d0
+                acc[c, 1] += df * d1
+                acc[c, 2] += df * d2
+        if corrected:
+            # (L grad W)_b = sum_e L_be grad W_e: entry [c, b] = sum_e acc[c, e] L_be
+            for c in range(nf):
+                for b in range(dim):
+                    total = 0.0
+                    for e in range(dim):
+                        total += acc[c, e] * correction[i, b, e]
+                    out[i, c, b] = total
+        else:
+            for c in range(nf):
+                for b in range(dim):
+                    out[i, c, b] = acc[c, b]
+    return out
+
+
+@njit(cache=True)
+def divergence(x, row_start, j, factor, volume, v, correction):
+    """sum_j V_j (v_j - v_i) . grad_i W_ij (with L_i grad W if ``correction``)."""
+    n_owned = len(row_start) - 1
+    dim = x.shape[1]
+    three = dim == 3
+    if correction.shape[0] > 0:
+        jac = jacobian_sums(x, row_start, j, factor, volume, v, correction)
+        out = np.zeros(n_owned)
+        for i in range(n_owned):
+            for k in range(dim):
+                out[i] += jac[i, k, k]
+        return out
+    out = np.empty(n_owned)
+    for i in range(n_owned):
+        total = 0.0
+        for p in range(row_start[i], row_start[i + 1]):
+            q = j[p]
+            d0, d1, d2, _ = _separation(x, i, x, q, three)
+            dv = (v[q, 0] - v[i, 0]) * d0 + (v[q, 1] - v[i, 1]) * d1
+            if three:
+                dv += (v[q, 2] - v[i, 2]) * d2
+            total += volume[q] * factor[p] * dv
+        out[i] = total
+    return out
+
+
+@njit(cache=True)
+def moment_matrices(x, row_start, j, factor, volume):
+    """-sum_j V_j grad_i W_ij (x) x_ij, (n_owned, dim, dim): the Bonet-Lok moment."""
+    n_owned = len(row_start) - 1
+    dim = x.shape[1]
+    out = np.zeros((n_owned, dim, dim))
+    dx = np.empty(dim)
+    for i in range(n_owned):
+        for p in range(row_start[i], row_start[i + 1]):
+            q = j[p]
+            for k in range(dim):
+                dx[k] = x[i, k] - x[q, k]
+            vw = volume[q] * factor[p]
+            for b in range(dim):
+                for c in range(dim):
+                    out[i, b, c] -= vw * dx[b] * dx[c]
+    return out
+
+
+@njit(cache=True)
+def viscous_acceleration(x, row_start, j, factor, eta2, mass, rho, mu, v):
+    """Eq. (7): sum_j m_j (mu_i + mu_j) (x_ij . grad W) / (rho_i rho_j (r^2 + eta^2)) v_ij."""
+    n_owned = len(row_start) - 1
+    three = x.shape[1] == 3
+    nv = v.shape[1]
+    out = np.zeros((n_owned, nv))
+    for i in range(n_owned):
+        for p in range(row_start[i], row_start[i + 1]):
+            q = j[p]
+            r2 = _separation(x, i, x, q, three)[3]
+            coeff = (mass[q] * (mu[i] + mu[q]) * (r2 * factor[p])
+                     / (rho[i] * rho[q] * (r2 + eta2)))
+            for k in range(nv):
+                out[i, k] += coeff * (v[i, k] - v[q, k])
+    return out
+
+
+@njit(cache=True)
+def pressure_laplacian_coefficients(x, row_start, j, factor, eta2, volume, rho):
+    """Eq. (8) per pair: c_ij = -4 V_j / (rho_i + rho_j) (x_ij . grad W) / (r^2 + eta^2)."""
+    n_owned = len(row_start) - 1
+    three = x.shape[1] == 3
+    out = np.empty(len(j))
+    for i in range(n_owned):
+        for p in range(row_start[i], row_start[i + 1]):
+            q = j[p]
+            r2 = _separation(x, i, x, q, three)[3]
+            out[p] = (-4.0 * volume[q] / (rho[i] + rho[q])) * (r2 * factor[p]) / (r2 + eta2)
+    return out
+
+
+@njit(cache=True)
+def assemble_csr(row_start, j, coefficients, row_of, first_row):
+    """CSR of A = -L (``ppe.assemble_csr``): columns sorted per row, repeats summed."""
+    n_owned = len(row_start) - 1
+    indptr = np.zeros(n_owned + 1, dtype=np.int32)
+    indices = np.empty(len(j) + n_owned, dtype=np.int32)
+    values = np.empty(len(j) + n_owned)
+    count = 0
+    for i in range(n_owned):
+        start = count
+        diagonal = 0.0
+        # the diagonal first, then insertion-sort each pair's column into the row
+        indices[count] = first_row + i
+        values[count] = 0.0
+        count += 1
+        for p in range(row_start[i], row_start[i + 1]):
+            c = row_of[j[p]]
+            diagonal += coefficients[p]
+            pos = count
+            while pos > start and indices[pos - 1] > c:
+                pos -= 1
+            if pos > start and indices[pos - 1] == c:
+                values[pos - 1] -= coefficients[p]
+                continue
+            for s in range(count, pos, -1):
+                indices[s] = indices[s - 1]
+                values[s] = values[s - 1]
+            indices[pos] = c
+            values[pos] = -coefficients[p]
+            count += 1
+        for s in range(start, count):
+            if indices[s] == first_row + i:
+                values[s] += diagonal
+                break
+        indptr[i + 1] = count
+    return indptr, indices[:count], values[:count]
+
+
+# -- Xu shifting, eqs. (15)-(16) -----------------------------------------------------
+
+@njit(cache=True)
+def xu_shift_sum(x, row_start, j):
+    """X_i = sum_j (rbar_i^2 / r_ij^2) x_ij / r_ij, rbar_i the mean neighbour distance."""
+    n_owned = len(row_start) - 1
+    dim = x.shape[1]
+    three = dim == 3
+    out = np.zeros((n_owned, dim))
+    for i in range(n_owned):
+        begin, end = row_start[i], row_start[i + 1]
+        if end == begin:
+            continue
+        total = 0.0
+        for p in range(begin, end):
+            total += np.sqrt(_separation(x, i, x, j[p], three)[3])
+        rbar2 = (total / (end - begin)) ** 2
+        s0 = s1 = s2 = 0.0
+        for p in range(begin, end):
+            d0, d1, d2, r2 = _separation(x, i, x, j[p], three)
+            if r2 > 0.0:
+                r = np.sqrt(r2)
+                weight = rbar2 / (r * r * r)
+                s0 += weight * d0
+                s1 += weight * d1
+                s2 += weight * d2
+        out[i, 0] = s0
+        out[i, 1] = s1
+        if three:
+            out[i, 2] = s2
+    return out
