@@ -1,9 +1,10 @@
 """Compiled (numba) pair kernels: neighbour search, pair geometry, operators, PPE rows.
 
 Each function is one pass over the CSR pairs (``row_start``, ``j``) of the owned
-particles, computing x_ij, r_ij and the Morris kernel (eq. 9) of a pair where
-it is used instead of storing them per pair: a pair costs 4 bytes (its int32
-``j``) instead of the ~100 bytes of numpy's ``PairGeometry`` and its
+particles.  The pair geometry keeps, per pair inside the support, its int32
+``j`` and the kernel factor F = (dW/dr) / r (eq. 9) computed once; x_ij and
+r_ij are recomputed from the positions where they are used: 12 bytes a pair
+instead of the ~100 of numpy's ``PairGeometry`` (x_ij, r, grad W, i, j) and its
 temporaries.  The pure-numpy functions of ``neighbours``, ``operators``,
 ``shifting`` and ``ppe`` are the reference; tests/test_compiled.py checks every
 kernel against them to 1e-12.  No fastmath (results stay within round-off of
@@ -167,13 +168,20 @@ def find_pairs(x, n_owned, radius, reach):
 @njit(cache=True)
 def pair_geometry(x, row_start, j, cutoff, h, a):
     """The pairs with r < cutoff (the kernel support), same order, and their
-    kernel factor F = (dW/dr) / r (grad_i W_ij = F x_ij): (row_start, j, F)."""
+    kernel factor F = (dW/dr) / r (grad_i W_ij = F x_ij): (row_start, j, F).
+    Two passes (count, then fill), so that the arrays are allocated at their size."""
     n_owned = len(row_start) - 1
     three = x.shape[1] == 3
     inv_h = 1.0 / h
     out_start = np.zeros(n_owned + 1, dtype=np.int64)
-    out_j = np.empty(len(j), dtype=np.int32)
-    factor = np.empty(len(j))
+    for i in range(n_owned):
+        inside = 0
+        for p in range(row_start[i], row_start[i + 1]):
+            if np.sqrt(_separation(x, i, x, j[p], three)[3]) < cutoff:
+                inside += 1
+        out_start[i + 1] = out_start[i] + inside
+    out_j = np.empty(out_start[n_owned], dtype=np.int32)
+    factor = np.empty(out_start[n_owned])
     count = 0
     for i in range(n_owned):
         for p in range(row_start[i], row_start[i + 1]):
@@ -183,8 +191,7 @@ def pair_geometry(x, row_start, j, cutoff, h, a):
                 out_j[count] = q
                 factor[count] = _dwdr_over_r(r, inv_h, a)
                 count += 1
-        out_start[i + 1] = count
-    return out_start, out_j[:count].copy(), factor[:count].copy()
+    return out_start, out_j, factor
 
 
 # -- operators (eqs. 6-8), each one pass over the pairs -----------------------------

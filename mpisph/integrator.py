@@ -138,6 +138,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     with timers.phase("matrix_assembly"):
         indptr, indices, values = assemble_csr(g, coefficients, row, first_row)
     solver.set_matrix(indptr, indices, values, n_global=nb.n_global)
+    del coefficients, indptr, indices, values   # PETSc holds a copy: not ours at the peak
     with timers.phase("operators"):
         gc = ops.corrected_gradients(g, volume) if gradient_correction else g
         div_v_star = ops.divergence(gc, volume, nb.with_halo_velocity(v_star))
