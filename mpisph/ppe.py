@@ -56,6 +56,19 @@ def assemble_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
     return indptr, indices, values
 
 
+BOOMERAMG_DEFAULTS: dict[int, dict[str, object]] = {
+    2: {},
+    # 3D Taylor-Green, N = 3e4, 1 rank (README, performance): AMG set-up + KSP
+    # 1.47 -> 0.41 CPU s a step (4.3 -> 9.0 CG iterations) against PETSc's
+    # defaults (Falgout, classical interpolation); in 2D no set measured better.
+    3: {"pc_hypre_boomeramg_coarsen_type": "HMIS",
+        "pc_hypre_boomeramg_interp_type": "ext+i",
+        "pc_hypre_boomeramg_P_max": 4,
+        "pc_hypre_boomeramg_agg_nl": 1},
+}
+"""BoomerAMG options by dimension, used where neither the case nor the command line sets them."""
+
+
 class PressureSolver:
     """KSP for eq. (12), created once per run; ``solve`` takes each step's matrix.
 

@@ -24,7 +24,7 @@ from .integrator import Neighbourhood, prescribed_step, projection_step
 from .kernel import SUPPORT
 from .parallel import first_failure, global_count, global_max, global_sum
 from .particles import ParticleSet
-from .ppe import PressureSolver
+from .ppe import BOOMERAMG_DEFAULTS, PressureSolver
 from .resources import check_memory
 from .timing import Timers, max_over_ranks
 from .xdmf import XdmfIndex
@@ -193,6 +193,8 @@ class Simulation:
             # level makes the preconditioner indefinite at tight tolerances
             # (CG stops with DIVERGED_INDEFINITE_PC); relaxation there does not.
             solver_options.setdefault("pc_hypre_boomeramg_relax_type_coarse", "symmetric-SOR/Jacobi")
+            for name, value in BOOMERAMG_DEFAULTS[self.dim].items():
+                solver_options.setdefault(name, value)
         self.solver = PressureSolver(comm, PETSc, solver_options, null_space=self._null_space(),
                                      timers=self.timers)
         io.prepare_output_dir(comm, outdir, overwrite, restart=restart is not None)
