@@ -342,6 +342,11 @@ def pressure_laplacian_coefficients(x, row_start, j, factor, eta2, volume, rho):
     return out
 
 
+INSERTION_SORT_LIMIT = 48
+"""Rows up to this long are insertion-sorted (2D: ~27 entries), longer ones (3D:
+~120) go through argsort, O(k log k) instead of O(k^2)."""
+
+
 @njit(cache=True)
 def assemble_csr(row_start, j, coefficients, row_of, first_row):
     """CSR of A = -L (``ppe.assemble_csr``): columns sorted per row, repeats summed."""
@@ -349,29 +354,49 @@ def assemble_csr(row_start, j, coefficients, row_of, first_row):
     indptr = np.zeros(n_owned + 1, dtype=np.int32)
     indices = np.empty(len(j) + n_owned, dtype=np.int32)
     values = np.empty(len(j) + n_owned)
+    longest = 0
+    for i in range(n_owned):
+        longest = max(longest, row_start[i + 1] - row_start[i] + 1)
+    row_cols = np.empty(longest, dtype=np.int64)
+    row_vals = np.empty(longest)
     count = 0
     for i in range(n_owned):
-        start = count
+        begin, end = row_start[i], row_start[i + 1]
+        m = end - begin + 1
+        # the row's entries: the diagonal (its sum added below), then -c_ij per pair
+        row_cols[0] = first_row + i
+        row_vals[0] = 0.0
         diagonal = 0.0
-        # the diagonal first, then insertion-sort each pair's column into the row
-        indices[count] = first_row + i
-        values[count] = 0.0
-        count += 1
-        for p in range(row_start[i], row_start[i + 1]):
-            c = row_of[j[p]]
+        for p in range(begin, end):
+            row_cols[p - begin + 1] = row_of[j[p]]
+            row_vals[p - begin + 1] = -coefficients[p]
             diagonal += coefficients[p]
-            pos = count
-            while pos > start and indices[pos - 1] > c:
-                pos -= 1
-            if pos > start and indices[pos - 1] == c:
-                values[pos - 1] -= coefficients[p]
-                continue
-            for s in range(count, pos, -1):
-                indices[s] = indices[s - 1]
-                values[s] = values[s - 1]
-            indices[pos] = c
-            values[pos] = -coefficients[p]
-            count += 1
+        start = count
+        if m <= INSERTION_SORT_LIMIT:
+            for e in range(m):
+                c = row_cols[e]
+                pos = count
+                while pos > start and indices[pos - 1] > c:
+                    pos -= 1
+                if pos > start and indices[pos - 1] == c:
+                    values[pos - 1] += row_vals[e]
+                    continue
+                for s in range(count, pos, -1):
+                    indices[s] = indices[s - 1]
+                    values[s] = values[s - 1]
+                indices[pos] = c
+                values[pos] = row_vals[e]
+                count += 1
+        else:
+            order = np.argsort(row_cols[:m])
+            for e in range(m):
+                c = row_cols[order[e]]
+                if count > start and indices[count - 1] == c:
+                    values[count - 1] += row_vals[order[e]]
+                else:
+                    indices[count] = c
+                    values[count] = row_vals[order[e]]
+                    count += 1
         for s in range(start, count):
             if indices[s] == first_row + i:
                 values[s] += diagonal
