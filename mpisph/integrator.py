@@ -112,7 +112,7 @@ class Neighbourhood:
             self.build(x_owned, constants_owned)
             x_all = self._search_x
         with self.timers.phase("operators"):
-            return ops.PairGeometry.from_pairs(self.pairs, x_all, self.h)
+            return ops.pair_geometry(self.pairs, x_all, self.h)
 
 
 def _with_halo_predicted(nb: Neighbourhood, v_star: np.ndarray, body_force: np.ndarray,
@@ -187,6 +187,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     with timers.phase("matrix_assembly"):
         indptr, indices, values = assemble_csr(g, coefficients, row, first_row)
     solver.set_matrix(indptr, indices, values, n_global=nb.n_global)
+    del coefficients, indptr, indices, values   # PETSc holds a copy: not ours at the peak
     with timers.phase("operators"):
         gc = ops.corrected_gradients(g, volume) if gradient_correction else g
         div_v_star = ops.divergence(gc, volume, _with_halo_predicted(nb, v_star, body_force, dt))
