@@ -292,6 +292,37 @@ def divergence(x, row_start, j, factor, volume, v, correction):
 
 
 @njit(cache=True)
+def pressure_acceleration(x, row_start, j, factor, volume, rho, p, correction):
+    """sum_j V_j 2/(rho_i + rho_j) (p_j - p_i) grad_i W_ij, (n_owned, dim): (13) in the
+    density-averaged form (with L_i grad W if ``correction``)."""
+    n_owned = len(row_start) - 1
+    dim = x.shape[1]
+    three = dim == 3
+    corrected = correction.shape[0] > 0
+    out = np.empty((n_owned, dim))
+    for i in range(n_owned):
+        s0 = s1 = s2 = 0.0
+        for k in range(row_start[i], row_start[i + 1]):
+            q = j[k]
+            d0, d1, d2, _ = _separation(x, i, x, q, three)
+            w = volume[q] * (2.0 / (rho[i] + rho[q])) * (p[q] - p[i]) * factor[k]
+            s0 += w * d0
+            s1 += w * d1
+            s2 += w * d2
+        if corrected:
+            for b in range(dim):
+                out[i, b] = correction[i, b, 0] * s0 + correction[i, b, 1] * s1
+                if three:
+                    out[i, b] += correction[i, b, 2] * s2
+        else:
+            out[i, 0] = s0
+            out[i, 1] = s1
+            if three:
+                out[i, 2] = s2
+    return out
+
+
+@njit(cache=True)
 def moment_matrices(x, row_start, j, factor, volume):
     """-sum_j V_j grad_i W_ij (x) x_ij, (n_owned, dim, dim): the Bonet-Lok moment."""
     n_owned = len(row_start) - 1

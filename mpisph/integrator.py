@@ -187,13 +187,15 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     with timers.phase("matrix_assembly"):
         indptr, indices, values = assemble_csr(g, coefficients, row, first_row)
     solver.set_matrix(indptr, indices, values, n_global=nb.n_global)
+    with timers.phase("operators"):
+        # a ghost's pressure is its partner's unknown plus the hydrostatic offset,
+        # which moves to the right-hand side: b_i += sum_j c_ij offset_j
+        ghost_rhs = g.sum_over_j(coefficients * offset[g.j]) if np.any(offset) else 0.0
     del coefficients, indptr, indices, values   # PETSc holds a copy: not ours at the peak
     with timers.phase("operators"):
         gc = ops.corrected_gradients(g, volume) if gradient_correction else g
         div_v_star = ops.divergence(gc, volume, _with_halo_predicted(nb, v_star, body_force, dt))
-        # A = -L, so A p = -(1/dt) div v*; a ghost's pressure is its partner's unknown
-        # plus the hydrostatic offset, which moves to the right-hand side
-        rhs = -div_v_star / dt + g.sum_over_j(coefficients * offset[g.j])
+        rhs = -div_v_star / dt + ghost_rhs   # A = -L, so A p = -(1/dt) div v* + ...
     p_new, iterations = solver.solve(rhs, state["p"], step)
 
     with timers.phase("operators"):

@@ -200,6 +200,9 @@ def pressure_acceleration(g: PairGeometry, volume: np.ndarray, rho: np.ndarray,
     by rho_i instead mixes the two phases' slopes in the first rows and accelerates
     a fluid at rest there.
     """
+    if isinstance(g, CompactGeometry):
+        return compiled.pressure_acceleration(g.x, g.row_start, g.j, g.factor, _f64(volume),
+                                              _f64(rho), _f64(p), g._correction)
     i, j = g.i, g.j
     weight = volume[j] * (2.0 / (rho[i] + rho[j])) * (p[j] - p[i])
     return g.sum_over_j(weight[:, None] * g.grad_w)

@@ -50,7 +50,9 @@ def run(case: str, label: str, overrides: list[str], ranks: int, out: str) -> di
     done = subprocess.run(args, capture_output=True, text=True, cwd=REPO,
                           env=dict(os.environ, **MPI_ENV))
     if done.returncode != 0:
-        return (done.stderr.strip().splitlines() or ["failed"])[-1][:90]
+        lines = done.stderr.strip().splitlines() or ["failed"]
+        errors = [line for line in lines if line.startswith("mpisph: error")]
+        return (errors or lines)[-1][:110]
     subprocess.run([sys.executable, "-m", "mpisph.plot", outdir], cwd=REPO, capture_output=True)
     summary = json.load(open(os.path.join(outdir, "summary.json")))
     summary["outdir"] = outdir

@@ -82,6 +82,8 @@ def test_operators_match_numpy(dim, corrected):
     assert close(ops.gradient(g, volume, f["scalar"]), ops.gradient(g_np, volume, f["scalar"]))
     assert close(ops.gradient(g, volume, f["vector"]), ops.gradient(g_np, volume, f["vector"]))
     assert close(ops.divergence(g, volume, f["vector"]), ops.divergence(g_np, volume, f["vector"]))
+    assert close(ops.pressure_acceleration(g, volume, f["rho"], f["scalar"]),
+                 ops.pressure_acceleration(g_np, volume, f["rho"], f["scalar"]))
     if corrected:
         return   # the correction is for (6) and its divergence only (the integrator's use)
     args = (f["mass"], f["rho"], f["mu"], f["vector"])
