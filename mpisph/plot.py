@@ -4,7 +4,8 @@ Writes ``OUTDIR/figures/particles.png`` (up to five snapshots; phases coloured i
 two-phase run, speed otherwise) and ``OUTDIR/figures/history.png`` (kinetic energy,
 and for each phase V_n = V/V_0 of eq. (24) beside the geometric area A/A_0); for a
 Rayleigh-Taylor run ``rayleigh_taylor.png`` (phases at t = 1, 3, 5 and the tips over
-time), and for a case with ``analytic.pressure`` ``pressure.png`` (p against height).
+time), for a case with ``analytic.pressure`` ``pressure.png`` (p against height) and
+for a two-layer Poiseuille run ``profile.png`` (u(y) against the exact profile).
 Needs matplotlib (Debian's python3-matplotlib).
 """
 from __future__ import annotations
@@ -175,6 +176,40 @@ def pressure_profile_figure(outdir: str, path: str) -> None:
     plt.close(fig)
 
 
+def two_layer_profile_figure(outdir: str, path: str) -> None:
+    """The last snapshot's u(y) beside the steady two-layer profile
+    (metrics.two_layer_poiseuille_velocity, interface height from summary.json)."""
+    import json
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from .metrics import two_layer_poiseuille_velocity
+
+    case = _run_case(outdir)
+    with open(os.path.join(outdir, "summary.json")) as f:
+        metrics = json.load(f)["metrics"]
+    snap = read_snapshot(sorted(glob.glob(os.path.join(outdir, "snapshots", "step_*.h5")))[-1])
+    lower, width = case.box.lower[1], case.box.length[1]
+    y = np.linspace(0.0, width, 400)
+    a, b = case.phases
+    exact = two_layer_poiseuille_velocity(y, case.forces.acceleration[0], width, metrics["interface_height"],
+                                          (a.viscosity, b.viscosity), (a.density, b.density))
+    fig, ax = plt.subplots(figsize=(4.5, 4.2))
+    for k in np.unique(snap["phase"]):
+        sel = snap["phase"] == k
+        ax.plot(snap["v"][sel, 0], snap["x"][sel, 1], ".", ms=3, color=PHASE_COLOURS[int(k) % 4],
+                label=f"particles, {case.phases[int(k)].name}")
+    ax.plot(exact, lower + y, "k-", lw=1, label="exact steady profile")
+    ax.set_xlabel("u")
+    ax.set_ylabel("y")
+    ax.set_title(f"t = {snap['attrs']['time']:.3g}, L2 error "
+                 f"{100 * metrics['two_layer_poiseuille_l2_error']:.2f}%", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1 or argv[0].startswith("-"):
@@ -198,6 +233,9 @@ def main(argv: list[str] | None = None) -> int:
         if case.analytic is not None and case.analytic.pressure is not None:
             pressure_profile_figure(outdir, os.path.join(figures, "pressure.png"))
             written.append(f"{figures}/pressure.png")
+        if case.analytic is not None and case.analytic.kind == "two_layer_poiseuille":
+            two_layer_profile_figure(outdir, os.path.join(figures, "profile.png"))
+            written.append(f"{figures}/profile.png")
     print("figures: " + ", ".join(written))
     return 0
 

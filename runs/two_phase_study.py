@@ -90,6 +90,9 @@ def main() -> None:
         m = s["metrics"]
         print(f"| {label} | {100 * m['two_layer_poiseuille_l2_error']:.2f}% | {s['time']:.2f} | {s['steps']} |",
               flush=True)
+        if "rho_A = 2" in label:
+            shutil.copy(os.path.join(s["outdir"], "figures", "profile.png"),
+                        os.path.join(FIGURES, "two_layer_profile.png"))
 
     s = run("rayleigh_taylor.toml", "full", [], a.ranks, a.out)
     print("\n| rayleigh_taylor.toml (50 x 100) | t = 1 | t = 2 | t = 3 | t = 4 | t = 5 |")
