@@ -6,7 +6,19 @@ every rank, so that no rank waits forever in a collective.
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
+
+OPEN_MPI_ENV = {"OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
+                "OMPI_MCA_rmaps_base_oversubscribe": "1"}
+"""What Open MPI's mpirun needs to run as root and with more ranks than cores (both
+refused by default); harmless otherwise.  For scripts and tests that launch mpirun."""
+
+
+def mpirun_environment() -> dict:
+    """os.environ plus :data:`OPEN_MPI_ENV`, for a subprocess that calls mpirun."""
+    return dict(os.environ, **OPEN_MPI_ENV)
 
 
 def global_sum(comm, value):

@@ -222,12 +222,18 @@ class Simulation:
                 solver_options.setdefault(name, value)
         self.solver = PressureSolver(comm, PETSc, solver_options, null_space=self._null_space(),
                                      timers=self.timers)
-        io.prepare_output_dir(comm, outdir, overwrite, restart=restart is not None)
-        if restart is not None:
-            checkpoint.trim_run(comm, outdir, restart.step)   # drop what came after it
-        self.diagnostics = io.DiagnosticsWriter(comm, f"{outdir}/diagnostics.csv",
-                                                DIAGNOSTIC_COLUMNS + self._interface_columns(),
-                                                append=restart is not None)
+        try:
+            io.prepare_output_dir(comm, outdir, overwrite, restart=restart is not None)
+            if restart is not None:
+                checkpoint.trim_run(comm, outdir, restart.step)   # drop what came after it
+            self.diagnostics = io.DiagnosticsWriter(comm, f"{outdir}/diagnostics.csv",
+                                                    DIAGNOSTIC_COLUMNS + self._interface_columns(),
+                                                    append=restart is not None)
+        except BaseException:
+            # a refused or unwritable output directory fails on every rank alike: the
+            # solver's PETSc objects are collective, destroy them together before leaving
+            self.solver.close()
+            raise
         self.xdmf = (XdmfIndex(comm, outdir) if restart is None
                      else XdmfIndex.resume(comm, outdir, restart.step))
         self.neighbourhood = Neighbourhood(self.decomposition, self.h, skin=self._max_skin(),

@@ -34,6 +34,8 @@ import time
 
 import numpy as np
 
+from mpisph.parallel import mpirun_environment
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
 sys.path.insert(0, REPO)
@@ -50,13 +52,6 @@ PHASE_COLOURS = ("#d62728", "#1f77b4")     # phase A red (as in the paper), B bl
 CENTRE, RADIUS = (0.5, 0.5), 0.4
 
 
-def mpi_environment() -> dict:
-    env = dict(os.environ)
-    env.update(OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
-               OMPI_MCA_rmaps_base_oversubscribe="1")
-    return env
-
-
 def run_variant(name: str, outdir: str, dx: float, ranks: int) -> float:
     overrides = list(VARIANTS[name][1])
     if dx is not None:
@@ -67,7 +62,7 @@ def run_variant(name: str, outdir: str, dx: float, ranks: int) -> float:
         command += ["--set", item]
     print("+", " ".join(command), flush=True)
     started = time.perf_counter()
-    subprocess.run(command, check=True, cwd=REPO, env=mpi_environment())
+    subprocess.run(command, check=True, cwd=REPO, env=mpirun_environment())
     return time.perf_counter() - started
 
 

@@ -13,11 +13,11 @@ import shutil
 import subprocess
 import sys
 
+from mpisph.parallel import mpirun_environment
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
 FIGURES = os.path.join(REPO, "docs", "figures")
-MPI_ENV = {"OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
-           "OMPI_MCA_rmaps_base_oversubscribe": "1"}
 
 
 def ratio(r):
@@ -48,7 +48,7 @@ def run(case: str, label: str, overrides: list[str], ranks: int, out: str) -> di
     for item in overrides:
         args += ["--set", item]
     done = subprocess.run(args, capture_output=True, text=True, cwd=REPO,
-                          env=dict(os.environ, **MPI_ENV))
+                          env=mpirun_environment())
     if done.returncode != 0:
         lines = done.stderr.strip().splitlines() or ["failed"]
         errors = [line for line in lines if line.startswith("mpisph: error")]

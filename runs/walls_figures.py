@@ -30,6 +30,8 @@ import time
 
 import numpy as np
 
+from mpisph.parallel import mpirun_environment
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
 sys.path.insert(0, REPO)
@@ -44,8 +46,7 @@ PROFILE_TIMES = (0.02, 0.06, 0.1, 0.2, 0.4, 0.7)
 
 def run(name: str, outdir: str, ranks: int) -> float:
     case, overrides = RUNS[name]
-    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
-               OMPI_MCA_rmaps_base_oversubscribe="1")
+    env = mpirun_environment()
     args = ["mpirun", "-n", str(ranks), PYTHON, "-m", "mpisph", case, "-o", outdir, "--overwrite"]
     for item in overrides:
         args += ["--set", item]

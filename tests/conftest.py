@@ -55,7 +55,6 @@ def _collect_petsc_objects():
 
 
 # Open MPI refuses root and more ranks than cores unless told (tests that launch mpirun)
-MPI_ENV = {"OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
-           "OMPI_MCA_rmaps_base_oversubscribe": "1"}
+from mpisph.parallel import OPEN_MPI_ENV as MPI_ENV  # noqa: E402
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PYTHON = sys.executable

@@ -28,7 +28,7 @@ from mpisph.parallel import global_count, global_sum
 from mpisph.particles import ParticleSet
 from mpisph.simulation import Simulation, lattice_chunk
 
-from conftest import PETSc, REPO
+from conftest import MPI_ENV, PETSc, REPO
 from sph_setup import periodic_cloud
 
 CASE = os.path.join(REPO, "runs", "reversed_vortex.toml")
@@ -334,8 +334,7 @@ def test_two_phase_projection_step_with_equal_phases_matches_one_phase(comm, mpi
 # -- the same run on 1, 2 and 3 ranks -------------------------------------------------------
 
 def _mpirun(n: int, outdir: str) -> None:
-    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
-               OMPI_MCA_rmaps_base_oversubscribe="1")
+    env = dict(os.environ, **MPI_ENV)
     command = ["mpirun", "-n", str(n), sys.executable, "-m", "mpisph", CASE, "-o", outdir,
                "--overwrite"]
     for item in [*SMALL, "output.every=50", "interface.area_every=25"]:

@@ -22,7 +22,7 @@ from mpisph.ppe import assemble_csr
 from mpisph.simulation import Simulation, lattice_chunk
 from mpisph.walls import FREESLIP, NOSLIP, PERIODIC, Walls, clip_shift
 
-from conftest import PETSc, PYTHON, REPO
+from conftest import MPI_ENV, PETSc, PYTHON, REPO
 
 POISEUILLE = os.path.join(REPO, "runs", "poiseuille.toml")
 LID = np.array([0.7, 0.0, 0.3])   # tangential velocity of the moving upper y wall (3D: x, z)
@@ -200,8 +200,7 @@ def test_walls_give_the_same_run_on_1_2_and_3_ranks(tmp_path):
     """A lid-driven box (no-slip, moving lid and free-slip walls, corners) for 10 steps:
     final x, v, p by id agree to 1e-8 absolute + 1e-12 relative on 1, 2 and 3 ranks."""
     from mpisph.io import read_snapshot
-    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
-               OMPI_MCA_rmaps_base_oversubscribe="1")
+    env = dict(os.environ, **MPI_ENV)
     overrides = ["particles.spacing=0.05", "time.end=0.05", "time.dt=0.005",
                  "time.steady_tolerance=1e-12", "output.every=0", "walls.lower=[\"freeslip\", \"noslip\"]"]
     results = {}
