@@ -42,6 +42,9 @@ MAX_PARTICLES = 2e9
 MAX_FILE_BYTES = 1_000_000
 """Largest case file read: a case is a page of text, not data."""
 
+FICKIAN_DEFAULT = 0.1
+"""Default A of the Fickian shift, D = A h^2 (chosen by the Taylor-Green study, README)."""
+
 MIN_CELLS_PER_BOX = 4
 """Every box length must hold at least this many particle spacings."""
 
@@ -457,11 +460,17 @@ SCHEMA: dict[str, Section] = {
         },
         checks=(_check_time,)),
     "shifting": Section(
-        "Particle shifting (Xu et al.).",
+        "Particle shifting after each step, then the Taylor correction (17) of v and p.",
         {
             "enabled": Key("bool", "shift particles after each step", default=True, fixed=True),
-            "coefficient": Key("float", "shifting coefficient C", default=0.1,
+            "kind": Key("str", "the shift: \"xu\" (Xu et al. 2009, eqs. 15-16, the paper's) or "
+                        "\"fickian\" (Lind et al. 2012: delta r = -A h^2 grad C, C the particle "
+                        "concentration)", default="xu", choices=("xu", "fickian")),
+            "coefficient": Key("float", "Xu's coefficient C (alpha = v_max dt)", default=0.1,
                                range=Range(0.0, 0.5, low_inclusive=False), fixed=True),
+            "fickian_coefficient": Key("float", "Lind's dimensionless A of D = A h^2 (kind = "
+                                       "\"fickian\"); not scaled by dt", default=FICKIAN_DEFAULT,
+                                       range=Range(0.0, 2.0, low_inclusive=False)),
         }),
     "solver": Section(
         "The pressure Poisson solve (PETSc KSP).",
@@ -486,6 +495,11 @@ SCHEMA: dict[str, Section] = {
         {
             "every": Key("int", "snapshot interval in steps (0: last step only)", default=0,
                          range=NON_NEGATIVE, fixed=True),
+            "min_distance_warning": Key("float", "warn once (rank 0) when two particles come "
+                                        "closer than this many particles.spacing: particle "
+                                        "clustering (0: never); a particle at distance d from a "
+                                        "wall is 2d from its ghost", default=0.5,
+                                        range=Range(0.0, 1.0, high_inclusive=False)),
             "progress_seconds": Key("float", "wall-clock interval of the progress line",
                                     default=5.0, range=NON_NEGATIVE),
         }),
@@ -506,6 +520,11 @@ SCHEMA: dict[str, Section] = {
             "reference": Key("str", "reference data file of the benchmark, relative to the "
                              "case file (lid_driven_cavity: columns of Ghia et al. 1982)",
                              default=None, default_doc="unset"),
+            "history_interval": Key("float", "also record the time-dependent errors (velocity "
+                                    "vs analytic.velocity, the Poiseuille profile) each time t "
+                                    "passes a multiple of this, into metrics.error_history of "
+                                    "summary.json", default=None, range=POSITIVE,
+                                    default_doc="unset (the final time only)"),
         },
         optional=True),
 }

@@ -1,5 +1,5 @@
 """Time stepping: the projection method of Cummins & Rudman (1999), eqs. (10)-(14),
-followed by the Xu particle shifting, eqs. (15)-(17).
+followed by the particle shifting (Xu, eqs. 15-17, or Fickian: ``shifting.ShiftRule``).
 
 The step orchestrates pure-numpy operators over owned + halo arrays; the only
 communication is the halo refresh (``Neighbourhood``) and the pressure solve.
@@ -93,11 +93,15 @@ class StepReport:
     ksp_iterations: int
     max_shift: float
     phase_changes: int = 0   # owned particles that changed phase (interface cases)
+    # the closest pair at the step's start x^n (this rank's owned i): distance, index, x_i
+    min_distance: float = float("inf")
+    closest_index: int = -1
+    closest_position: np.ndarray | None = None
 
 
 def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
                     body_force: np.ndarray, step: int,
-                    shift_coefficient: float | None, interface=None,
+                    shift_coefficient: shifting.ShiftRule | float | None, interface=None,
                     wall_limits=None, gradient_correction: bool = False) -> StepReport:
     """Advance ``state`` (a ParticleSet of owned particles) by one step of size dt.
 
@@ -106,8 +110,10 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     (12) div((1/rho) grad p^{n+1}) = (1/dt) div v*      at x*
     (13) v^{n+1} = v* - dt (1/rho) grad p^{n+1}          at x*
     (14) x^{n+1} = x^n + dt/2 (v^{n+1} + v^n)
-    then, if enabled, the Xu shift (15)-(17) at x^{n+1}, and with an ``interface``
-    (an ``interface.PhaseModel``) the level-set correction and phase switch (19)-(23).
+    then, if ``shift_coefficient`` (a ``shifting.ShiftRule``, or Xu's C) is given, the
+    shift (Xu 15-16 or Fickian) and the Taylor correction (17) at x^{n+1}, and with an
+    ``interface`` (an ``interface.PhaseModel``) the level-set correction and phase
+    switch (19)-(23).  The report carries the closest pair at x^n (clustering).
     Velocities of wall ghosts follow the wall rule (``with_halo_velocity``); with
     ``wall_limits`` = (low, high, clearance) the shift is clipped inside the walls.
     ``gradient_correction``: the gradients and divergences (6), (12), (13), (17) use
@@ -121,6 +127,8 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
 
     # (11): viscous term at x^n
     g = nb.geometry(x_n)
+    min_distance, closest = ops.closest_pair(g)
+    closest_position = x_n[closest].copy() if closest >= 0 else None
     with timers.phase("operators"):
         mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
         v_all = nb.with_halo_velocity(v_n)
@@ -157,7 +165,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
         with timers.phase("shifting"):
             volume = nb.constants["mass"] / nb.constants["rho"]
             max_speed = global_max(nb.comm, np.sqrt(np.max(np.sum(v_new ** 2, axis=1), initial=0.0)))
-            delta = shifting.xu_displacement(g, shift_coefficient, max_speed, dt)
+            delta = shifting.displacement(shift_coefficient, g, volume, max_speed, dt)
             if wall_limits is not None:
                 delta = clip_shift(x_new, delta, *wall_limits)
             gc = ops.corrected_gradients(g, volume) if gradient_correction else g
@@ -172,7 +180,8 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     state["x"] = x_new
     state["v"] = v_new
     state["p"] = p_new
-    return StepReport(iterations, max_shift, phase_changes)
+    return StepReport(iterations, max_shift, phase_changes, min_distance, closest,
+                      closest_position)
 
 
 # -- two-phase interface and prescribed flow (issue #4) ---------------------------
@@ -201,7 +210,7 @@ def rk4_positions(velocity, x: np.ndarray, t: float, dt: float, sign: float = 1.
 
 
 def prescribed_step(state, nb: Neighbourhood, velocity, t: float, dt: float, sign: float,
-                    shift_coefficient: float | None, interface=None,
+                    shift_coefficient: shifting.ShiftRule | float | None, interface=None,
                     wall_limits=None) -> StepReport:
     """Advance ``state`` by one step in a prescribed velocity field (paper eq. 21).
 
@@ -219,7 +228,7 @@ def prescribed_step(state, nb: Neighbourhood, velocity, t: float, dt: float, sig
         g = nb.geometry(x_new)
         volume = nb.constants["mass"] / nb.constants["rho"]
         max_speed = global_max(nb.comm, np.sqrt(np.max(np.sum(v_new ** 2, axis=1), initial=0.0)))
-        delta = shifting.xu_displacement(g, shift_coefficient, max_speed, dt)
+        delta = shifting.displacement(shift_coefficient, g, volume, max_speed, dt)
         if wall_limits is not None:
             delta = clip_shift(x_new, delta, *wall_limits)
         phase_changes = _correct_interface(state, nb, g, volume, delta, interface)

@@ -1,14 +1,23 @@
-"""Particle shifting of Xu, Stansby & Laurence (2009): paper eqs. (15)-(17).
+"""Particle shifting: Xu, Stansby & Laurence (2009), paper eqs. (15)-(17), the
+paper's method, or the Fickian shift of Lind et al. (2012) as an option.
 
 After the projection step the particles are moved by a small artificial
 displacement that evens out their distribution, and every hydrodynamic field
-is carried to the new position by a first-order Taylor step.
+is carried to the new position by a first-order Taylor step (17), whichever
+rule gave the displacement.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from . import kernel
 from .operators import PairGeometry
+
+XU = "xu"
+FICKIAN = "fickian"
+KINDS = (XU, FICKIAN)
 
 
 def mean_neighbour_distance(g: PairGeometry) -> np.ndarray:
@@ -29,6 +38,60 @@ def xu_displacement(g: PairGeometry, coefficient: float, max_speed: float, dt: f
         weight = np.where(g.r > 0.0, rbar[g.i] ** 2 / g.r ** 3, 0.0)   # (rbar^2/r^2) / r
     x_sum = g.sum_over_j(weight[:, None] * g.dx)
     return coefficient * max_speed * dt * x_sum
+
+
+def concentration(g: PairGeometry, volume: np.ndarray) -> np.ndarray:
+    """C_i = sum_j V_j W_ij + V_i W(0), the particle concentration of Lind et al. (2012):
+    1 on a uniform lattice (to the kernel's quadrature error), larger where
+    particles crowd.  ``volume`` over owned + halo particles."""
+    w0 = kernel.value(np.zeros(1), g.h, g.dim)[0]
+    return g.sum_over_j(volume[g.j] * kernel.value(g.r, g.h, g.dim)) + volume[:g.n_owned] * w0
+
+
+def concentration_gradient(g: PairGeometry, volume: np.ndarray) -> np.ndarray:
+    """(grad C)_i = sum_j V_j grad_i W_ij (Lind et al. 2012): the gradient of the
+    concentration in its plain SPH form (zero on a perfect lattice by symmetry)."""
+    return g.sum_over_j(volume[g.j][:, None] * g.grad_w)
+
+
+def fickian_displacement(g: PairGeometry, volume: np.ndarray, coefficient: float) -> np.ndarray:
+    """delta r_i = -D (grad C)_i with D = A h^2: Fick's law for the particle concentration,
+    Lind, Xu, Stansby & Rogers (2012), J. Comput. Phys. 231:1499-1523.
+
+    Particles move down the concentration gradient, from crowded to sparse regions.
+    A = ``coefficient`` (the case's ``shifting.fickian_coefficient``) is dimensionless;
+    the displacement does not scale with the time step (Skillen et al. 2013, CMAME
+    265:163, use D = A h |v| dt instead; not implemented).  For one particle displaced
+    by e from a uniform lattice, (grad C)_i = -V W''(0) e, so the shift restores
+    A h^2 V |W''(0)| e: 0.56 A e in 2D at h = dx with the Morris quintic.
+    """
+    return -coefficient * g.h * g.h * concentration_gradient(g, volume)
+
+
+@dataclass(frozen=True)
+class ShiftRule:
+    """Which shift follows the projection step, and its coefficient.
+
+    kind "xu": Xu et al. (2009), eqs. (15)-(16), coefficient C (alpha = v_max dt);
+    kind "fickian": Lind et al. (2012), coefficient A (D = A h^2).
+    """
+
+    kind: str
+    coefficient: float
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"unknown shifting kind {self.kind!r} (one of {', '.join(KINDS)})")
+
+
+def displacement(rule: ShiftRule | float, g: PairGeometry, volume: np.ndarray,
+                 max_speed: float, dt: float) -> np.ndarray:
+    """The shift delta x_i of every owned particle by ``rule`` (a bare float: Xu's C)."""
+    if not isinstance(rule, ShiftRule):
+        rule = ShiftRule(XU, float(rule))
+    if rule.kind == FICKIAN:
+        return fickian_displacement(g, volume, rule.coefficient)
+    return xu_displacement(g, rule.coefficient, max_speed, dt)
 
 
 def taylor_correct(values: np.ndarray, gradient: np.ndarray, displacement: np.ndarray) -> np.ndarray:

@@ -85,3 +85,112 @@ def test_taylor_correction_with_sph_gradient_on_lattice(comm):
     exact = (c.x[:c.n_owned] + delta) @ a
     # the lattice gradient is exact to 1e-3 (test_operators): the error is that times |delta||a|
     assert np.abs(moved - exact).max() < 1.5e-3 * np.abs(delta).max() * np.abs(a).sum()
+
+
+# -- Fickian shifting (Lind et al. 2012) ------------------------------------------
+
+@pytest.mark.mpi3
+def test_fickian_shift_vanishes_on_a_perfect_lattice(comm):
+    """On a periodic lattice the concentration is uniform and its gradient cancels by
+    symmetry: no shift (up to round-off), whatever A."""
+    c = periodic_cloud(comm, 2, 24)
+    shifts = shifting.fickian_displacement(c.geometry, c.volume, 1.0)
+    assert global_max(comm, np.abs(shifts).max(initial=0.0)) < 1e-12 * c.dx
+    concentration = shifting.concentration(c.geometry, c.volume)
+    assert global_max(comm, np.abs(concentration - concentration.mean()).max(initial=0.0)) < 1e-12
+
+
+def test_fickian_shift_restores_one_displaced_particle():
+    """One particle displaced by e on a lattice: (grad C)_i = -V W''(0) e to first order,
+    so delta = -A h^2 V |W''(0)| e = -0.5594 A e in 2D at h = dx (Morris quintic:
+    W''(0) = -120 a_2 / h^2, a_2 = 7 / (478 pi h^2)); measured 0.5564 A e, the lattice
+    sum of the Hessian over the other particles is not exactly the integral (0.5%)."""
+    n, dx = 9, 1.0
+    r = (np.arange(n) - n // 2) * dx
+    x = np.stack(np.meshgrid(r, r, indexing="ij"), axis=-1).reshape(-1, 2)
+    centre = np.flatnonzero(np.all(x == 0, axis=1))[0]
+    order = np.r_[centre, np.delete(np.arange(len(x)), centre)]
+    x = x[order]
+    e = np.array([0.003, -0.002])
+    x[0] += e
+    g = ops.PairGeometry.from_pairs(find_pairs(x, 1, SUPPORT * dx), x, dx)
+    delta = shifting.fickian_displacement(g, np.full(len(x), dx * dx), 1.0)[0]
+    expected = -840.0 / (478.0 * np.pi) * e
+    np.testing.assert_allclose(delta, expected, rtol=1e-2)
+
+
+@pytest.mark.mpi3
+def test_fickian_concentration_gradient_matches_a_stretched_lattice(comm):
+    """Lattice stretched along x, x = xi + (eps / 2 pi) sin(2 pi xi): the concentration is
+    C = 1 / (1 + eps cos 2 pi xi), dC/dx = 2 pi eps sin(2 pi xi) / (1 + eps cos 2 pi xi)^3.
+    The SPH gradient matches it to the kernel's smoothing and the lattice's quadrature
+    error (measured 3.9%, 1.4%, 0.9% at n = 24, 48, 96)."""
+    n, eps = 48, 0.2
+    box = Box(np.zeros(2), np.ones(2), (True, True))
+    dx = 1.0 / n
+    xi, ids = lattice_chunk(comm, box, dx)
+    x = xi.copy()
+    x[:, 0] = xi[:, 0] + eps / (2 * np.pi) * np.sin(2 * np.pi * xi[:, 0])
+    particles = ParticleSet({"x": box.wrap(x), "xi": xi[:, 0].copy(), "id": ids})
+    decomposition = Decomposition(comm, box, SUPPORT * dx, min_width=dx)
+    decomposition.partition(particles["x"])
+    particles = decomposition.migrate(particles)
+    x = particles["x"]
+    halo = decomposition.build_halo(x)
+    x_all = np.concatenate((x, halo.exchange_positions(x)))
+    g = ops.PairGeometry.from_pairs(find_pairs(x_all, len(x), SUPPORT * dx), x_all, dx)
+    volume = np.full(len(x_all), dx * dx)
+    phase = 2 * np.pi * particles["xi"]
+    exact = 2 * np.pi * eps * np.sin(phase) / (1 + eps * np.cos(phase)) ** 3
+    grad = shifting.concentration_gradient(g, volume)
+    error = global_sum(comm, np.array([np.sum((grad[:, 0] - exact) ** 2), np.sum(exact ** 2)]))
+    assert np.sqrt(error[0] / error[1]) < 0.015
+    assert global_max(comm, np.abs(grad[:, 1]).max(initial=0.0)) < 1e-10
+    # the shift points down the gradient, from crowded to sparse
+    delta = shifting.fickian_displacement(g, volume, 0.5)
+    np.testing.assert_allclose(delta, -0.5 * dx * dx * grad)
+
+
+@pytest.mark.mpi3
+def test_fickian_shift_evens_out_the_concentration(comm):
+    """A lattice perturbed by 0.25 dx: repeated Fickian shifts (A = 1) reduce the variance
+    of the concentration C (measured: by 200 times in 10 iterations)."""
+    n, dim = 32, 2
+    dx = 1.0 / n
+    box = Box(np.zeros(dim), np.ones(dim), (True, True))
+    x, ids = lattice_chunk(comm, box, dx)
+    noise = np.random.default_rng(3).uniform(-0.25 * dx, 0.25 * dx, size=(n * n, dim))
+    particles = ParticleSet({"x": box.wrap(x + noise[ids]), "id": ids})
+    decomposition = Decomposition(comm, box, SUPPORT * dx, min_width=dx)
+    decomposition.partition(particles["x"])
+    variances = []
+    for _ in range(11):
+        particles = decomposition.migrate(particles)
+        x = particles["x"]
+        halo = decomposition.build_halo(x)
+        x_all = np.concatenate((x, halo.exchange_positions(x)))
+        g = ops.PairGeometry.from_pairs(find_pairs(x_all, len(x), SUPPORT * dx), x_all, dx)
+        volume = np.full(len(x_all), dx * dx)
+        c = shifting.concentration(g, volume)
+        s = global_sum(comm, np.array([c.sum(), (c * c).sum(), len(c)]))
+        variances.append(s[1] / s[2] - (s[0] / s[2]) ** 2)
+        particles["x"] = box.wrap(x + shifting.fickian_displacement(g, volume, 1.0))
+    assert all(b < a for a, b in zip(variances, variances[1:])), variances
+    assert variances[-1] < 0.01 * variances[0], variances
+
+
+def test_shift_rule_dispatches_and_a_bare_float_is_xu():
+    c = periodic_cloud(_serial(), 2, 16, perturb=0.2)
+    xu = shifting.xu_displacement(c.geometry, 0.1, 2.0, 0.01)
+    np.testing.assert_array_equal(shifting.displacement(0.1, c.geometry, c.volume, 2.0, 0.01), xu)
+    np.testing.assert_array_equal(
+        shifting.displacement(shifting.ShiftRule("xu", 0.1), c.geometry, c.volume, 2.0, 0.01), xu)
+    fick = shifting.displacement(shifting.ShiftRule("fickian", 0.3), c.geometry, c.volume, 2.0, 0.01)
+    np.testing.assert_array_equal(fick, shifting.fickian_displacement(c.geometry, c.volume, 0.3))
+    with pytest.raises(ValueError, match="unknown shifting kind"):
+        shifting.ShiftRule("lind", 1.0)
+
+
+def _serial():
+    from mpi4py import MPI
+    return MPI.COMM_SELF
