@@ -42,7 +42,7 @@ MAX_PARTICLES = 2e9
 MAX_FILE_BYTES = 1_000_000
 """Largest case file read: a case is a page of text, not data."""
 
-FICKIAN_DEFAULT = 0.1
+FICKIAN_DEFAULT = 0.5
 """Default A of the Fickian shift, D = A h^2 (chosen by the Taylor-Green study, README)."""
 
 MIN_CELLS_PER_BOX = 4
@@ -742,6 +742,11 @@ register_section("consistency", Section(
                                    "the gradient and divergence (eqs. 6, 12, 13, 17): exact "
                                    "for linear fields; the Laplacians (7)-(8) are unchanged",
                                    default=False),
+        "laplacian_correction": Key("bool", "renormalise the viscous term (7) per particle by "
+                                    "s_i = d / sum_j V_j r^2 (-x . grad W) / (r^2 + eta^2), so "
+                                    "that it is exact for quadratic fields on a lattice (removes "
+                                    "the eta^2 bias, 0.6% at h = dx); the PPE (8) is unchanged",
+                                    default=False),
     }))
 
 

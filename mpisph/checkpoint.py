@@ -418,6 +418,9 @@ def simulation_state(sim, dt: float) -> tuple[dict, dict, dict]:
         "field_order": list(particles.fields),
         "phase_changes_total": int(getattr(sim, "phase_changes_total", 0)),
         "neighbour_rebuilds": int(sim.neighbourhood.rebuilds),
+        "min_distance": float(getattr(sim, "min_distance", float("inf"))),
+        "clustering_warned": bool(getattr(sim, "clustering_warned", False)),
+        "error_history": list(getattr(sim, "error_history", [])),
         "steady": bool(getattr(sim, "steady", False)),
         "steady_change": getattr(sim, "steady_change", None),
         "wall_seconds": float(sim.checkpoints.wall_seconds()),
@@ -550,6 +553,9 @@ class Checkpoint:
                             for s, row in zip(d["history/area_step"], d["history/area"])]
         sim.phase_changes_total = int(a["phase_changes_total"])
         sim.neighbourhood.rebuilds = int(a["neighbour_rebuilds"])
+        sim.min_distance = float(a.get("min_distance", float("inf")))
+        sim.clustering_warned = bool(a.get("clustering_warned", False))
+        sim.error_history = list(a.get("error_history", []))
         if hasattr(sim, "steady"):
             sim.steady = bool(a["steady"])
         if a.get("steady_change") is not None:

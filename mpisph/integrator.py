@@ -102,7 +102,8 @@ class StepReport:
 def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
                     body_force: np.ndarray, step: int,
                     shift_coefficient: shifting.ShiftRule | float | None, interface=None,
-                    wall_limits=None, gradient_correction: bool = False) -> StepReport:
+                    wall_limits=None, gradient_correction: bool = False,
+                    laplacian_correction: bool = False) -> StepReport:
     """Advance ``state`` (a ParticleSet of owned particles) by one step of size dt.
 
     (10) x* = x^n + dt v^n
@@ -117,7 +118,9 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     Velocities of wall ghosts follow the wall rule (``with_halo_velocity``); with
     ``wall_limits`` = (low, high, clearance) the shift is clipped inside the walls.
     ``gradient_correction``: the gradients and divergences (6), (12), (13), (17) use
-    the Bonet & Lok (1999) corrected kernel gradients (``ops.corrected_gradients``).
+    the Bonet & Lok (1999) corrected kernel gradients (``ops.corrected_gradients``);
+    ``laplacian_correction``: the viscous term (11) is renormalised per particle
+    (``ops.laplacian_normalisation``).
     """
     x_n = state["x"]
     v_n = state["v"]
@@ -132,7 +135,10 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     with timers.phase("operators"):
         mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
         v_all = nb.with_halo_velocity(v_n)
-        v_star = v_n + dt * (ops.viscous_acceleration(g, mass, rho, mu, v_all) + body_force)
+        viscous = ops.viscous_acceleration(g, mass, rho, mu, v_all)
+        if laplacian_correction:
+            viscous *= ops.laplacian_normalisation(g, mass / rho)[:, None]
+        v_star = v_n + dt * (viscous + body_force)
 
     # (10), (12): the pressure Poisson equation at x*
     x_star = x_n + dt * v_n

@@ -109,6 +109,22 @@ def viscous_acceleration(g: PairGeometry, mass: np.ndarray, rho: np.ndarray,
     return g.sum_over_j(coeff[:, None] * (v[i] - v[j]))
 
 
+def laplacian_normalisation(g: PairGeometry, volume: np.ndarray) -> np.ndarray:
+    """s_i = d / sum_j V_j r_ij^2 (-x_ij . grad_i W_ij) / (r_ij^2 + eta^2), per owned particle.
+
+    The Laplacians (7)-(8) applied to f = |x - x_i|^2 / 2, whose Laplacian is d, give
+    1/s_i; multiplying the operator by s_i makes it exact for that field, and on a
+    lattice for every quadratic one.  This removes the eta^2 = 0.01 h^2 bias of the
+    nearest neighbours (s = 1.006 inside a 2D lattice at h = dx); it is a scalar (the
+    trace) of the tensor correction of second derivatives of Fatehi & Manzari (2011),
+    Comput. Math. Appl. 61:482, and does not cure the noise of a disordered cloud
+    (measured: 64% against 63% error for a sinusoid on a lattice perturbed by 0.2 dx).
+    1 where the sum vanishes (no neighbours).
+    """
+    moment = g.sum_over_j(volume[g.j] * g.r * g.r * -g.x_dot_grad_w() / (g.r * g.r + g.eta2))
+    return np.divide(g.dim, moment, out=np.ones(g.n_owned), where=moment > 0)
+
+
 def pressure_laplacian_coefficients(g: PairGeometry, volume: np.ndarray,
                                     rho: np.ndarray) -> np.ndarray:
     """Per-pair weights c_ij >= 0 of the Cleary & Monaghan (1999) Laplacian, eq. (8).
@@ -147,3 +163,13 @@ def corrected_gradients(g: PairGeometry, volume: np.ndarray) -> PairGeometry:
         inverse[ok] = np.linalg.inv(moment[ok])
     grad = np.einsum("pbc,pc->pb", inverse[g.i], g.grad_w)
     return PairGeometry(g.i, g.j, g.dx, g.r, grad, g.n_owned, g.h, g.dim)
+
+
+def closest_pair(g: PairGeometry) -> tuple[float, int]:
+    """(min_ij r_ij, the owned i of that pair): the particle clustering measure
+    (inf, -1 without pairs).  Wall ghosts count: a particle near its own mirror image
+    is a particle near the wall."""
+    if len(g.r) == 0:
+        return float("inf"), -1
+    k = int(np.argmin(g.r))
+    return float(g.r[k]), int(g.i[k])

@@ -22,7 +22,8 @@ from .decomposition import Decomposition, global_rows
 from .errors import CaseError, SolverError
 from .integrator import Neighbourhood, prescribed_step, projection_step
 from .kernel import SUPPORT
-from .parallel import first_failure, global_count, global_max, global_sum
+from .parallel import first_failure, global_count, global_max, global_min, global_sum
+from .shifting import ShiftRule
 from .particles import ParticleSet
 from .ppe import PressureSolver
 from .resources import check_memory
@@ -162,6 +163,9 @@ class Simulation:
         self.history_time: list[float] = []
         self.history_ke: list[float] = []
         self.ksp_iterations: list[int] = []
+        self.min_distance = float("inf")     # the closest pair over the run (clustering)
+        self.clustering_warned = False
+        self.error_history: list[dict] = []   # analytic.history_interval
         self.timers = Timers(comm, PETSc)   # wall seconds per phase, PETSc log events
         self.metadata = checkpoint.run_metadata(comm, PETSc, case, command_line)
 
@@ -283,6 +287,41 @@ class Simulation:
                       f"KSP iterations, against {early:.0f} in the first steps: the particle "
                       f"distribution or the time step may be degrading", file=sys.stderr, flush=True)
 
+    def shift_rule(self) -> ShiftRule | None:
+        """The case's shift (kind and its coefficient), None without shifting."""
+        shifting = self.case.shifting
+        if not shifting.enabled:
+            return None
+        if shifting.kind == "fickian":
+            return ShiftRule("fickian", shifting.fickian_coefficient)
+        return ShiftRule("xu", shifting.coefficient)
+
+    def track_min_distance(self, report, step: int) -> None:
+        """Collective: the run's minimum pair distance (from the pairs of the step's
+        start, x^n: the previous step's result), and a warning on rank 0, once, when it
+        falls below output.min_distance_warning dx (particle clustering, issue #9)."""
+        local = report.min_distance   # inf without pairs (and in prescribed-flow steps)
+        distance = global_min(self.comm, local)
+        if not np.isfinite(distance):
+            return
+        self.min_distance = min(self.min_distance, distance)
+        spacing = self.case.particles.spacing
+        fraction = self.case.output.min_distance_warning
+        if self.clustering_warned or not fraction or distance >= fraction * spacing:
+            return
+        self.clustering_warned = True
+        mine = local == distance and report.closest_index >= 0
+        where = self.comm.allgather((int(self.particles["id"][report.closest_index]),
+                                     [float(c) for c in report.closest_position]) if mine else None)
+        pid, position = next(w for w in where if w is not None)
+        if self.comm.rank == 0:
+            pos = ", ".join(f"{c:.6g}" for c in position)
+            print(f"mpisph: warning: step {step}: particle clustering: particle id {pid} at "
+                  f"({pos}) has a neighbour {distance / spacing:.3g} dx away (below "
+                  f"output.min_distance_warning = {fraction:g} dx, at t = "
+                  f"{self.history_time[-1]:.6g}); the shifting may be too weak or the time "
+                  f"step too large", file=sys.stderr, flush=True)
+
     def warn_fixed_dt(self) -> None:
         """Warn once, on rank 0, when a fixed dt exceeds the stability limits (collective)."""
         dt = self.case.time.dt
@@ -393,7 +432,7 @@ class Simulation:
         or ``checkpoint.Stopped`` if a signal or run.wall_limit stopped it first."""
         started = wallclock.perf_counter()
         last_progress = started
-        shift = self.case.shifting.coefficient if self.case.shifting.enabled else None
+        shift = self.shift_rule()
         self.warn_fixed_dt()
         if self.restart is None:   # a restart has step 0's outputs and histories already
             self.write_snapshot()
@@ -429,13 +468,16 @@ class Simulation:
                     report = projection_step(p, self.neighbourhood, self.solver, dt, self.body_force,
                                              self.step + 1, shift, interface=self.interface,
                                              wall_limits=self._shift_limits(),
-                                             gradient_correction=self.case.consistency.gradient_correction)
+                                             gradient_correction=self.case.consistency.gradient_correction,
+                                             laplacian_correction=self.case.consistency.laplacian_correction)
                 self.step += 1
                 self.time = self.step * dt if n_fixed is not None else self.time + dt
                 self.check_finite()
             except SolverError as err:   # collective: every rank is here
                 raise SolverError(f"{err}; {self.write_failure_snapshot(failing_step)}") from None
             self.warn_ksp_growth(report.ksp_iterations)
+            self.track_min_distance(report, failing_step)
+            self.record_error_history(dt)
             interface_row = self._interface_diagnostics(report.phase_changes)
             self.ksp_iterations.append(report.ksp_iterations)
             ke = self.kinetic_energy()
@@ -489,18 +531,46 @@ class Simulation:
             "case_settings": self.case.raw,
         }
 
-    def metrics(self) -> dict:
+    def time_dependent_errors(self) -> dict:
+        """Collective: the errors against a time-dependent exact solution at self.time:
+        velocity vs analytic.velocity, and the Poiseuille profile."""
         analytic = self.case.analytic
         out: dict = {}
-        if self.interface is not None:
-            out.update(self._interface_metrics())
         if analytic is None:
             return out
-        if analytic.kind is not None:
+        if analytic.kind in TIME_DEPENDENT_BENCHMARKS:
             out.update(BENCHMARKS[analytic.kind](self))
         if analytic.velocity is not None:
             out.update(metrics.velocity_errors(self.comm, self.particles["x"], self.particles["v"],
                                                analytic.velocity, self.time))
+        return out
+
+    def record_error_history(self, dt: float) -> None:
+        """Collective: after a step that took t past a multiple of analytic.history_interval,
+        append {time, errors} to the error history (summary.json metrics.error_history)."""
+        analytic = self.case.analytic
+        interval = analytic.history_interval if analytic is not None else None
+        if not interval:
+            return
+        slack = 1e-9 * interval   # t = k interval reached by round-off from below
+        if math.floor((self.time + slack) / interval) > math.floor((self.time - dt + slack) / interval):
+            self.error_history.append({"time": self.time, **self.time_dependent_errors()})
+
+    def metrics(self) -> dict:
+        analytic = self.case.analytic
+        out: dict = {}
+        if np.isfinite(self.min_distance):
+            # over the start of every step: from the initial state to the one before the last
+            out["min_distance_over_dx"] = self.min_distance / self.case.particles.spacing
+        if self.interface is not None:
+            out.update(self._interface_metrics())
+        if analytic is None:
+            return out
+        if analytic.kind is not None and analytic.kind not in TIME_DEPENDENT_BENCHMARKS:
+            out.update(BENCHMARKS[analytic.kind](self))
+        out.update(self.time_dependent_errors())
+        if analytic.history_interval:
+            out["error_history"] = self.error_history
         if analytic.decay_rate is not None:
             exact = float(evaluate(analytic.decay_rate, np.zeros((1, self.dim)))[0])
             measured = metrics.decay_rate(np.array(self.history_time), np.array(self.history_ke))
@@ -667,6 +737,9 @@ def _with_wall_ghosts(sim: "Simulation") -> tuple[np.ndarray, np.ndarray, np.nda
 
 BENCHMARKS = {"poiseuille": _poiseuille_metrics, "lid_driven_cavity": _cavity_metrics}
 """analytic.kind -> the function of the Simulation giving its summary metrics (collective)."""
+
+TIME_DEPENDENT_BENCHMARKS = {"poiseuille"}
+"""Benchmarks with an exact solution at every t: also in metrics.error_history."""
 
 
 def _hms(seconds: float) -> str:

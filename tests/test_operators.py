@@ -180,3 +180,22 @@ def test_bonet_lok_corrected_gradient_is_exact_for_linear_fields(comm, dim):
 def mpi_max():
     from mpi4py import MPI
     return MPI.MAX
+
+
+@pytest.mark.mpi3
+def test_laplacian_normalisation_removes_the_regularisation_bias(comm):
+    """[consistency] laplacian_correction: on a lattice the renormalised viscous term (7)
+    of u = (x^2 + 3 y^2, x y) is exact (to the lattice's quadrature, 1e-4), where the
+    plain one is 0.6% weak (eta^2 = 0.01 h^2); s = 1.006 on every particle."""
+    c = periodic_cloud(comm, 2, 32)
+    n = len(c.x)
+    v = np.stack([c.x[:, 0] ** 2 + 3.0 * c.x[:, 1] ** 2, c.x[:, 0] * c.x[:, 1]], axis=1)
+    mass, rho, mu = c.volume, np.ones(n), np.full(n, 0.5)     # nu = 0.5: (mu_i + mu_j) = 1
+    plain = ops.viscous_acceleration(c.geometry, mass, rho, mu, v)
+    s = ops.laplacian_normalisation(c.geometry, c.volume)
+    exact = np.array([4.0, 0.0])                              # nu lap u = 0.5 (8, 0)
+    assert np.abs(plain[:, 0] / exact[0] - 1).max() > 0.005
+    np.testing.assert_allclose(s, 1.00607, rtol=1e-4)
+    np.testing.assert_allclose(s[:, None] * plain, np.broadcast_to(exact, plain.shape),
+                               atol=1e-4 * exact[0])
+

@@ -1,6 +1,7 @@
 """Validation: the Taylor-Green vortex at Re = 100 (runs/taylor_green.toml), on any rank count."""
 import io
 import os
+import re
 
 import numpy as np
 import pytest
@@ -59,3 +60,27 @@ def test_taylor_green_3d_runs_and_decays(comm, mpi_tmp_path):
     assert summary["particles"] == 16 ** 3 and summary["steps"] == 10
     assert summary["metrics"]["velocity_l2_error"] < 0.008
     assert summary["metrics"]["decay_rate_relative_error"] < 0.01
+
+
+@pytest.mark.mpi3
+def test_clustering_is_measured_and_warned_once(comm, mpi_tmp_path, capfd):
+    """Without shifting the lattice strains into lines: the closest approach over the run
+    (min_distance_over_dx, from every step's pairs) drops, and rank 0 warns once, naming
+    the step, the figure and the particle, when it falls below output.min_distance_warning
+    (0.9 here, so that it is crossed early: measured 0.49 dx by t = 0.2 at dx = 1/25)."""
+    summary = run(comm, mpi_tmp_path, "particles.spacing=0.04", "time.dt=0.005", "time.end=0.2",
+                  "shifting.enabled=false", "output.min_distance_warning=0.9")
+    closest = summary["metrics"]["min_distance_over_dx"]
+    assert 0.3 < closest < 0.6
+    err = capfd.readouterr().err
+    warnings = [ln for ln in err.splitlines() if "particle clustering" in ln]
+    assert len(warnings) == (1 if comm.rank == 0 else 0), err
+    if warnings:
+        match = re.search(r"warning: step (\d+): particle clustering: particle id (\d+) at "
+                          r"\(([-0-9.e]+), ([-0-9.e]+)\) has a neighbour ([0-9.]+) dx away", warnings[0])
+        assert match, warnings[0]
+        assert 1 < int(match.group(1)) <= 40 and 0 <= int(match.group(2)) < 625
+        assert closest <= float(match.group(5)) < 0.9
+    # with the paper's shift, the same run keeps the particles apart
+    shifted = run(comm, mpi_tmp_path, "particles.spacing=0.04", "time.dt=0.005", "time.end=0.2")
+    assert shifted["metrics"]["min_distance_over_dx"] > closest + 0.1   # measured 0.61
