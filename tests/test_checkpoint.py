@@ -161,7 +161,9 @@ def _run_in_process(comm, outdir, case, restart=None, stop=None):
 
 @pytest.mark.mpi3
 @pytest.mark.parametrize("label,path,settings", [
-    ("taylor_green", TAYLOR_GREEN, ["particles.spacing=0.1", "solver.rtol=1e-12"]),
+    # with the error history (t = 0.01, 0.02, 0.03) and the closest approach in the metrics
+    ("taylor_green", TAYLOR_GREEN, ["particles.spacing=0.1", "solver.rtol=1e-12",
+                                    "analytic.history_interval=0.01"]),
     # the interface state: M_P, N_P, phase changes, volume and area histories (area_every
     # divides 6, so the interrupted run measures no extra area at its last step)
     ("reversed_vortex", REVERSED_VORTEX, [f"particles.spacing={1 / 30!r}", "time.end=0.03",
@@ -179,6 +181,9 @@ def test_restart_on_the_same_ranks_is_bitwise(comm, mpi_tmp_path, label, path, s
     again, sim = _run_in_process(comm, half_dir, load_case(path, [*common, "time.max_steps=12"]),
                                  restart=ckpt)
     assert again["metrics"] == full["metrics"]
+    if label == "taylor_green":
+        assert [round(e["time"], 9) for e in full["metrics"]["error_history"]] == [0.01, 0.02, 0.03]
+        assert full["metrics"]["min_distance_over_dx"] > 0.5
     assert again["steps"] == 12 and again["ksp_iterations_mean"] == full["ksp_iterations_mean"]
     for name, values in full_sim.particles.fields.items():
         assert np.array_equal(values, sim.particles[name]), name

@@ -259,3 +259,22 @@ def test_a_particle_beyond_a_wall_stops_the_run(comm, mpi_tmp_path):
 def _mpi_min():
     from mpi4py import MPI
     return MPI.MIN
+
+
+def test_ghia_tables_share_their_points_and_meet_the_walls():
+    """Ghia et al. (1982) tabulate every Re at the same 17 grid points of their 129 x 129
+    grid: the Re = 100 and Re = 1000 files agree on y and x, and both end at the wall
+    values (u = 1 on the lid, 0 on the other walls; v = 0 on the side walls)."""
+    from mpisph.metrics import read_columns
+    tables = [read_columns(os.path.join(REPO, "runs", "data", f"ghia1982_re{re}.csv"))
+              for re in (100, 1000)]
+    for name in ("y", "x"):
+        np.testing.assert_array_equal(tables[0][name], tables[1][name])
+        points = tables[0][name]
+        assert len(points) == 17 and np.all(np.diff(points) < 0)
+        # every point is a node of the 129-point grid, to the table's 4 decimals
+        np.testing.assert_allclose(points * 128, np.rint(points * 128), atol=128 * 6e-5)
+    for t in tables:
+        assert (t["u"][0], t["u"][-1], t["v"][0], t["v"][-1]) == (1.0, 0.0, 0.0, 0.0)
+    # Re = 1000: the stronger vortex (Table I minimum u = -0.38289 at y = 0.1719)
+    assert tables[1]["u"].min() < tables[0]["u"].min()
