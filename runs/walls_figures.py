@@ -1,22 +1,25 @@
 """Wall validation figures (issue #5): Poiseuille start-up and the Re = 100 lid-driven cavity.
 
     .venv/bin/python runs/walls_figures.py [--ranks 2] [--out out/walls_figures] [--skip-runs]
+                                           [--cases poiseuille cavity]
 
 runs (each with ``mpirun -n RANKS .venv/bin/python -m mpisph``)
 
     poiseuille   runs/poiseuille.toml to t = 0.7 (steady), a snapshot every 144 steps (dt 0.02)
     cavity       runs/lid_driven_cavity.toml (dx = 1/50) to its steady state
+    cavity_re1000  runs/lid_driven_cavity_re1000.toml (dx = 1/50, Re = 1000; not by default)
 
 and writes into OUT:
 
     poiseuille_profiles.png  u(y) at t = 0.02, 0.06, 0.1, 0.2, 0.4, 0.7 against the series
                              solution of Morris, Fox & Zhu (1997)
-    cavity_centrelines.png   u on x = 1/2 and v on y = 1/2 (Shepard-interpolated, as in the
+    cavity_centrelines.png   (cavity_re1000_centrelines.png) u on x = 1/2 and v on y = 1/2 (Shepard-interpolated, as in the
                              summary metrics) against Ghia, Ghia & Shin (1982)
     metrics.md               the Poiseuille L2 error at every snapshot, the cavity deviations
                              and the run times
 
-``--skip-runs`` redraws from existing run directories.  Needs matplotlib (Debian's, in the venv).
+``--skip-runs`` redraws from existing run directories; ``--cases`` runs and draws only
+those (default both).  Needs matplotlib (Debian's, in the venv).
 """
 from __future__ import annotations
 
@@ -34,11 +37,13 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
 sys.path.insert(0, REPO)
 
-PYTHON = os.path.join(REPO, ".venv", "bin", "python")
+PYTHON = sys.executable   # the venv's python that runs this script
 RUNS = {
     "poiseuille": (os.path.join(HERE, "poiseuille.toml"), ["output.every=144"]),
     "cavity": (os.path.join(HERE, "lid_driven_cavity.toml"), ["output.every=1000"]),
+    "cavity_re1000": (os.path.join(HERE, "lid_driven_cavity_re1000.toml"), ["output.every=4000"]),
 }
+DEFAULT_CASES = ["poiseuille", "cavity"]
 PROFILE_TIMES = (0.02, 0.06, 0.1, 0.2, 0.4, 0.7)
 
 
@@ -93,7 +98,10 @@ def cavity(outdir: str, figure: str) -> list[str]:
     with open(os.path.join(outdir, "summary.json")) as stream:
         summary = json.load(stream)
     m = summary["metrics"]
-    ghia = read_columns(os.path.join(HERE, "data", "ghia1982_re100.csv"))
+    reference = summary["case_settings"]["analytic"]["reference"]
+    ghia = read_columns(os.path.join(HERE, reference))
+    fluid = summary["case_settings"]["phases"]["fluid"]
+    re = round(fluid["density"] / fluid["viscosity"])   # U = L = 1
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4.5))
     keep = (ghia["y"] > 0) & (ghia["y"] < 1)
     left.plot(ghia["u"], ghia["y"], "ko", mfc="none", label="Ghia et al. 1982")
@@ -107,10 +115,11 @@ def cavity(outdir: str, figure: str) -> list[str]:
     right.set_ylabel("v(x, 0.5)")
     for ax in (left, right):
         ax.legend(fontsize=8)
-    fig.suptitle(f"Lid-driven cavity Re = 100, dx = 1/50, t = {summary['time']:.2f}")
+    dx = summary["case_settings"]["particles"]["spacing"]
+    fig.suptitle(f"Lid-driven cavity Re = {re}, dx = 1/{round(1 / dx)}, t = {summary['time']:.2f}")
     fig.tight_layout()
     fig.savefig(figure, dpi=120)
-    return [f"cavity: t = {summary['time']:.3f} ({summary['steps']} steps, steady = {m['steady']}), "
+    return [f"cavity Re = {re}: t = {summary['time']:.3f} ({summary['steps']} steps, steady = {m['steady']}), "
             f"max |u - u_Ghia| = {m['cavity_max_u_deviation']:.4f}, "
             f"max |v - v_Ghia| = {m['cavity_max_v_deviation']:.4f}, "
             f"{summary['wall_seconds']:.0f} s on {summary['ranks']} rank(s)"]
@@ -121,15 +130,20 @@ def main() -> None:
     parser.add_argument("--ranks", type=int, default=2)
     parser.add_argument("--out", default=os.path.join(REPO, "out", "walls_figures"))
     parser.add_argument("--skip-runs", action="store_true")
+    parser.add_argument("--cases", nargs="+", choices=tuple(RUNS), default=DEFAULT_CASES)
     args = parser.parse_args()
     os.makedirs(args.out, exist_ok=True)
     dirs = {name: os.path.join(args.out, name) for name in RUNS}
     times = {}
     if not args.skip_runs:
-        for name in RUNS:
+        for name in args.cases:
             times[name] = run(name, dirs[name], args.ranks)
-    lines = poiseuille(dirs["poiseuille"], os.path.join(args.out, "poiseuille_profiles.png"))
-    lines += ["", *cavity(dirs["cavity"], os.path.join(args.out, "cavity_centrelines.png"))]
+    lines = []
+    if "poiseuille" in args.cases:
+        lines += poiseuille(dirs["poiseuille"], os.path.join(args.out, "poiseuille_profiles.png"))
+    for name in ("cavity", "cavity_re1000"):
+        if name in args.cases:
+            lines += ["", *cavity(dirs[name], os.path.join(args.out, f"{name}_centrelines.png"))]
     lines += [f"{name}: {seconds:.0f} s wall" for name, seconds in times.items()]
     with open(os.path.join(args.out, "metrics.md"), "w") as stream:
         stream.write("\n".join(lines) + "\n")

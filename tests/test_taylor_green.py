@@ -49,6 +49,25 @@ def test_refinement_and_shifting_reduce_the_error(comm, mpi_tmp_path):
     assert unshifted > 20 * coarse
 
 
+COARSE_T2 = [f"particles.spacing={1 / 30!r}", f"time.dt={1 / 240!r}", "time.end=2"]
+
+
+@pytest.mark.slow
+def test_taylor_green_to_t2_keeps_the_particles_apart(comm, mpi_tmp_path):
+    """The issue's asks at t = 2 (480 steps) on a 30 x 30 lattice (the README has dx = 1/50:
+    0.48%, 0.63 dx): with Xu shifting the relative L2 error is <= 1% and no two particles
+    come closer than 0.5 dx over the run (measured 0.84%, 0.59 dx); with the gradient
+    correction the error is smaller (measured 0.74%, 0.58 dx)."""
+    plain = run(comm, mpi_tmp_path, *COARSE_T2)
+    corrected = run(comm, mpi_tmp_path, *COARSE_T2, "consistency.gradient_correction=true")
+    assert plain["steps"] == corrected["steps"] == 480
+    for summary in (plain, corrected):
+        m = summary["metrics"]
+        assert m["velocity_l2_error"] <= 0.01
+        assert m["min_distance_over_dx"] >= 0.5
+    assert corrected["metrics"]["velocity_l2_error"] < plain["metrics"]["velocity_l2_error"]
+
+
 @pytest.mark.mpi3
 def test_taylor_green_3d_runs_and_decays(comm, mpi_tmp_path):
     """runs/taylor_green_3d.toml (the 2D vortex extruded in z), coarsened to dx = 1/16:

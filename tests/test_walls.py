@@ -25,6 +25,7 @@ from mpisph.walls import FREESLIP, NOSLIP, PERIODIC, Walls, clip_shift
 from conftest import PETSc, PYTHON, REPO
 
 POISEUILLE = os.path.join(REPO, "runs", "poiseuille.toml")
+STEADY_L2 = 0.01
 LID = np.array([0.7, 0.0, 0.3])   # tangential velocity of the moving upper y wall (3D: x, z)
 
 
@@ -185,14 +186,36 @@ def test_series_solution_starts_at_rest_and_reaches_the_parabola():
 @pytest.mark.serial
 def test_poiseuille_transient_matches_the_series(comm, mpi_tmp_path):
     """30 particles across, t = 0.02 (144 steps): relative L2 error of u(y) vs the series
-    0.51% (measured); no transverse flow, no particle through a wall."""
+    0.43% (measured; 0.51% without the case's laplacian_correction); no transverse flow,
+    no particle through a wall."""
     case = load_case(POISEUILLE, ["time.end=0.02"])
     with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
         summary = sim.run()
     m = summary["metrics"]
     assert summary["steps"] == 144
-    assert m["poiseuille_l2_error"] < 0.007
+    assert m["poiseuille_l2_error"] < 0.005
     assert m["poiseuille_max_transverse_velocity"] < 1e-4
+
+
+@pytest.mark.slow
+@pytest.mark.serial
+def test_poiseuille_steady_profile_stays_within_the_ceiling(comm, mpi_tmp_path):
+    """The issue's ceiling, a steady-state L2 error <= 1% at 30 particles across, checked
+    where it is cheap: started from the exact parabola, the profile stays within 0.3% of
+    it over two relaxation times L^2/(pi^2 nu) (measured 0.18%, 0.14%, 0.21%, 0.16% at
+    t = 0.05, 0.1, 0.15, 0.2).  The run from rest (README) is steady from t = 0.7 to 1.5
+    within 0.28-0.44% of the parabola: the error fluctuates as the rows slide past each
+    other and the kernel sums between rows change with their alignment."""
+    case = load_case(POISEUILLE, ["time.end=0.2", 'initial.velocity=["4*y*(1 - y)", "0"]',
+                                  "analytic.history_interval=0.05"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        summary = sim.run()
+    m = summary["metrics"]
+    history = [e["poiseuille_steady_l2_error"] for e in m["error_history"]]
+    assert len(history) == 4
+    assert max(history) < STEADY_L2
+    assert max(history) < 0.003
+    assert m["poiseuille_max_transverse_velocity"] < 3e-4      # measured 1.35e-4
 
 
 @pytest.mark.serial
