@@ -39,7 +39,7 @@ FICKIAN = 'shifting.kind="fickian"'
 LONG = [
     ("Xu, C = 0.1 (the paper's shift)", ["time.end=2"]),
     ("Xu + gradient correction", ["time.end=2", GC]),
-    ("Fickian, A = default", ["time.end=2", FICKIAN]),
+    ("Fickian, A = 0.5 (the default)", ["time.end=2", FICKIAN]),
     ("Fickian + gradient correction", ["time.end=2", FICKIAN, GC]),
     ("no shifting", ["time.end=2", "shifting.enabled=false"]),
 ]
