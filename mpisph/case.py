@@ -465,7 +465,8 @@ SCHEMA: dict[str, Section] = {
             "enabled": Key("bool", "shift particles after each step", default=True, fixed=True),
             "kind": Key("str", "the shift: \"xu\" (Xu et al. 2009, eqs. 15-16, the paper's) or "
                         "\"fickian\" (Lind et al. 2012: delta r = -A h^2 grad C, C the particle "
-                        "concentration)", default="xu", choices=("xu", "fickian")),
+                        "concentration; periodic flows only: with walls particles leave the box, README)",
+                        default="xu", choices=("xu", "fickian")),
             "coefficient": Key("float", "Xu's coefficient C (alpha = v_max dt)", default=0.1,
                                range=Range(0.0, 0.5, low_inclusive=False), fixed=True),
             "fickian_coefficient": Key("float", "Lind's dimensionless A of D = A h^2 (kind = "

@@ -63,7 +63,10 @@ def fickian_displacement(g: PairGeometry, volume: np.ndarray, coefficient: float
     the displacement does not scale with the time step (Skillen et al. 2013, CMAME
     265:163, use D = A h |v| dt instead; not implemented).  For one particle displaced
     by e from a uniform lattice, (grad C)_i = -V W''(0) e, so the shift restores
-    A h^2 V |W''(0)| e: 0.56 A e in 2D at h = dx with the Morris quintic.
+    A h^2 V |W''(0)| e: 0.56 A e in 2D at h = dx with the Morris quintic.  grad W
+    vanishes as r -> 0, so close pairs, and a particle near a wall and its mirror
+    ghost, are hardly pushed apart (Xu's 1/r^2 weight is a barrier): measured, the
+    lid-driven cavity loses particles through its walls with this shift (README).
     """
     return -coefficient * g.h * g.h * concentration_gradient(g, volume)
 

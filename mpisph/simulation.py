@@ -23,10 +23,10 @@ from .errors import CaseError, SolverError
 from .integrator import Neighbourhood, prescribed_step, projection_step
 from .kernel import SUPPORT
 from .parallel import first_failure, global_count, global_max, global_min, global_sum
-from .shifting import ShiftRule
 from .particles import ParticleSet
 from .ppe import PressureSolver
 from .resources import check_memory
+from .shifting import ShiftRule
 from .timing import Timers, max_over_ranks
 from .xdmf import XdmfIndex
 from .walls import Walls, outside_walls
