@@ -498,8 +498,8 @@ SCHEMA: dict[str, Section] = {
                          range=NON_NEGATIVE, fixed=True),
             "min_distance_warning": Key("float", "warn once (rank 0) when two particles come "
                                         "closer than this many particles.spacing: particle "
-                                        "clustering (0: never); a particle at distance d from a "
-                                        "wall is 2d from its ghost", default=0.5,
+                                        "clustering (0: never); the ghosts of other particles "
+                                        "count, a particle's own ghost does not", default=0.5,
                                         range=Range(0.0, 1.0, high_inclusive=False)),
             "progress_seconds": Key("float", "wall-clock interval of the progress line",
                                     default=5.0, range=NON_NEGATIVE),

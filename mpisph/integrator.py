@@ -130,7 +130,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
 
     # (11): viscous term at x^n
     g = nb.geometry(x_n)
-    min_distance, closest = ops.closest_pair(g)
+    min_distance, closest = ops.closest_pair(g, nb.constants["row"])   # not to its own ghost
     closest_position = x_n[closest].copy() if closest >= 0 else None
     with timers.phase("operators"):
         mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))

@@ -165,11 +165,16 @@ def corrected_gradients(g: PairGeometry, volume: np.ndarray) -> PairGeometry:
     return PairGeometry(g.i, g.j, g.dx, g.r, grad, g.n_owned, g.h, g.dim)
 
 
-def closest_pair(g: PairGeometry) -> tuple[float, int]:
+def closest_pair(g: PairGeometry, identity: np.ndarray | None = None) -> tuple[float, int]:
     """(min_ij r_ij, the owned i of that pair): the particle clustering measure
-    (inf, -1 without pairs).  Wall ghosts count: a particle near its own mirror image
-    is a particle near the wall."""
-    if len(g.r) == 0:
+    (inf, -1 without pairs).  With ``identity`` (over owned + halo: the particle a copy
+    stands for, e.g. its global row), pairs of a particle with its own image (a wall
+    ghost at twice its distance to the wall, a periodic image) are left out; ghosts
+    of other particles count."""
+    r = g.r
+    if identity is not None:
+        r = np.where(identity[g.i] == identity[g.j], np.inf, r)
+    if len(r) == 0 or not np.isfinite(r.min()):
         return float("inf"), -1
-    k = int(np.argmin(g.r))
-    return float(g.r[k]), int(g.i[k])
+    k = int(np.argmin(r))
+    return float(r[k]), int(g.i[k])

@@ -301,3 +301,16 @@ def test_ghia_tables_share_their_points_and_meet_the_walls():
         assert (t["u"][0], t["u"][-1], t["v"][0], t["v"][-1]) == (1.0, 0.0, 0.0, 0.0)
     # Re = 1000: the stronger vortex (Table I minimum u = -0.38289 at y = 0.1719)
     assert tables[1]["u"].min() < tables[0]["u"].min()
+
+
+def test_closest_pair_leaves_out_a_particles_own_ghost():
+    """Near a wall a particle's own mirror image is 2d away: not clustering.  With the
+    identity (global row) of every copy, the closest pair skips it and finds the next
+    particle (its ghost, farther, stays in the sum)."""
+    x = np.array([[0.5, 0.1], [0.5, -0.1], [0.8, -0.15], [0.8, 0.15]])   # owned 0, its ghost,
+    rows = np.array([0, 0, 1, 1])                                      # another's ghost, it
+    g = ops.PairGeometry.from_pairs(find_pairs(x, 1, SUPPORT * 0.2), x, 0.2)
+    assert ops.closest_pair(g) == pytest.approx((0.2, 0))
+    distance, i = ops.closest_pair(g, rows)
+    assert i == 0 and distance == pytest.approx(np.hypot(0.3, 0.05))
+    assert ops.closest_pair(g, np.zeros(4, dtype=int)) == (float("inf"), -1)
