@@ -6,8 +6,9 @@
 
 ``short``: resolution, time step, C and lattice variants to t = 1 (about 5 minutes);
 ``long``: the shifting variants to t = 2 at dx = 1/50 (800 steps each, about 10 minutes):
-Xu, Xu + gradient correction, Fickian, Fickian + gradient correction, no shifting, with
-the closest particle approach over the run (``min_distance_over_dx``).
+Xu, Xu + gradient correction, Xu + Laplacian correction, Fickian, Fickian + gradient
+correction, no shifting, with the closest particle approach over the run
+(``min_distance_over_dx``).
 """
 import argparse
 import io
@@ -39,6 +40,7 @@ FICKIAN = 'shifting.kind="fickian"'
 LONG = [
     ("Xu, C = 0.1 (the paper's shift)", ["time.end=2"]),
     ("Xu + gradient correction", ["time.end=2", GC]),
+    ("Xu + Laplacian correction", ["time.end=2", "consistency.laplacian_correction=true"]),
     ("Fickian, A = 0.5 (the default)", ["time.end=2", FICKIAN]),
     ("Fickian + gradient correction", ["time.end=2", FICKIAN, GC]),
     ("no shifting", ["time.end=2", "shifting.enabled=false"]),
