@@ -292,6 +292,27 @@ def divergence(x, row_start, j, factor, volume, v, correction):
 
 
 @njit(cache=True)
+def closest_pair(x, row_start, j, identity):
+    """(min r_ij, owned i of that pair) over the pairs whose two particles are not
+    images of one another (``identity`` differs; empty: every pair), (inf, -1) if none."""
+    n_owned = len(row_start) - 1
+    three = x.shape[1] == 3
+    check = identity.shape[0] > 0
+    best = np.inf
+    where = -1
+    for i in range(n_owned):
+        for k in range(row_start[i], row_start[i + 1]):
+            q = j[k]
+            if check and identity[q] == identity[i]:
+                continue
+            _, _, _, r2 = _separation(x, i, x, q, three)
+            if r2 < best:
+                best = r2
+                where = i
+    return np.sqrt(best), where
+
+
+@njit(cache=True)
 def pressure_acceleration(x, row_start, j, factor, volume, rho, p, correction):
     """sum_j V_j 2/(rho_i + rho_j) (p_j - p_i) grad_i W_ij, (n_owned, dim): (13) in the
     density-averaged form (with L_i grad W if ``correction``)."""

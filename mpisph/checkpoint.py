@@ -407,6 +407,9 @@ def simulation_state(sim, dt: float) -> tuple[dict, dict, dict]:
         "phase_changes_total": int(getattr(sim, "phase_changes_total", 0)),
         "neighbour_rebuilds": int(sim.neighbourhood.rebuilds),
         "peak_speed": float(getattr(sim, "peak_speed", 0.0)),
+        "min_distance": float(getattr(sim, "min_distance", float("inf"))),
+        "clustering_warned": bool(getattr(sim, "clustering_warned", False)),
+        "error_history": list(getattr(sim, "error_history", [])),
         "steady": bool(getattr(sim, "steady", False)),
         "steady_change": getattr(sim, "steady_change", None),
         "wall_seconds": float(sim.checkpoints.wall_seconds()),
@@ -542,6 +545,9 @@ class Checkpoint:
         sim.peak_speed = float(a.get("peak_speed", 0.0))
         if "history/probe" in d:
             sim.history_probe = [np.array(row) for row in d["history/probe"]]
+        sim.min_distance = float(a.get("min_distance", float("inf")))
+        sim.clustering_warned = bool(a.get("clustering_warned", False))
+        sim.error_history = list(a.get("error_history", []))
         if hasattr(sim, "steady"):
             sim.steady = bool(a["steady"])
         if a.get("steady_change") is not None:

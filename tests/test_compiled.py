@@ -84,6 +84,8 @@ def test_operators_match_numpy(dim, corrected):
     assert close(ops.divergence(g, volume, f["vector"]), ops.divergence(g_np, volume, f["vector"]))
     assert close(ops.pressure_acceleration(g, volume, f["rho"], f["scalar"]),
                  ops.pressure_acceleration(g_np, volume, f["rho"], f["scalar"]))
+    for identity in (None, f["rows"] % 50):
+        assert ops.closest_pair(g, identity) == pytest.approx(ops.closest_pair(g_np, identity), rel=1e-12)
     if corrected:
         return   # the correction is for (6) and its divergence only (the integrator's use)
     args = (f["mass"], f["rho"], f["mu"], f["vector"])

@@ -38,7 +38,10 @@ def test_taylor_green_is_rank_invariant(tmp_path):
         assert np.array_equal(other["id"], reference["id"])
         for k in ("x", "v", "p"):
             scale = np.abs(reference[k]).max()
-            assert np.abs(other[k] - reference[k]).max() < 1e-8 * scale, k
+            difference = other[k] - reference[k]
+            if k == "x":   # the unit box is periodic: x = 0 and x = 1 are one position
+                difference -= np.rint(difference)
+            assert np.abs(difference).max() < 1e-8 * scale, k
 
 
 @pytest.mark.mpi3

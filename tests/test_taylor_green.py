@@ -1,6 +1,7 @@
 """Validation: the Taylor-Green vortex at Re = 100 (runs/taylor_green.toml), on any rank count."""
 import io
 import os
+import re
 
 import numpy as np
 import pytest
@@ -48,6 +49,25 @@ def test_refinement_and_shifting_reduce_the_error(comm, mpi_tmp_path):
     assert unshifted > 20 * coarse
 
 
+COARSE_T2 = [f"particles.spacing={1 / 30!r}", f"time.dt={1 / 240!r}", "time.end=2"]
+
+
+@pytest.mark.slow
+def test_taylor_green_to_t2_keeps_the_particles_apart(comm, mpi_tmp_path):
+    """The issue's asks at t = 2 (480 steps) on a 30 x 30 lattice (the README has dx = 1/50:
+    0.48%, 0.63 dx): with Xu shifting the relative L2 error is <= 1% and no two particles
+    come closer than 0.5 dx over the run (measured 0.84%, 0.59 dx); with the gradient
+    correction the error is smaller (measured 0.74%, 0.58 dx)."""
+    plain = run(comm, mpi_tmp_path, *COARSE_T2)
+    corrected = run(comm, mpi_tmp_path, *COARSE_T2, "consistency.gradient_correction=true")
+    assert plain["steps"] == corrected["steps"] == 480
+    for summary in (plain, corrected):
+        m = summary["metrics"]
+        assert m["velocity_l2_error"] <= 0.01
+        assert m["min_distance_over_dx"] >= 0.5
+    assert corrected["metrics"]["velocity_l2_error"] < plain["metrics"]["velocity_l2_error"]
+
+
 @pytest.mark.mpi3
 def test_taylor_green_3d_runs_and_decays(comm, mpi_tmp_path):
     """runs/taylor_green_3d.toml (the 2D vortex extruded in z), coarsened to dx = 1/16:
@@ -59,3 +79,27 @@ def test_taylor_green_3d_runs_and_decays(comm, mpi_tmp_path):
     assert summary["particles"] == 16 ** 3 and summary["steps"] == 10
     assert summary["metrics"]["velocity_l2_error"] < 0.008
     assert summary["metrics"]["decay_rate_relative_error"] < 0.01
+
+
+@pytest.mark.mpi3
+def test_clustering_is_measured_and_warned_once(comm, mpi_tmp_path, capfd):
+    """Without shifting the lattice strains into lines: the closest approach over the run
+    (min_distance_over_dx, from every step's pairs) drops, and rank 0 warns once, naming
+    the step, the figure and the particle, when it falls below output.min_distance_warning
+    (0.9 here, so that it is crossed early: measured 0.49 dx by t = 0.2 at dx = 1/25)."""
+    summary = run(comm, mpi_tmp_path, "particles.spacing=0.04", "time.dt=0.005", "time.end=0.2",
+                  "shifting.enabled=false", "output.min_distance_warning=0.9")
+    closest = summary["metrics"]["min_distance_over_dx"]
+    assert 0.3 < closest < 0.6
+    err = capfd.readouterr().err
+    warnings = [ln for ln in err.splitlines() if "particle clustering" in ln]
+    assert len(warnings) == (1 if comm.rank == 0 else 0), err
+    if warnings:
+        match = re.search(r"warning: step (\d+): particle clustering: particle id (\d+) at "
+                          r"\(([-0-9.e]+), ([-0-9.e]+)\) has a neighbour ([0-9.]+) dx away", warnings[0])
+        assert match, warnings[0]
+        assert 1 < int(match.group(1)) <= 40 and 0 <= int(match.group(2)) < 625
+        assert closest <= float(match.group(5)) < 0.9
+    # with the paper's shift, the same run keeps the particles apart
+    shifted = run(comm, mpi_tmp_path, "particles.spacing=0.04", "time.dt=0.005", "time.end=0.2")
+    assert shifted["metrics"]["min_distance_over_dx"] > closest + 0.1   # measured 0.61

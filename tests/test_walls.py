@@ -25,6 +25,7 @@ from mpisph.walls import FREESLIP, NOSLIP, PERIODIC, Walls, clip_shift
 from conftest import MPI_ENV, PETSc, PYTHON, REPO
 
 POISEUILLE = os.path.join(REPO, "runs", "poiseuille.toml")
+STEADY_L2 = 0.01
 LID = np.array([0.7, 0.0, 0.3])   # tangential velocity of the moving upper y wall (3D: x, z)
 
 
@@ -185,14 +186,36 @@ def test_series_solution_starts_at_rest_and_reaches_the_parabola():
 @pytest.mark.serial
 def test_poiseuille_transient_matches_the_series(comm, mpi_tmp_path):
     """30 particles across, t = 0.02 (144 steps): relative L2 error of u(y) vs the series
-    0.51% (measured); no transverse flow, no particle through a wall."""
+    0.43% (measured; 0.51% without the case's laplacian_correction); no transverse flow,
+    no particle through a wall."""
     case = load_case(POISEUILLE, ["time.end=0.02"])
     with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
         summary = sim.run()
     m = summary["metrics"]
     assert summary["steps"] == 144
-    assert m["poiseuille_l2_error"] < 0.007
+    assert m["poiseuille_l2_error"] < 0.005
     assert m["poiseuille_max_transverse_velocity"] < 1e-4
+
+
+@pytest.mark.slow
+@pytest.mark.serial
+def test_poiseuille_steady_profile_stays_within_the_ceiling(comm, mpi_tmp_path):
+    """The issue's ceiling, a steady-state L2 error <= 1% at 30 particles across, checked
+    where it is cheap: started from the exact parabola, the profile stays within 0.3% of
+    it over two relaxation times L^2/(pi^2 nu) (measured 0.18%, 0.14%, 0.21%, 0.16% at
+    t = 0.05, 0.1, 0.15, 0.2).  The run from rest (README) is steady from t = 0.7 to 1.5
+    within 0.28-0.44% of the parabola: the error fluctuates as the rows slide past each
+    other and the kernel sums between rows change with their alignment."""
+    case = load_case(POISEUILLE, ["time.end=0.2", 'initial.velocity=["4*y*(1 - y)", "0"]',
+                                  "analytic.history_interval=0.05"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        summary = sim.run()
+    m = summary["metrics"]
+    history = [e["poiseuille_steady_l2_error"] for e in m["error_history"]]
+    assert len(history) == 4
+    assert max(history) < STEADY_L2
+    assert max(history) < 0.003
+    assert m["poiseuille_max_transverse_velocity"] < 3e-4      # measured 1.35e-4
 
 
 @pytest.mark.serial
@@ -258,3 +281,35 @@ def test_a_particle_beyond_a_wall_stops_the_run(comm, mpi_tmp_path):
 def _mpi_min():
     from mpi4py import MPI
     return MPI.MIN
+
+
+def test_ghia_tables_share_their_points_and_meet_the_walls():
+    """Ghia et al. (1982) tabulate every Re at the same 17 grid points of their 129 x 129
+    grid: the Re = 100 and Re = 1000 files agree on y and x, and both end at the wall
+    values (u = 1 on the lid, 0 on the other walls; v = 0 on the side walls)."""
+    from mpisph.metrics import read_columns
+    tables = [read_columns(os.path.join(REPO, "runs", "data", f"ghia1982_re{re}.csv"))
+              for re in (100, 1000)]
+    for name in ("y", "x"):
+        np.testing.assert_array_equal(tables[0][name], tables[1][name])
+        points = tables[0][name]
+        assert len(points) == 17 and np.all(np.diff(points) < 0)
+        # every point is a node of the 129-point grid, to the table's 4 decimals
+        np.testing.assert_allclose(points * 128, np.rint(points * 128), atol=128 * 6e-5)
+    for t in tables:
+        assert (t["u"][0], t["u"][-1], t["v"][0], t["v"][-1]) == (1.0, 0.0, 0.0, 0.0)
+    # Re = 1000: the stronger vortex (Table I minimum u = -0.38289 at y = 0.1719)
+    assert tables[1]["u"].min() < tables[0]["u"].min()
+
+
+def test_closest_pair_leaves_out_a_particles_own_ghost():
+    """Near a wall a particle's own mirror image is 2d away: not clustering.  With the
+    identity (global row) of every copy, the closest pair skips it and finds the next
+    particle (its ghost, farther, stays in the sum)."""
+    x = np.array([[0.5, 0.1], [0.5, -0.1], [0.8, -0.15], [0.8, 0.15]])   # owned 0, its ghost,
+    rows = np.array([0, 0, 1, 1])                                      # another's ghost, it
+    g = ops.PairGeometry.from_pairs(find_pairs(x, 1, SUPPORT * 0.2), x, 0.2)
+    assert ops.closest_pair(g) == pytest.approx((0.2, 0))
+    distance, i = ops.closest_pair(g, rows)
+    assert i == 0 and distance == pytest.approx(np.hypot(0.3, 0.05))
+    assert ops.closest_pair(g, np.zeros(4, dtype=int)) == (float("inf"), -1)
