@@ -743,7 +743,10 @@ def test_two_ranks_a_time_step_far_too_large_stops_at_its_step(tmp_path):
     assert step > 2                      # it ran a while: there is something to keep
     assert_outputs_intact(failure.outdir, step)
     # warned once (rank 0), with the figures: CFL 0.25 h / v_max, h = 0.1, v_max = sin(0.4 pi)
-    warnings = [line for line in failure.stderr.splitlines() if line.startswith("mpisph: warning")]
+    all_warnings = [line for line in failure.stderr.splitlines() if line.startswith("mpisph: warning")]
+    # the blow-up may also cluster particles first: that warning too comes once at most
+    assert sum("particle clustering" in line for line in all_warnings) <= 1
+    warnings = [line for line in all_warnings if "particle clustering" not in line]
     limit = 0.25 * 0.1 / math.sin(0.4 * math.pi)
     assert warnings == [f"mpisph: warning: time.dt = 0.05 exceeds the CFL/viscous/force limit "
                         f"{limit:.4g} (METHOD.md §4); the run may be inaccurate or unstable"]
