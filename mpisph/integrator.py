@@ -191,7 +191,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
         # a ghost's pressure is its partner's unknown plus the hydrostatic offset,
         # which moves to the right-hand side: b_i += sum_j c_ij offset_j
         ghost_rhs = g.sum_over_j(coefficients * offset[g.j]) if np.any(offset) else 0.0
-    del coefficients, indptr, indices, values   # PETSc holds a copy: not ours at the peak
+    del coefficients, indptr, indices, values   # the matrix holds what it needs
     with timers.phase("operators"):
         gc = ops.corrected_gradients(g, volume) if gradient_correction else g
         div_v_star = ops.divergence(gc, volume, _with_halo_predicted(nb, v_star, body_force, dt))

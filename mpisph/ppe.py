@@ -2,9 +2,15 @@
 
 Each rank assembles the rows of its owned particles, with global column
 numbers (halo copies carry their owner's row), straight from the pair arrays
-into CSR; PETSc preallocates exactly from the CSR.  The KSP (hypre BoomerAMG
-by default) is created once per run and reused; a new matrix is made each step
-because particles move and the sparsity changes.
+into CSR, which PETSc takes as it is (``createAIJWithArrays``: on one rank the
+arrays become the matrix's storage, no copy; on several PETSc splits them into
+its diagonal and off-diagonal blocks).  The KSP (hypre BoomerAMG by default) is
+created once per run and reused; a new matrix is made each step because
+particles move and the sparsity changes.  The preconditioner (the AMG
+hierarchy) is set up afresh only every few steps: the particles move a
+fraction of their spacing per step, so the hierarchy of a step ago still
+preconditions CG well (``PC_REUSE_STEPS``); CG itself always iterates on the
+current matrix to the same tolerance.
 """
 from __future__ import annotations
 
@@ -56,6 +62,22 @@ def assemble_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
     return indptr, indices, values
 
 
+PC_REUSE_STEPS = 5
+"""Steps that may reuse one preconditioner set-up after the step that built it (0: a
+fresh set-up every step); the PETSc option ``-mpisph_pc_reuse N`` (or
+``[solver.options] mpisph_pc_reuse = N``) overrides it.  Taylor-Green, 1 rank,
+CPU s of AMG set-up + KSP per step (``PressureSolver.setups`` set-ups), measured
+back-to-back on a shared machine: 2D, N = 10^5, 12 steps: 0.565 with a set-up every
+step (13), 0.382 with 5 (3), 0.379 with 10 (2), 4-6 CG iterations in all three;
+3D, N = 3*10^4, 8 steps: 0.676 (9 set-ups, 9 iterations) -> 0.489 with 5 (2, 9-10)."""
+
+PC_REUSE_EXTRA_ITERATIONS = 1
+"""A reused set-up is dropped (the next step sets up afresh) once a solve took more
+than this many iterations above the solve that followed the set-up."""
+
+PC_REUSE_OPTION = "mpisph_pc_reuse"
+
+
 BOOMERAMG_DEFAULTS: dict[int, dict[str, object]] = {
     2: {},
     # 3D Taylor-Green, N = 3e4, 1 rank (README, performance): AMG set-up + KSP
@@ -89,19 +111,23 @@ class PressureSolver:
             if not db.hasName(name):
                 db.setValue(name, _option_string(value))
                 inserted.append(name)
-        self.ksp = PETSc.KSP().create(comm=comm)
-        self.ksp.setInitialGuessNonzero(True)   # previous pressure as the guess
         try:
-            self.ksp.setFromOptions()
-        except PETSc.Error as exc:
-            # every rank has the same options, so every rank fails here alike
-            names = ", ".join(f"{k}={v}" for k, v in options.items() if k.startswith(("ksp_type", "pc_type")))
-            raise CaseError(f"the pressure solver's options are not accepted by PETSc "
-                            f"(error {exc.ierr}; {names}): check [solver] and the PETSc options") from None
-        # the options database is global: take the case's options out again so
-        # that they neither outlive this solver nor pose as command-line options
-        for name in inserted:
-            db.delValue(name)
+            self.reuse_steps = _reuse_steps(PETSc, db)
+            self.ksp = PETSc.KSP().create(comm=comm)
+            self.ksp.setInitialGuessNonzero(True)   # previous pressure as the guess
+            try:
+                self.ksp.setFromOptions()
+            except PETSc.Error as exc:
+                # every rank has the same options, so every rank fails here alike
+                self.ksp.destroy()
+                names = ", ".join(f"{k}={v}" for k, v in options.items() if k.startswith(("ksp_type", "pc_type")))
+                raise CaseError(f"the pressure solver's options are not accepted by PETSc "
+                                f"(error {exc.ierr}; {names}): check [solver] and the PETSc options") from None
+        finally:
+            # the options database is global: take the case's options out again so
+            # that they neither outlive this solver nor pose as command-line options
+            for name in inserted:
+                db.delValue(name)
         self.pc_type = self.ksp.getPC().getType()
         self.use_null_space = null_space
         self.null_space = PETSc.NullSpace().create(constant=True, comm=comm) if null_space else None
@@ -109,6 +135,11 @@ class PressureSolver:
         self.rhs = None
         self.solution = None
         self.mallocs = 0
+        self.setups = 0              # preconditioner set-ups so far
+        self._reusing = False        # this step's solve reuses an earlier set-up
+        self._since_setup = 0        # solves since the last set-up
+        self._setup_iterations = 0   # iterations of the solve right after it
+        self._last_iterations = 0
 
     def set_matrix(self, indptr: np.ndarray, indices: np.ndarray, values: np.ndarray,
                    n_global: int) -> None:
@@ -122,8 +153,14 @@ class PressureSolver:
         n_local = len(indptr) - 1
         if self.matrix is not None:
             self.matrix.destroy()
-        A = PETSc.Mat().createAIJ(size=((n_local, n_global), (n_local, n_global)),
-                                  csr=(indptr, indices, values), comm=self.comm)
+        # sorted, merged int32 CSR (assemble_csr): on one rank PETSc keeps these
+        # arrays as its storage (the Mat holds the references), 13x faster than
+        # createAIJ's copy through MatSetValues and one copy of the matrix fewer
+        A = PETSc.Mat().createAIJWithArrays(
+            size=((n_local, n_global), (n_local, n_global)),
+            csr=(np.ascontiguousarray(indptr, dtype=PETSc.IntType),
+                 np.ascontiguousarray(indices, dtype=PETSc.IntType),
+                 np.ascontiguousarray(values, dtype=PETSc.ScalarType)), comm=self.comm)
         A.assemble()
         self.mallocs = int(A.getInfo()["mallocs"])
         if self.null_space is not None:
@@ -139,26 +176,51 @@ class PressureSolver:
                 if vec is not None:
                     vec.destroy()
             self.solution, self.rhs = A.createVecs()
+            self.setups = self._since_setup = 0    # the reset dropped the set-up
         self.ksp.setOperators(A)
+        # the iteration counts are global: every rank takes the same decision
+        self._reusing = (self.setups > 0 and self._since_setup < self.reuse_steps
+                         and self._last_iterations <= self._setup_iterations
+                         + PC_REUSE_EXTRA_ITERATIONS)
+        self.ksp.getPC().setReusePreconditioner(self._reusing)
 
     def solve(self, rhs_local: np.ndarray, guess_local: np.ndarray, step: int) -> tuple[np.ndarray, int]:
-        """Solve A p = b; returns (owned p, iterations). Raises SolverError on failure."""
-        with self.timers.phase("amg_setup"):
-            self.ksp.setUp()    # the PC set-up (AMG hierarchy), timed apart from the solve
-        with self.timers.phase("ksp_solve"):
-            self.rhs.array[:] = rhs_local
-            if self.null_space is not None:
-                self.null_space.remove(self.rhs)   # make b consistent with the null space
-            self.solution.array[:] = guess_local
-            self.ksp.solve(self.rhs, self.solution)
-        reason = self.ksp.getConvergedReason()
-        iterations = self.ksp.getIterationNumber()
+        """Solve A p = b; returns (owned p, iterations). Raises SolverError on failure.
+
+        A solve that fails with a reused preconditioner is repeated once after a
+        fresh set-up (the iterations of both are reported)."""
+        reason, iterations = self._solve(rhs_local, guess_local)
+        if reason < 0 and self._reusing:
+            self._reusing = False
+            self.ksp.getPC().setReusePreconditioner(False)
+            reason, more = self._solve(rhs_local, guess_local)
+            iterations += more
+        if self._reusing:
+            self._since_setup += 1
+        else:
+            self.setups += 1
+            self._since_setup = 0
+            self._setup_iterations = iterations
+        self._last_iterations = iterations
         if reason < 0:
             raise SolverError(
                 f"pressure solve failed at step {step}: KSP {self.ksp.getType()} "
                 f"{_reason_name(self.PETSc, reason)} after {iterations} iterations "
                 f"(residual {self.ksp.getResidualNorm():.3e})")
         return self.solution.array.copy(), iterations
+
+    def _solve(self, rhs_local: np.ndarray, guess_local: np.ndarray) -> tuple[int, int]:
+        with self.timers.phase("amg_setup"):
+            # the PC set-up (AMG hierarchy), timed apart from the solve; a no-op
+            # when the preconditioner is reused
+            self.ksp.setUp()
+        with self.timers.phase("ksp_solve"):
+            self.rhs.array[:] = rhs_local
+            if self.null_space is not None:
+                self.null_space.remove(self.rhs)   # make b consistent with the null space
+            self.solution.array[:] = guess_local
+            self.ksp.solve(self.rhs, self.solution)
+        return self.ksp.getConvergedReason(), self.ksp.getIterationNumber()
 
     def close(self) -> None:
         """Destroy the PETSc objects (collective)."""
@@ -172,6 +234,18 @@ class PressureSolver:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _reuse_steps(PETSc, db) -> int:
+    """The ``mpisph_pc_reuse`` option (default ``PC_REUSE_STEPS``); CaseError if not >= 0."""
+    message = f"the option {PC_REUSE_OPTION} must be an integer >= 0"
+    try:
+        steps = int(db.getInt(PC_REUSE_OPTION, PC_REUSE_STEPS))
+    except PETSc.Error:
+        raise CaseError(message) from None
+    if steps < 0:
+        raise CaseError(f"{message}, got {steps}")
+    return steps
 
 
 def _mpi_lor():

@@ -109,3 +109,40 @@ def test_non_convergence_is_an_error(comm):
             # a rough right-hand side (a single Fourier mode would converge at once)
             rough = np.sin(37.0 * c.x[:c.n_owned, 0] ** 2 + 11.0 * c.x[:c.n_owned, 1])
             solver.solve(rough, np.zeros(c.n_owned), step=7)
+
+
+@pytest.mark.mpi3
+@pytest.mark.parametrize("reuse", [0, 5])
+def test_preconditioner_reuse_keeps_the_solution(comm, reuse):
+    """A set-up reused for a changed matrix: CG still solves the new matrix to rtol."""
+    c = periodic_cloud(comm, 2, 32, perturb=0.1)
+    n = c.n_owned
+    rhs = -manufactured(c.x[:n])
+    rhs = centred(comm, rhs)
+    solutions = []
+    with PressureSolver(comm, PETSc, {**SOLVER, "mpisph_pc_reuse": reuse},
+                        null_space=True) as solver:
+        assert solver.reuse_steps == reuse
+        for amplitude in (0.0, 0.05, 0.1):
+            rho = 1.0 + amplitude * np.sin(TWO_PI * c.x[:, 0])
+            coefficients = ops.pressure_laplacian_coefficients(c.geometry, c.volume, rho)
+            csr = assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
+            solver.set_matrix(*csr, c.n_global)
+            p, _ = solver.solve(rhs, np.zeros(n), step=1)
+            # the residual of the current matrix, not of the one the set-up saw
+            r = solver.matrix.createVecLeft()
+            solver.matrix.mult(solver.solution, r)
+            from mpisph.parallel import global_sum
+            residual = np.sqrt(global_sum(comm, np.sum((r.array - rhs) ** 2)))
+            r.destroy()
+            solutions.append(p)
+            assert residual <= 1e-9 * np.sqrt(global_sum(comm, np.sum(rhs ** 2)))
+        assert solver.setups == (1 if reuse else 3)
+
+
+def test_negative_reuse_is_a_case_error(comm):
+    from mpisph.errors import CaseError
+    with pytest.raises(CaseError, match="mpisph_pc_reuse"):
+        PressureSolver(comm, PETSc, {**SOLVER, "mpisph_pc_reuse": -1}, null_space=True)
+    # the case's options left PETSc's database with the error
+    assert not PETSc.Options().hasName("mpisph_pc_reuse")
