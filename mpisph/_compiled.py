@@ -64,6 +64,23 @@ def _separation(x, i, y, q, three):
     return d0, d1, d2, d0 * d0 + d1 * d1 + d2 * d2
 
 
+@njit(cache=True, inline="always")
+def _inside(r2, cutoff, below, above):
+    """r < cutoff, decided on r^2 away from the edge and on r (as numpy does) near it."""
+    return r2 < below or (r2 < above and np.sqrt(r2) < cutoff)
+
+
+@njit(cache=True, inline="always")
+def _factor_of(factor, p, r2, cutoff, below, above, inv_h, a):
+    """F of pair p: stored (a pair geometry), or for search pairs (``factor`` empty)
+    computed from r, 0 beyond the support."""
+    if factor.shape[0] > 0:
+        return factor[p]
+    if _inside(r2, cutoff, below, above):
+        return _dwdr_over_r(np.sqrt(r2), inv_h, a)
+    return 0.0
+
+
 # -- neighbour search --------------------------------------------------------------
 
 @njit(cache=True)
@@ -169,29 +186,28 @@ def find_pairs(x, n_owned, radius, reach):
 def pair_geometry(x, row_start, j, cutoff, h, a):
     """The pairs with r < cutoff (the kernel support), same order, and their
     kernel factor F = (dW/dr) / r (grad_i W_ij = F x_ij): (row_start, j, F).
-    Two passes (count, then fill), so that the arrays are allocated at their size."""
+    One pass into arrays of the search's length, then copied to their size: a
+    quarter faster than counting first (the pass is bound by reading x_j), at a
+    transient 12 bytes per searched pair."""
     n_owned = len(row_start) - 1
     three = x.shape[1] == 3
     inv_h = 1.0 / h
+    below = cutoff * cutoff * (1.0 - 1e-12)
+    above = cutoff * cutoff * (1.0 + 1e-12)
     out_start = np.zeros(n_owned + 1, dtype=np.int64)
-    for i in range(n_owned):
-        inside = 0
-        for p in range(row_start[i], row_start[i + 1]):
-            if np.sqrt(_separation(x, i, x, j[p], three)[3]) < cutoff:
-                inside += 1
-        out_start[i + 1] = out_start[i] + inside
-    out_j = np.empty(out_start[n_owned], dtype=np.int32)
-    factor = np.empty(out_start[n_owned])
+    out_j = np.empty(len(j), dtype=np.int32)
+    factor = np.empty(len(j))
     count = 0
     for i in range(n_owned):
         for p in range(row_start[i], row_start[i + 1]):
             q = j[p]
-            r = np.sqrt(_separation(x, i, x, q, three)[3])
-            if r < cutoff:
+            r2 = _separation(x, i, x, q, three)[3]
+            if _inside(r2, cutoff, below, above):
                 out_j[count] = q
-                factor[count] = _dwdr_over_r(r, inv_h, a)
+                factor[count] = _dwdr_over_r(np.sqrt(r2), inv_h, a)
                 count += 1
-    return out_start, out_j, factor
+        out_start[i + 1] = count
+    return out_start, out_j[:count].copy(), factor[:count].copy()
 
 
 # -- operators (eqs. 6-8), each one pass over the pairs -----------------------------
@@ -342,17 +358,44 @@ def moment_matrices(x, row_start, j, factor, volume):
 
 
 @njit(cache=True)
-def viscous_acceleration(x, row_start, j, factor, eta2, mass, rho, mu, v):
-    """Eq. (7): sum_j m_j (mu_i + mu_j) (x_ij . grad W) / (rho_i rho_j (r^2 + eta^2)) v_ij."""
+def viscous_acceleration(x, row_start, j, factor, eta2, mass, rho, mu, v, cutoff, h, a):
+    """Eq. (7): sum_j m_j (mu_i + mu_j) (x_ij . grad W) / (rho_i rho_j (r^2 + eta^2)) v_ij.
+
+    On a pair geometry (``factor`` per pair), or with an empty ``factor`` straight on
+    search pairs (``j`` of a ``PairList``), skipping those beyond ``cutoff``; ``h``
+    and ``a`` (the kernel's normalisation) are used only then."""
     n_owned = len(row_start) - 1
     three = x.shape[1] == 3
     nv = v.shape[1]
+    inv_h = 1.0 / h
+    below = cutoff * cutoff * (1.0 - 1e-12)
+    above = cutoff * cutoff * (1.0 + 1e-12)
     out = np.zeros((n_owned, nv))
+    if nv == x.shape[1]:
+        # a velocity: scalar accumulators (a third faster than an array row)
+        for i in range(n_owned):
+            s0 = s1 = s2 = 0.0
+            for p in range(row_start[i], row_start[i + 1]):
+                q = j[p]
+                r2 = _separation(x, i, x, q, three)[3]
+                f = _factor_of(factor, p, r2, cutoff, below, above, inv_h, a)
+                coeff = (mass[q] * (mu[i] + mu[q]) * (r2 * f)
+                         / (rho[i] * rho[q] * (r2 + eta2)))
+                s0 += coeff * (v[i, 0] - v[q, 0])
+                s1 += coeff * (v[i, 1] - v[q, 1])
+                if three:
+                    s2 += coeff * (v[i, 2] - v[q, 2])
+            out[i, 0] = s0
+            out[i, 1] = s1
+            if three:
+                out[i, 2] = s2
+        return out
     for i in range(n_owned):
         for p in range(row_start[i], row_start[i + 1]):
             q = j[p]
             r2 = _separation(x, i, x, q, three)[3]
-            coeff = (mass[q] * (mu[i] + mu[q]) * (r2 * factor[p])
+            f = _factor_of(factor, p, r2, cutoff, below, above, inv_h, a)
+            coeff = (mass[q] * (mu[i] + mu[q]) * (r2 * f)
                      / (rho[i] * rho[q] * (r2 + eta2)))
             for k in range(nv):
                 out[i, k] += coeff * (v[i, k] - v[q, k])

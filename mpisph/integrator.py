@@ -93,6 +93,13 @@ class Neighbourhood:
 
     def geometry(self, x_owned: np.ndarray) -> ops.PairGeometry:
         """Pair geometry at new owned positions (collective: refreshes halo positions)."""
+        x_all = self.positions(x_owned)
+        with self.timers.phase("operators"):
+            return ops.pair_geometry(self.pairs, x_all, self.h)
+
+    def positions(self, x_owned: np.ndarray) -> np.ndarray:
+        """Owned + halo positions at new owned positions, the pairs still valid for them
+        (collective: refreshes halo positions, rebuilds the halo and pairs if needed)."""
         with self.timers.phase("halo_exchange"):
             x_all = np.concatenate((x_owned, self.halo.exchange_positions(x_owned)))
         with self.timers.phase("neighbour_search"):
@@ -111,8 +118,7 @@ class Neighbourhood:
             constants_owned = {k: a[:len(x_owned)] for k, a in self.constants.items()}
             self.build(x_owned, constants_owned)
             x_all = self._search_x
-        with self.timers.phase("operators"):
-            return ops.pair_geometry(self.pairs, x_all, self.h)
+        return x_all
 
 
 def _with_halo_predicted(nb: Neighbourhood, v_star: np.ndarray, body_force: np.ndarray,
@@ -167,12 +173,14 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     nb.step = step
     timers = nb.timers
 
-    # (11): viscous term at x^n
-    g = nb.geometry(x_n)
+    # (11): viscous term at x^n, the only operator there: on the search pairs, no geometry
+    x_all = nb.positions(x_n)
     with timers.phase("operators"):
         mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
         v_all = nb.with_halo_velocity(v_n)
-        v_star = v_n + dt * (ops.viscous_acceleration(g, mass, rho, mu, v_all) + body_force)
+        v_star = v_n + dt * (ops.viscous_acceleration_on_pairs(nb.pairs, x_all, nb.h, mass, rho,
+                                                               mu, v_all) + body_force)
+    del x_all, v_all
 
     # (10), (12): the pressure Poisson equation at x*
     x_star = x_n + dt * v_n
@@ -207,6 +215,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
             v_new = v_star - dt * ops.pressure_acceleration(gc, volume, rho, p_all)
         # (14)
         x_new = x_n + 0.5 * dt * (v_new + v_n)
+    del g, gc   # the x* geometry: not alive while the shifting's is built
     max_shift = 0.0
     phase_changes = 0
     if shift_coefficient is not None:
@@ -218,9 +227,10 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
             if wall_limits is not None:
                 delta = clip_shift(x_new, delta, *wall_limits)
             gc = ops.corrected_gradients(g, volume) if gradient_correction else g
-            grad_v = ops.gradient(gc, volume, nb.with_halo_velocity(v_new))
+            # the Jacobian of (v, p) in one pass over the pairs: rows 0..dim-1 grad v, dim grad p
             p_all = nb.with_halo(p_new) + nb.ghost_pressure_offset(x_new, body_force)
-            grad_p = ops.gradient(gc, volume, p_all)
+            jacobian = ops.gradient(gc, volume, np.column_stack((nb.with_halo_velocity(v_new), p_all)))
+            grad_v, grad_p = jacobian[:, :-1, :], jacobian[:, -1, :]
             v_new = shifting.taylor_correct(v_new, grad_v, delta)
             p_new = shifting.taylor_correct(p_new, grad_p, delta)
             x_new = x_new + delta

@@ -217,11 +217,25 @@ def viscous_acceleration(g: PairGeometry, mass: np.ndarray, rho: np.ndarray,
     """
     if isinstance(g, CompactGeometry):
         return compiled.viscous_acceleration(g.x, g.row_start, g.j, g.factor, g.eta2,
-                                             _f64(mass), _f64(rho), _f64(mu), _f64(v))
+                                             _f64(mass), _f64(rho), _f64(mu), _f64(v),
+                                             0.0, g.h, g.a)
     i, j = g.i, g.j
     coeff = (mass[j] * (mu[i] + mu[j]) * g.x_dot_grad_w()
              / (rho[i] * rho[j] * (g.r * g.r + g.eta2)))
     return g.sum_over_j(coeff[:, None] * (v[i] - v[j]))
+
+
+def viscous_acceleration_on_pairs(pairs: PairList, x: np.ndarray, h: float, mass: np.ndarray,
+                                  rho: np.ndarray, mu: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Eq. (7) straight on the search pairs at positions ``x``, those beyond the support
+    skipped on the fly: ``viscous_acceleration(pair_geometry(pairs, x, h), ...)``
+    without building (or storing) the geometry, for a stage that needs (7) alone."""
+    x = _f64(x)
+    dim = x.shape[1]
+    cutoff = kernel.SUPPORT * h * (1.0 - SUPPORT_EDGE_TOLERANCE)
+    return compiled.viscous_acceleration(x, pairs.row_start, pairs.j, np.zeros(0),
+                                         ETA2_FACTOR * h * h, _f64(mass), _f64(rho), _f64(mu),
+                                         _f64(v), cutoff, h, kernel.normalisation(dim, h))
 
 
 def pressure_laplacian_coefficients(g: PairGeometry, volume: np.ndarray,

@@ -74,7 +74,7 @@ def test_geometry_keeps_the_pairs_inside_the_support(dim):
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("corrected", [False, True])
 def test_operators_match_numpy(dim, corrected):
-    g_np, g, _, _, f = cloud(dim, seed=dim)
+    g_np, g, _, pairs, f = cloud(dim, seed=dim)
     volume = f["mass"] / f["rho"]
     if corrected:
         g_np, g = ops.corrected_gradients(g_np, volume), ops.corrected_gradients(g, volume)
@@ -88,6 +88,12 @@ def test_operators_match_numpy(dim, corrected):
         return   # the correction is for (6) and its divergence only (the integrator's use)
     args = (f["mass"], f["rho"], f["mu"], f["vector"])
     assert close(ops.viscous_acceleration(g, *args), ops.viscous_acceleration(g_np, *args))
+    # (7) straight on the search pairs (the skin's pairs skipped), without a geometry
+    assert close(ops.viscous_acceleration_on_pairs(pairs, g.x, g.h, *args),
+                 ops.viscous_acceleration(g_np, *args))
+    scalar = f["vector"][:, :1]   # the general path (a field that is not a velocity)
+    assert close(ops.viscous_acceleration(g, *args[:3], scalar),
+                 ops.viscous_acceleration(g_np, *args[:3], scalar))
     lap = ops.pressure_laplacian(g, volume, f["rho"], f["scalar"])
     assert close(lap, ops.pressure_laplacian(g_np, volume, f["rho"], f["scalar"]))
     assert close(shifting.xu_displacement(g, 0.1, 2.0, 0.01),
