@@ -194,7 +194,9 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     first_row = int(row[0]) if n else 0
     with timers.phase("matrix_assembly"):
         indptr, indices, values = assemble_csr(g, coefficients, row, first_row)
-    solver.set_matrix(indptr, indices, values, n_global=nb.n_global)
+    # the particle ids name the rows: the AMG set-up is reused only for the same rows
+    ids = nb.ids if nb.ids is not None and len(nb.ids) == n else None
+    solver.set_matrix(indptr, indices, values, n_global=nb.n_global, row_ids=ids)
     with timers.phase("operators"):
         # a ghost's pressure is its partner's unknown plus the hydrostatic offset,
         # which moves to the right-hand side: b_i += sum_j c_ij offset_j

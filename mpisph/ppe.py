@@ -140,15 +140,21 @@ class PressureSolver:
         self._since_setup = 0        # solves since the last set-up
         self._setup_iterations = 0   # iterations of the solve right after it
         self._last_iterations = 0
+        self._setup_ids = None       # the row ids at the last set-up
 
     def set_matrix(self, indptr: np.ndarray, indices: np.ndarray, values: np.ndarray,
-                   n_global: int) -> None:
-        """Replace the operator with the CSR rows of this rank (collective)."""
+                   n_global: int, row_ids: np.ndarray | None = None) -> None:
+        """Replace the operator with the CSR rows of this rank (collective).
+
+        ``row_ids`` names the unknown of each owned row (the particle ids): the
+        preconditioner is reused only while every rank's rows name the same
+        unknowns in the same order as at its set-up (a hierarchy built for other
+        rows, after a migration, preconditions badly); without it, never."""
         with self.timers.phase("matrix_assembly"):
-            self._set_matrix(indptr, indices, values, n_global)
+            self._set_matrix(indptr, indices, values, n_global, row_ids)
 
     def _set_matrix(self, indptr: np.ndarray, indices: np.ndarray, values: np.ndarray,
-                    n_global: int) -> None:
+                    n_global: int, row_ids: np.ndarray | None) -> None:
         PETSc = self.PETSc
         n_local = len(indptr) - 1
         if self.matrix is not None:
@@ -178,10 +184,16 @@ class PressureSolver:
             self.solution, self.rhs = A.createVecs()
             self.setups = self._since_setup = 0    # the reset dropped the set-up
         self.ksp.setOperators(A)
-        # the iteration counts are global: every rank takes the same decision
-        self._reusing = (self.setups > 0 and self._since_setup < self.reuse_steps
+        same_rows = (row_ids is not None and self._setup_ids is not None
+                     and np.array_equal(row_ids, self._setup_ids))
+        # the iteration counts are global, the rows are compared on every rank
+        self._reusing = (self.reuse_steps > 0 and self.setups > 0
+                         and self._since_setup < self.reuse_steps
                          and self._last_iterations <= self._setup_iterations
-                         + PC_REUSE_EXTRA_ITERATIONS)
+                         + PC_REUSE_EXTRA_ITERATIONS
+                         and bool(self.comm.allreduce(same_rows, op=_mpi_land())))
+        if not self._reusing:
+            self._setup_ids = None if row_ids is None else np.array(row_ids, copy=True)
         self.ksp.getPC().setReusePreconditioner(self._reusing)
 
     def solve(self, rhs_local: np.ndarray, guess_local: np.ndarray, step: int) -> tuple[np.ndarray, int]:
@@ -246,6 +258,11 @@ def _reuse_steps(PETSc, db) -> int:
     if steps < 0:
         raise CaseError(f"{message}, got {steps}")
     return steps
+
+
+def _mpi_land():
+    from mpi4py import MPI
+    return MPI.LAND
 
 
 def _mpi_lor():

@@ -127,7 +127,7 @@ def test_preconditioner_reuse_keeps_the_solution(comm, reuse):
             rho = 1.0 + amplitude * np.sin(TWO_PI * c.x[:, 0])
             coefficients = ops.pressure_laplacian_coefficients(c.geometry, c.volume, rho)
             csr = assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
-            solver.set_matrix(*csr, c.n_global)
+            solver.set_matrix(*csr, c.n_global, row_ids=c.ids[:n])
             p, _ = solver.solve(rhs, np.zeros(n), step=1)
             # the residual of the current matrix, not of the one the set-up saw
             r = solver.matrix.createVecLeft()
@@ -138,6 +138,10 @@ def test_preconditioner_reuse_keeps_the_solution(comm, reuse):
             solutions.append(p)
             assert residual <= 1e-9 * np.sqrt(global_sum(comm, np.sum(rhs ** 2)))
         assert solver.setups == (1 if reuse else 3)
+        # other rows (a migration): a fresh set-up whatever the option
+        solver.set_matrix(*csr, c.n_global, row_ids=c.ids[:n][::-1].copy())
+        solver.solve(rhs, np.zeros(n), step=2)
+        assert solver.setups == (2 if reuse else 4)
 
 
 def test_negative_reuse_is_a_case_error(comm):
