@@ -14,27 +14,29 @@ lower) divided by the ranks on the node.  The interpreter, numpy, PETSc and
 MPI are already resident when the guard runs, so they are not counted.
 
 How the constants were measured (Taylor-Green, runs/taylor_green.toml, 1 rank,
-3 steps, no snapshots; ``ru_maxrss`` for the whole process, ``tracemalloc``'s
-peak for numpy's share; slopes between N = 10 000 and 40 000, i.e. the change of
-peak memory over the change of N, so the fixed import cost of ~90 MB cancels):
+3 steps, no snapshots, ``ru_maxrss`` of a fresh process; slopes between N = 10 000
+and 40 000, i.e. the change of peak memory over the change of N, so the fixed
+import cost of ~150 MB cancels; the code of issue #8's second round: compiled
+kernels, the CSR handed to PETSc without a copy, 3 steps of one AMG set-up):
 
-=========  ===============  ================  =================
-h / dx     pairs/particle   ru_maxrss slope   numpy (traced)
-=========  ===============  ================  =================
-1.0        38.5             7.97 kB           4.98 kB
-1.25       60.1             12.3 kB
-1.5        86.6             18.5 kB
-2.0        153.9            31.6 kB           20.3 kB
-=========  ===============  ================  =================
+=========  ===============  ===============  ================
+h / dx     pairs/particle   matrix entries   ru_maxrss slope
+=========  ===============  ===============  ================
+1.0        38.5             29.3             2 737 B
+1.25       60.1             45.2             4 109 B
+1.5        86.6             64.6             5 352 B
+2.0        153.9            114.1            10 049 B
+=========  ===============  ===============  ================
 
-(N = 2 500 -> 40 000 at h/dx = 1 gives 7.86 kB per particle.)  Peak memory is
-linear in the pairs per particle: a least-squares fit of the four RSS slopes
-gives 225 B + 205 B per pair.  The numpy share (pair arrays, pair geometry,
-operator and assembly temporaries) is 133 B per pair; the rest, the PETSc AIJ
-matrix, hypre's copy and the BoomerAMG hierarchy, is 97 B per matrix entry
-(29.3 entries per row at h/dx = 1, 114 at 2).  The model is within 3% of the 2D
-measurements and 10% below the 3D one (runs/taylor_green_3d.toml, N = 8 000 ->
-32 768: 39.1 kB per particle measured, 35.2 kB estimated): it is a guard against
+Pairs and matrix entries both grow as (h/dx)^d, so the two costs cannot be told
+apart from these slopes; the per-pair figure is what our arrays hold per searched
+pair at the peak (the int32 pair list, 4 B, and one pair geometry, 12 B per pair
+inside the support, ~9 B per searched pair, plus row pointers: 20 B), and a
+least-squares fit of the rest gives 142 B per particle + 59 B per matrix entry
+(PETSc's AIJ, hypre's copy, the BoomerAMG hierarchy and the operators'
+transients).  The model is within 6% of the 2D measurements (2 639, 4 010,
+5 686, 9 953 B) and 25% above the 3D one (runs/taylor_green_3d.toml, N = 8 000 ->
+32 768: 8 353 B per particle measured, 10 466 B estimated): it is a guard against
 cases an order of magnitude too large, not a prediction.
 """
 from __future__ import annotations
@@ -49,14 +51,14 @@ from .errors import CaseError
 from .kernel import SUPPORT
 from .parallel import first_failure, global_min
 
-BYTES_PER_PARTICLE = 225
+BYTES_PER_PARTICLE = 142
 """Per owned particle: fields, halo copies, PETSc vectors (fit intercept, see above)."""
 
-BYTES_PER_PAIR = 133
-"""Per neighbour pair within 3h + skin: numpy's pair arrays and temporaries (tracemalloc)."""
+BYTES_PER_PAIR = 20
+"""Per neighbour pair within 3h + skin: the pair list and one pair geometry (see above)."""
 
-BYTES_PER_MATRIX_ENTRY = 97
-"""Per PPE matrix entry: PETSc AIJ, hypre's copy, the BoomerAMG hierarchy (RSS - numpy)."""
+BYTES_PER_MATRIX_ENTRY = 59
+"""Per PPE matrix entry: PETSc AIJ, hypre's copy, the BoomerAMG hierarchy (fit, see above)."""
 
 MEMORY_LIMIT_VARIABLE = "MPISPH_MEMORY_LIMIT_GB"
 """Environment variable: the memory each rank may use, in GiB (replaces /proc/meminfo)."""

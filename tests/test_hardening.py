@@ -926,7 +926,7 @@ def test_an_unknown_fault_injection_mode_is_refused(tmp_path):
 # The memory guard
 # ---------------------------------------------------------------------------
 
-MEASURED_BYTES_PER_PARTICLE = {1.0: 7967, 1.25: 12319, 1.5: 18545, 2.0: 31580}
+MEASURED_BYTES_PER_PARTICLE = {1.0: 2737, 1.25: 4109, 1.5: 5352, 2.0: 10049}
 """ru_maxrss slope of Taylor-Green on 1 rank, N = 10 000 -> 40 000 (resources.py docstring)."""
 
 
@@ -936,14 +936,15 @@ def test_memory_model_reproduces_the_measurements(h_over_dx):
     estimate = resources.estimate_memory(case, 1, 0.5 * case.h)
     assert estimate.particles == 40000
     per_particle = estimate.bytes_per_rank / estimate.particles
-    assert per_particle == pytest.approx(MEASURED_BYTES_PER_PARTICLE[h_over_dx], rel=0.03)
+    assert per_particle == pytest.approx(MEASURED_BYTES_PER_PARTICLE[h_over_dx], rel=0.07)
 
 
 def test_memory_model_in_3d_and_without_a_pressure_solve():
     case = load_case(CASE_3D)
     estimate = resources.estimate_memory(case, 1, 0.5 * case.h)
     assert estimate.particles == 32 ** 3
-    assert estimate.bytes_per_rank / estimate.particles == pytest.approx(39071, rel=0.12)
+    # measured 8 353 B per particle (resources.py): the guard errs on the safe side
+    assert 1.0 <= estimate.bytes_per_rank / estimate.particles / 8353 <= 1.3
     assert estimate.pairs_per_particle == pytest.approx(180, rel=0.01)   # the case file's figure
     prescribed = load_case(CASE, ["flow.prescribed=true", 'flow.velocity=["1", "0"]'])
     assert resources.estimate_memory(prescribed, 1, 0.01).matrix_entries_per_row == 0
@@ -989,6 +990,6 @@ def test_case_too_large_for_memory_is_refused_before_allocating(tmp_path):
     assert result.returncode == 2, result.stderr
     lines = result.stderr.splitlines()
     assert len(lines) == 1 and re.match(
-        r"mpisph: error: \S+taylor_green\.toml: case needs about 7\.6 GiB per rank .* but "
-        r"1\.0 GiB are available: use at least 9 ranks", lines[0]), result.stderr
+        r"mpisph: error: \S+taylor_green\.toml: case needs about 2\.5 GiB per rank .* but "
+        r"1\.0 GiB are available: use at least 3 ranks", lines[0]), result.stderr
     assert not out.exists()
