@@ -93,6 +93,13 @@ class Neighbourhood:
 
     def geometry(self, x_owned: np.ndarray) -> ops.PairGeometry:
         """Pair geometry at new owned positions (collective: refreshes halo positions)."""
+        x_all = self.positions(x_owned)
+        with self.timers.phase("operators"):
+            return ops.pair_geometry(self.pairs, x_all, self.h)
+
+    def positions(self, x_owned: np.ndarray) -> np.ndarray:
+        """Owned + halo positions at new owned positions, the pairs still valid for them
+        (collective: refreshes halo positions, rebuilds the halo and pairs if needed)."""
         with self.timers.phase("halo_exchange"):
             x_all = np.concatenate((x_owned, self.halo.exchange_positions(x_owned)))
         with self.timers.phase("neighbour_search"):
@@ -111,8 +118,7 @@ class Neighbourhood:
             constants_owned = {k: a[:len(x_owned)] for k, a in self.constants.items()}
             self.build(x_owned, constants_owned)
             x_all = self._search_x
-        with self.timers.phase("operators"):
-            return ops.pair_geometry(self.pairs, x_all, self.h)
+        return x_all
 
 
 def _with_halo_predicted(nb: Neighbourhood, v_star: np.ndarray, body_force: np.ndarray,
@@ -176,17 +182,24 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     nb.step = step
     timers = nb.timers
 
-    # (11): viscous term at x^n
-    g = nb.geometry(x_n)
-    min_distance, closest = ops.closest_pair(g, nb.constants["row"])   # not to its own ghost
+    # (11): viscous term at x^n, the only operator there: on the search pairs, without a
+    # geometry unless the Laplacian correction needs one
+    x_all = nb.positions(x_n)
+    # the clustering measure, not counting a particle's own ghost
+    min_distance, closest = ops.closest_pair_on_pairs(nb.pairs, x_all, nb.constants["row"])
     closest_position = x_n[closest].copy() if closest >= 0 else None
     with timers.phase("operators"):
         mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
         v_all = nb.with_halo_velocity(v_n)
-        viscous = ops.viscous_acceleration(g, mass, rho, mu, v_all)
         if laplacian_correction:
+            g = nb.geometry(x_n)
+            viscous = ops.viscous_acceleration(g, mass, rho, mu, v_all)
             viscous *= ops.laplacian_normalisation(g, mass / rho)[:, None]
+            del g
+        else:
+            viscous = ops.viscous_acceleration_on_pairs(nb.pairs, x_all, nb.h, mass, rho, mu, v_all)
         v_star = v_n + dt * (viscous + body_force)
+    del x_all, v_all
 
     # (10), (12): the pressure Poisson equation at x*
     x_star = x_n + dt * v_n
@@ -200,12 +213,14 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     first_row = int(row[0]) if n else 0
     with timers.phase("matrix_assembly"):
         indptr, indices, values = assemble_csr(g, coefficients, row, first_row)
-    solver.set_matrix(indptr, indices, values, n_global=nb.n_global)
+    # the particle ids name the rows: the AMG set-up is reused only for the same rows
+    ids = nb.ids if nb.ids is not None and len(nb.ids) == n else None
+    solver.set_matrix(indptr, indices, values, n_global=nb.n_global, row_ids=ids)
     with timers.phase("operators"):
         # a ghost's pressure is its partner's unknown plus the hydrostatic offset,
         # which moves to the right-hand side: b_i += sum_j c_ij offset_j
         ghost_rhs = g.sum_over_j(coefficients * offset[g.j]) if np.any(offset) else 0.0
-    del coefficients, indptr, indices, values   # PETSc holds a copy: not ours at the peak
+    del coefficients, indptr, indices, values   # the matrix holds what it needs
     with timers.phase("operators"):
         gc = ops.corrected_gradients(g, volume) if gradient_correction else g
         div_v_star = ops.divergence(gc, volume, _with_halo_predicted(nb, v_star, body_force, dt))
@@ -221,6 +236,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
             v_new = v_star - dt * ops.pressure_acceleration(gc, volume, rho, p_all)
         # (14)
         x_new = x_n + 0.5 * dt * (v_new + v_n)
+    del g, gc   # the x* geometry: not alive while the shifting's is built
     max_shift = 0.0
     phase_changes = 0
     if shift_coefficient is not None:
@@ -232,9 +248,10 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
             if wall_limits is not None:
                 delta = clip_shift(x_new, delta, *wall_limits)
             gc = ops.corrected_gradients(g, volume) if gradient_correction else g
-            grad_v = ops.gradient(gc, volume, nb.with_halo_velocity(v_new))
+            # the Jacobian of (v, p) in one pass over the pairs: rows 0..dim-1 grad v, dim grad p
             p_all = nb.with_halo(p_new) + nb.ghost_pressure_offset(x_new, body_force)
-            grad_p = ops.gradient(gc, volume, p_all)
+            jacobian = ops.gradient(gc, volume, np.column_stack((nb.with_halo_velocity(v_new), p_all)))
+            grad_v, grad_p = jacobian[:, :-1, :], jacobian[:, -1, :]
             v_new = shifting.taylor_correct(v_new, grad_v, delta)
             p_new = shifting.taylor_correct(p_new, grad_p, delta)
             x_new = x_new + delta

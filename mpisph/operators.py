@@ -217,7 +217,8 @@ def viscous_acceleration(g: PairGeometry, mass: np.ndarray, rho: np.ndarray,
     """
     if isinstance(g, CompactGeometry):
         return compiled.viscous_acceleration(g.x, g.row_start, g.j, g.factor, g.eta2,
-                                             _f64(mass), _f64(rho), _f64(mu), _f64(v))
+                                             _f64(mass), _f64(rho), _f64(mu), _f64(v),
+                                             0.0, g.h, g.a)
     i, j = g.i, g.j
     coeff = (mass[j] * (mu[i] + mu[j]) * g.x_dot_grad_w()
              / (rho[i] * rho[j] * (g.r * g.r + g.eta2)))
@@ -238,6 +239,28 @@ def laplacian_normalisation(g: PairGeometry, volume: np.ndarray) -> np.ndarray:
     """
     moment = g.sum_over_j(volume[g.j] * g.r * g.r * -g.x_dot_grad_w() / (g.r * g.r + g.eta2))
     return np.divide(g.dim, moment, out=np.ones(g.n_owned), where=moment > 0)
+
+
+def closest_pair_on_pairs(pairs: PairList, x: np.ndarray,
+                          identity: np.ndarray | None = None) -> tuple[float, int]:
+    """``closest_pair`` straight on the search pairs at positions ``x`` (no geometry)."""
+    ids = (np.zeros(0, dtype=np.int64) if identity is None
+           else np.ascontiguousarray(identity, dtype=np.int64))
+    r_min, where = compiled.closest_pair(_f64(x), pairs.row_start, pairs.j, ids)
+    return (float(r_min), int(where)) if where >= 0 else (float("inf"), -1)
+
+
+def viscous_acceleration_on_pairs(pairs: PairList, x: np.ndarray, h: float, mass: np.ndarray,
+                                  rho: np.ndarray, mu: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Eq. (7) straight on the search pairs at positions ``x``, those beyond the support
+    skipped on the fly: ``viscous_acceleration(pair_geometry(pairs, x, h), ...)``
+    without building (or storing) the geometry, for a stage that needs (7) alone."""
+    x = _f64(x)
+    dim = x.shape[1]
+    cutoff = kernel.SUPPORT * h * (1.0 - SUPPORT_EDGE_TOLERANCE)
+    return compiled.viscous_acceleration(x, pairs.row_start, pairs.j, np.zeros(0),
+                                         ETA2_FACTOR * h * h, _f64(mass), _f64(rho), _f64(mu),
+                                         _f64(v), cutoff, h, kernel.normalisation(dim, h))
 
 
 def pressure_laplacian_coefficients(g: PairGeometry, volume: np.ndarray,
