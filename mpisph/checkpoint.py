@@ -686,6 +686,7 @@ class Schedule:
             kept = f"; the previous checkpoint {previous[-1][1]} is intact" if previous else ""
             raise OutputError(f"{err}{kept}") from None
         self._prune()
+        sim.solver.set_up_afresh_next()   # the restarted run starts with a fresh set-up too
         self._last_write = perf_counter()
         self.write_seconds = self._last_write - began
         return path

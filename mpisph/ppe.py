@@ -138,6 +138,7 @@ class PressureSolver:
         self.setups = 0              # preconditioner set-ups so far
         self._reusing = False        # this step's solve reuses an earlier set-up
         self._since_setup = 0        # solves since the last set-up
+        self._fresh_next = False     # the next step sets up afresh (after a checkpoint)
         self._setup_iterations = 0   # iterations of the solve right after it
         self._last_iterations = 0
         self._setup_ids = None       # the row ids at the last set-up
@@ -187,14 +188,21 @@ class PressureSolver:
         same_rows = (row_ids is not None and self._setup_ids is not None
                      and np.array_equal(row_ids, self._setup_ids))
         # the iteration counts are global, the rows are compared on every rank
-        self._reusing = (self.reuse_steps > 0 and self.setups > 0
+        self._reusing = (self.reuse_steps > 0 and self.setups > 0 and not self._fresh_next
                          and self._since_setup < self.reuse_steps
                          and self._last_iterations <= self._setup_iterations
                          + PC_REUSE_EXTRA_ITERATIONS
                          and bool(self.comm.allreduce(same_rows, op=_mpi_land())))
+        self._fresh_next = False
         if not self._reusing:
             self._setup_ids = None if row_ids is None else np.array(row_ids, copy=True)
         self.ksp.getPC().setReusePreconditioner(self._reusing)
+
+    def set_up_afresh_next(self) -> None:
+        """Make the next step build its preconditioner afresh.  Called after every
+        checkpoint: a run restarted from it starts with a fresh set-up, and so does the
+        uninterrupted run, which keeps restarts bitwise identical with set-up reuse."""
+        self._fresh_next = True
 
     def solve(self, rhs_local: np.ndarray, guess_local: np.ndarray, step: int) -> tuple[np.ndarray, int]:
         """Solve A p = b; returns (owned p, iterations). Raises SolverError on failure.

@@ -164,6 +164,10 @@ def _run_in_process(comm, outdir, case, restart=None, stop=None):
     # with the error history (t = 0.01, 0.02, 0.03) and the closest approach in the metrics
     ("taylor_green", TAYLOR_GREEN, ["particles.spacing=0.1", "solver.rtol=1e-12",
                                     "analytic.history_interval=0.01"]),
+    # set-up reuse every 3 steps: the restart at 6 falls inside a reuse cycle, so the
+    # checkpoint must make the uninterrupted run set up afresh at 7 too
+    ("taylor_green_reuse", TAYLOR_GREEN, ["particles.spacing=0.1", "solver.rtol=1e-12",
+                                          "solver.options.mpisph_pc_reuse=3"]),
     # the interface state: M_P, N_P, phase changes, volume and area histories (area_every
     # divides 6, so the interrupted run measures no extra area at its last step)
     ("reversed_vortex", REVERSED_VORTEX, [f"particles.spacing={1 / 30!r}", "time.end=0.03",
