@@ -25,6 +25,11 @@ with malloc_trim; the resident set before the run is reported too, as
 ``baseline``, and (peak - baseline) / N as the incremental memory per
 particle).  With ``--repeat``, memory figures are the largest over the runs.
 
+``--two-phase`` measures the Rayleigh-Taylor case instead (or, with ``--dim``, as
+well): runs/rayleigh_taylor.toml with its spacing refined to each size (a box with
+walls and an interface cannot be tiled): GMRES + BoomerAMG, the Xu shift, the
+level-set correction and the mass redistribution every step.
+
 ``--scaling-report`` reads the JSON of runs at different rank counts (the
 fastest of several files of one configuration) and prints the parallel
 efficiency T1 / (R T_R) and the halo share at R ranks.
@@ -49,8 +54,10 @@ import numpy as np
 from .timing import OTHER, PHASES, fractions, max_over_ranks
 
 RUNS = Path(__file__).resolve().parent.parent / "runs"
-CASE_FILES = {2: RUNS / "taylor_green.toml", 3: RUNS / "taylor_green_3d.toml"}
-DEFAULT_SIZES = {2: (1e4, 1e5), 3: (3e4,)}
+TWO_PHASE = "two_phase"
+CASE_FILES = {2: RUNS / "taylor_green.toml", 3: RUNS / "taylor_green_3d.toml",
+              TWO_PHASE: RUNS / "rayleigh_taylor.toml"}
+DEFAULT_SIZES = {2: (1e4, 1e5), 3: (3e4,), TWO_PHASE: (1e4, 1e5)}
 WARMUP_STEPS = 1
 PHASE_COLUMNS = {"neighbour_search": "nbr", "halo_exchange": "halo", "operators": "ops",
                  "matrix_assembly": "asm", "amg_setup": "amg", "ksp_solve": "ksp",
@@ -73,6 +80,15 @@ def tiled_lattice(case, n_target: float) -> tuple[list[str], dict]:
     overrides = [f"particles.spacing={spacing!r}",
                  "domain.upper=[" + ", ".join(repr(float(u)) for u in upper) + "]"]
     return overrides, {"tiles": tiles, "spacing": spacing, "upper": upper.tolist()}
+
+
+def refined_lattice(case, n_target: float) -> tuple[list[str], dict]:
+    """``--set`` overrides that fill the case's own box with about ``n_target``
+    particles (walls and an interface cannot be tiled)."""
+    length = np.asarray(case.domain.upper, dtype=np.float64) - np.asarray(case.domain.lower)
+    spacing = float((np.prod(length) / float(n_target)) ** (1.0 / case.dimension))
+    return [f"particles.spacing={spacing!r}"], {"tiles": 1, "spacing": spacing,
+                                                "upper": list(map(float, case.domain.upper))}
 
 
 def run_overrides(case, steps: int) -> list[str]:
@@ -121,7 +137,7 @@ def _shared_tmpdir(comm) -> str:
     return comm.bcast(path, root=0)
 
 
-def measure(comm, PETSc, case_path: Path, n_target: float, steps: int) -> dict:
+def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: bool = True) -> dict:
     """Run one size (collective) and return its measurements (the same on every rank)."""
     from mpi4py import MPI
 
@@ -129,7 +145,7 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int) -> dict:
     from .simulation import Simulation
 
     base = load_case(str(case_path))
-    lattice, layout = tiled_lattice(base, n_target)
+    lattice, layout = (tiled_lattice if tile else refined_lattice)(base, n_target)
     case = load_case(str(case_path), lattice + run_overrides(base, steps))
     outdir = _shared_tmpdir(comm)
     gc.collect()
@@ -193,7 +209,8 @@ def run_benchmark(comm, PETSc, sizes: dict[int, list[float]], steps: int, repeat
     results = []
     for dim, dim_sizes in sizes.items():
         for n_target in dim_sizes:
-            runs = [measure(comm, PETSc, CASE_FILES[dim], n_target, steps) for _ in range(repeat)]
+            runs = [measure(comm, PETSc, CASE_FILES[dim], n_target, steps, tile=dim != TWO_PHASE)
+                    for _ in range(repeat)]
             best = dict(min(runs, key=lambda r: r["seconds_per_step"]))
             best["repeats_seconds_per_step"] = [r["seconds_per_step"] for r in runs]
             best["repeats_cpu_seconds_per_step"] = [r["cpu_seconds_per_step"] for r in runs]
@@ -301,6 +318,10 @@ def parse_arguments(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
                              "with --sizes, --dim defaults to 2")
     parser.add_argument("--dim", type=int, choices=(2, 3), action="append",
                         help="dimension (repeatable; default: 2 and 3)")
+    parser.add_argument("--two-phase", action="store_true",
+                        help="also (with --dim: only that too) the two-phase Rayleigh-Taylor case "
+                             "(runs/rayleigh_taylor.toml refined to each size: GMRES, shifting, "
+                             "level-set correction, mass redistribution; default sizes 1e4 1e5)")
     parser.add_argument("--steps", type=int, default=5, help="measured steps (default 5)")
     parser.add_argument("--repeat", type=int, default=1,
                         help="runs per size, the fastest is kept (default 1)")
@@ -322,7 +343,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.scaling_report:
         print(scaling_report(args.scaling_report))
         return 0
-    dims = args.dim or ([2] if args.sizes else [2, 3])
+    dims = args.dim or ([] if args.two_phase else [2] if args.sizes else [2, 3])
+    if args.two_phase:
+        dims = [*dims, TWO_PHASE]
     sizes = {d: list(args.sizes) if args.sizes else list(DEFAULT_SIZES[d]) for d in dims}
 
     from ._deps import init_petsc, mpi

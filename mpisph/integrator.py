@@ -256,7 +256,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
             p_new = shifting.taylor_correct(p_new, grad_p, delta)
             x_new = x_new + delta
             max_shift = global_max(nb.comm, np.sqrt(np.max(np.sum(delta ** 2, axis=1), initial=0.0)))
-        phase_changes = _correct_interface(state, nb, g, volume, delta, interface)
+            phase_changes = _correct_interface(state, nb, g, volume, delta, interface)
 
     state["x"] = x_new
     state["v"] = v_new

@@ -760,9 +760,10 @@ class Simulation:
         every = self.case.interface.area_every
         areas = None
         if self.step == 0 or self.finished() or (every and self.step % every == 0):
-            areas = two_phase.colour_areas(self.comm, self.decomposition, p, self.h,
-                                           self.case.particles.spacing,
-                                           self.case.interface.area_refinement)
+            with self.timers.phase("output"):   # a diagnostic, like the snapshots
+                areas = two_phase.colour_areas(self.comm, self.decomposition, p, self.h,
+                                               self.case.particles.spacing,
+                                               self.case.interface.area_refinement)
             self.history_area.append((self.step, np.asarray(areas)))
         for k, name in enumerate(model.names):
             row[f"count_{name}"] = int(self.phase_counts[k])
