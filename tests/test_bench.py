@@ -20,7 +20,8 @@ RESULT_KEYS = {"particles", "ranks", "seconds_per_step", "particle_steps_per_sec
                "peak_rss_bytes_per_particle"}
 
 
-@pytest.mark.parametrize("dim, n_target, n_expected", [(2, 400, 400), (3, 512, 512)])
+@pytest.mark.parametrize("dim, n_target, n_expected", [(2, 400, 400), (3, 512, 512),
+                                                      (bench.TWO_PHASE, 800, 800)])
 def test_benchmark_reports_every_key_and_phase_shares_sum_to_one(dim, n_target, n_expected):
     report = bench.run_benchmark(COMM, PETSc, {dim: [n_target]}, steps=1, out=None)
     assert report["ranks"] == COMM.size
