@@ -162,3 +162,13 @@ def test_rayleigh_taylor_to_t1_on_two_ranks_matches_one(tmp_path):
 def _max():
     from mpi4py import MPI
     return MPI.MAX
+
+
+def test_cg_for_two_densities_is_warned_once(comm, mpi_tmp_path, capfd):
+    """The PPE of two densities need not be symmetric: CG is warned against (rank 0)."""
+    run(comm, mpi_tmp_path, "two_phase_hydrostatic.toml",
+        ["time.max_steps=2", "solver.ksp_type=\"cg\"", "output.every=0"])
+    warnings = [line for line in capfd.readouterr().err.splitlines()
+                if line.startswith("mpisph: warning: solver.ksp_type")]
+    assert len(warnings) == (1 if comm.rank == 0 else 0)
+    assert "densities 1, 10" in "".join(warnings) or comm.rank != 0
