@@ -16,7 +16,7 @@ from . import shifting
 from .errors import SolverError
 from .kernel import SUPPORT
 from .neighbours import find_pairs
-from .parallel import global_count, global_max
+from .parallel import global_count, global_max_norm
 from .ppe import PressureSolver, assemble_csr
 from .timing import Timers
 from .walls import clip_shift
@@ -81,10 +81,13 @@ class Neighbourhood:
         with self.timers.phase("halo_exchange"):
             return np.concatenate((v_owned, self.halo.exchange_velocity(v_owned)))
 
-    def ghost_pressure_offset(self, x_owned: np.ndarray, force: np.ndarray) -> np.ndarray:
+    def ghost_pressure_offset(self, x_owned: np.ndarray, force: np.ndarray) -> np.ndarray | float:
         """Owned + halo: 0 for owned and plain halo copies, rho F . (x_ghost - x) for a
         wall ghost, so that p_ghost = p + offset makes dp/dn = rho F . n at a wall, the
-        normal momentum balance of a fluid at rest (collective)."""
+        normal momentum balance of a fluid at rest (collective).  The scalar 0.0 when
+        there are no wall ghosts or no force (the same on every rank: no message)."""
+        if not self.halo.has_wall_images or not np.any(force):
+            return 0.0
         rho = self.constants["rho"]
         n = len(x_owned)
         with self.timers.phase("halo_exchange"):
@@ -103,9 +106,8 @@ class Neighbourhood:
         with self.timers.phase("halo_exchange"):
             x_all = np.concatenate((x_owned, self.halo.exchange_positions(x_owned)))
         with self.timers.phase("neighbour_search"):
-            moved = np.sqrt(np.max(np.sum((x_all - self._search_x) ** 2, axis=1), initial=0.0))
             # two particles approach by at most twice the largest displacement
-            largest = global_max(self.comm, moved)
+            largest = global_max_norm(self.comm, x_all - self._search_x)
             rebuild = 2.0 * largest >= self.skin
         if largest > SUPPORT * self.h:
             # within one step no particle moves past its neighbours' support: the step
@@ -192,7 +194,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
         mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
         v_all = nb.with_halo_velocity(v_n)
         if laplacian_correction:
-            g = nb.geometry(x_n)
+            g = ops.pair_geometry(nb.pairs, x_all, nb.h)   # x_all is current: no second refresh
             viscous = ops.viscous_acceleration(g, mass, rho, mu, v_all)
             viscous *= ops.laplacian_normalisation(g, mass / rho)[:, None]
             del g
@@ -243,7 +245,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
         g = nb.geometry(x_new)
         with timers.phase("shifting"):
             volume = nb.constants["mass"] / nb.constants["rho"]
-            max_speed = global_max(nb.comm, np.sqrt(np.max(np.sum(v_new ** 2, axis=1), initial=0.0)))
+            max_speed = global_max_norm(nb.comm, v_new)
             delta = shifting.displacement(shift_coefficient, g, volume, max_speed, dt)
             if wall_limits is not None:
                 delta = clip_shift(x_new, delta, *wall_limits)
@@ -255,7 +257,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
             v_new = shifting.taylor_correct(v_new, grad_v, delta)
             p_new = shifting.taylor_correct(p_new, grad_p, delta)
             x_new = x_new + delta
-            max_shift = global_max(nb.comm, np.sqrt(np.max(np.sum(delta ** 2, axis=1), initial=0.0)))
+            max_shift = global_max_norm(nb.comm, delta)
             phase_changes = _correct_interface(state, nb, g, volume, delta, interface)
 
     state["x"] = x_new
@@ -308,14 +310,14 @@ def prescribed_step(state, nb: Neighbourhood, velocity, t: float, dt: float, sig
     if shift_coefficient is not None:
         g = nb.geometry(x_new)
         volume = nb.constants["mass"] / nb.constants["rho"]
-        max_speed = global_max(nb.comm, np.sqrt(np.max(np.sum(v_new ** 2, axis=1), initial=0.0)))
+        max_speed = global_max_norm(nb.comm, v_new)
         delta = shifting.displacement(shift_coefficient, g, volume, max_speed, dt)
         if wall_limits is not None:
             delta = clip_shift(x_new, delta, *wall_limits)
         phase_changes = _correct_interface(state, nb, g, volume, delta, interface)
         x_new = x_new + delta
         v_new = sign * velocity(x_new, t + dt)
-        max_shift = global_max(nb.comm, np.sqrt(np.max(np.sum(delta ** 2, axis=1), initial=0.0)))
+        max_shift = global_max_norm(nb.comm, delta)
     state["x"] = x_new
     state["v"] = v_new
     return StepReport(0, max_shift, phase_changes)

@@ -35,6 +35,12 @@ def global_max(comm, value: float) -> float:
     return float(comm.allreduce(float(value), op=MPI.MAX))
 
 
+def global_max_norm(comm, vectors: np.ndarray) -> float:
+    """The largest Euclidean norm of the rows of ``vectors`` (n, dim) over all ranks
+    (0 with no rows anywhere): the fastest particle, the largest shift."""
+    return global_max(comm, np.sqrt(np.max(np.sum(vectors * vectors, axis=1), initial=0.0)))
+
+
 def global_min(comm, value: float) -> float:
     from mpi4py import MPI
     return float(comm.allreduce(float(value), op=MPI.MIN))

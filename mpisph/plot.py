@@ -22,6 +22,14 @@ from .io import read_snapshot
 PHASE_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:orange")
 
 
+def _pyplot():
+    """matplotlib.pyplot on the Agg back end (files, no screen)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
 def read_diagnostics(outdir: str) -> dict[str, np.ndarray]:
     with open(os.path.join(outdir, "diagnostics.csv")) as f:
         rows = list(csv.DictReader(f))
@@ -39,9 +47,7 @@ def chosen_snapshots(outdir: str, count: int = 5) -> list[str]:
 
 
 def particles_figure(outdir: str, path: str) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     snaps = [read_snapshot(p) for p in chosen_snapshots(outdir)]
     fig, axes = plt.subplots(1, len(snaps), figsize=(3.2 * len(snaps), 3.4), squeeze=False)
@@ -64,9 +70,7 @@ def particles_figure(outdir: str, path: str) -> None:
 
 
 def history_figure(outdir: str, path: str) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     d = read_diagnostics(outdir)
     phases = [c[len("volume_"):] for c in d if c.startswith("volume_")]
@@ -118,9 +122,7 @@ def snapshots_near(outdir: str, times) -> list[dict]:
 def rayleigh_taylor_figure(outdir: str, path: str) -> None:
     """The phases at the snapshots nearest t = 1, 3, 5 and the bubble and spike tips
     (diagnostics.csv) over time."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     d = read_diagnostics(outdir)
     snaps = snapshots_near(outdir, (1.0, 3.0, 5.0))
@@ -148,15 +150,12 @@ def rayleigh_taylor_figure(outdir: str, path: str) -> None:
     plt.close(fig)
 
 
-def pressure_profile_figure(outdir: str, path: str) -> None:
+def pressure_profile_figure(outdir: str, path: str, case) -> None:
     """The last snapshot's pressure against the height, beside analytic.pressure (both
     with the mean removed: the PPE fixes p up to a constant)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
     from .simulation import evaluate
 
-    case = _run_case(outdir)
     snap = read_snapshot(sorted(glob.glob(os.path.join(outdir, "snapshots", "step_*.h5")))[-1])
     x, p = snap["x"], snap["p"]
     volume = snap["mass"] / snap["rho"]
@@ -176,16 +175,13 @@ def pressure_profile_figure(outdir: str, path: str) -> None:
     plt.close(fig)
 
 
-def two_layer_profile_figure(outdir: str, path: str) -> None:
+def two_layer_profile_figure(outdir: str, path: str, case) -> None:
     """The last snapshot's u(y) beside the steady two-layer profile
     (metrics.two_layer_poiseuille_velocity, interface height from summary.json)."""
     import json
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
     from .metrics import two_layer_poiseuille_velocity
 
-    case = _run_case(outdir)
     with open(os.path.join(outdir, "summary.json")) as f:
         metrics = json.load(f)["metrics"]
     snap = read_snapshot(sorted(glob.glob(os.path.join(outdir, "snapshots", "step_*.h5")))[-1])
@@ -231,10 +227,10 @@ def main(argv: list[str] | None = None) -> int:
     if os.path.exists(os.path.join(outdir, "summary.json")):
         case = _run_case(outdir)
         if case.analytic is not None and case.analytic.pressure is not None:
-            pressure_profile_figure(outdir, os.path.join(figures, "pressure.png"))
+            pressure_profile_figure(outdir, os.path.join(figures, "pressure.png"), case)
             written.append(f"{figures}/pressure.png")
         if case.analytic is not None and case.analytic.kind == "two_layer_poiseuille":
-            two_layer_profile_figure(outdir, os.path.join(figures, "profile.png"))
+            two_layer_profile_figure(outdir, os.path.join(figures, "profile.png"), case)
             written.append(f"{figures}/profile.png")
     print("figures: " + ", ".join(written))
     return 0

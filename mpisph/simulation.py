@@ -25,7 +25,7 @@ from .case import DT_FLOOR_FRACTION
 from .errors import CaseError, SolverError
 from .integrator import Neighbourhood, prescribed_step, projection_step
 from .kernel import SUPPORT
-from .parallel import first_failure, global_count, global_max, global_min, global_sum
+from .parallel import first_failure, global_count, global_max_norm, global_min, global_sum
 from .particles import ParticleSet
 from .ppe import BOOMERAMG_DEFAULTS, PressureSolver
 from .resources import check_memory
@@ -231,7 +231,8 @@ class Simulation:
             if restart is not None:
                 checkpoint.trim_run(comm, outdir, restart.step)   # drop what came after it
             self.diagnostics = io.DiagnosticsWriter(comm, f"{outdir}/diagnostics.csv",
-                                                    DIAGNOSTIC_COLUMNS + self._interface_columns(),
+                                                    DIAGNOSTIC_COLUMNS + self._interface_columns()
+                                                    + self._probe_columns(),
                                                     append=restart is not None)
         except BaseException:
             # a refused or unwritable output directory fails on every rank alike: the
@@ -451,7 +452,7 @@ class Simulation:
     # -- measurements -----------------------------------------------------------
     def max_speed(self) -> float:
         v = self.particles["v"]
-        return global_max(self.comm, np.sqrt(np.max(np.sum(v * v, axis=1), initial=0.0)))
+        return global_max_norm(self.comm, v)
 
     def kinetic_energy(self) -> float:
         v, m = self.particles["v"], self.particles["mass"]
@@ -717,14 +718,15 @@ class Simulation:
         self.history_probe.append(row)
         return dict(zip(instability.PROBE_COLUMNS[1:], (float(r) for r in row[1:])))
 
+    def _probe_columns(self) -> list[str]:
+        """diagnostics.csv columns of ``_record_probe`` (after the interface columns)."""
+        if not self._probing() or not two_phase.has_interface(self.case):
+            return []
+        return list(instability.PROBE_COLUMNS[1:])
+
     def _interface_columns(self) -> list[str]:
         if not two_phase.has_interface(self.case):
             return []
-        if self._probing():
-            return self._interface_columns_only() + list(instability.PROBE_COLUMNS[1:])
-        return self._interface_columns_only()
-
-    def _interface_columns_only(self) -> list[str]:
         names = [ph.name for ph in self.case.phases]
         return (["phase_changes"] + [f"count_{n}" for n in names]
                 + [f"volume_{n}" for n in names] + [f"area_{n}" for n in names])

@@ -57,41 +57,37 @@ def run(label: str, overrides: list[str]) -> dict | str:
         return str(err)
 
 
-def short_table() -> list[str]:
-    rows = ["| variant | t | L2 velocity error | Linf | decay-rate error | KSP its/step |",
-            "| --- | --- | --- | --- | --- | --- |"]
-    for label, overrides in SHORT:
+def table(header: list[str], variants, cells, failed_width: int) -> list[str]:
+    """A markdown table: one run per variant, its row ``cells(summary)`` after the
+    label (or the failure's message); each row is echoed to stderr as it comes."""
+    rows = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    for label, overrides in variants:
         s = run(label, overrides)
         if isinstance(s, str):
-            rows.append(f"| {label} | - | failed: {s[:60]} | | | |")
+            rows.append(f"| {label} | failed: {s[:failed_width]} |" + " |" * (len(header) - 2))
         else:
-            m = s["metrics"]
-            rows.append(f"| {label} | {s['time']:.2g} | {100 * m['velocity_l2_error']:.2f}% | "
-                        f"{100 * m['velocity_linf_error']:.2f}% | "
-                        f"{100 * m['decay_rate_relative_error']:.2f}% | {s['ksp_iterations_mean']:.1f} |")
+            rows.append(f"| {label} | " + " | ".join(cells(s)) + " |")
         if comm.rank == 0:
             print(rows[-1], file=sys.stderr, flush=True)
     return rows
+
+
+def errors(m: dict) -> list[str]:
+    return [f"{100 * m['velocity_l2_error']:.2f}%", f"{100 * m['velocity_linf_error']:.2f}%",
+            f"{100 * m['decay_rate_relative_error']:.2f}%"]
+
+
+def short_table() -> list[str]:
+    return table(["variant", "t", "L2 velocity error", "Linf", "decay-rate error", "KSP its/step"],
+                 SHORT, lambda s: [f"{s['time']:.2g}", *errors(s["metrics"]),
+                                   f"{s['ksp_iterations_mean']:.1f}"], 60)
 
 
 def long_table() -> list[str]:
-    rows = ["| shifting (dx = 1/50, dt = 0.0025, to t = 2) | L2 velocity error | Linf | "
-            "decay-rate error | min distance / dx | KSP its/step | wall (s) |",
-            "| --- | --- | --- | --- | --- | --- | --- |"]
-    for label, overrides in LONG:
-        s = run(label, overrides)
-        if isinstance(s, str):
-            rows.append(f"| {label} | failed: {s[:120]} | | | | | |")
-        else:
-            m = s["metrics"]
-            rows.append(f"| {label} | {100 * m['velocity_l2_error']:.2f}% | "
-                        f"{100 * m['velocity_linf_error']:.2f}% | "
-                        f"{100 * m['decay_rate_relative_error']:.2f}% | "
-                        f"{m['min_distance_over_dx']:.3f} | {s['ksp_iterations_mean']:.1f} | "
-                        f"{s['wall_seconds']:.0f} |")
-        if comm.rank == 0:
-            print(rows[-1], file=sys.stderr, flush=True)
-    return rows
+    return table(["shifting (dx = 1/50, dt = 0.0025, to t = 2)", "L2 velocity error", "Linf",
+                  "decay-rate error", "min distance / dx", "KSP its/step", "wall (s)"],
+                 LONG, lambda s: [*errors(s["metrics"]), f"{s['metrics']['min_distance_over_dx']:.3f}",
+                                  f"{s['ksp_iterations_mean']:.1f}", f"{s['wall_seconds']:.0f}"], 120)
 
 
 def main() -> None:

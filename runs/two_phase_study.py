@@ -59,43 +59,45 @@ def run(case: str, label: str, overrides: list[str], ranks: int, out: str) -> di
     return summary
 
 
+def table(case: str, header: list[str], variants, cells, figure=None, ranks=1, out=".") -> None:
+    """Print a markdown table: one run of ``case`` per variant, its row ``cells(summary)``
+    after the label (or the failure's message).  ``figure`` = (label, png, name): copy
+    that variant's figures/png to docs/figures/name."""
+    print("| " + " | ".join(header) + " |")
+    print("|" + " --- |" * len(header), flush=True)
+    for label, overrides in variants:
+        s = run(case, label, overrides, ranks, out)
+        if isinstance(s, str):
+            print(f"| {label} | failed: {s} |" + " |" * (len(header) - 2), flush=True)
+            continue
+        print(f"| {label} | " + " | ".join(cells(s, s["metrics"])) + " |", flush=True)
+        if figure is not None and figure[0] == label:
+            shutil.copy(os.path.join(s["outdir"], "figures", figure[1]), os.path.join(FIGURES, figure[2]))
+    print()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ranks", type=int, default=1)
     parser.add_argument("--out", default=os.path.join(REPO, "out", "two_phase_study"))
     a = parser.parse_args()
     os.makedirs(FIGURES, exist_ok=True)
+    where = {"ranks": a.ranks, "out": a.out}
 
-    print("| two_phase_hydrostatic.toml, t = 2 | pressure L2 | pressure Linf | max speed / sqrt(gH) | steps |")
-    print("| --- | --- | --- | --- | --- |")
-    for label, overrides in HYDROSTATIC:
-        s = run("two_phase_hydrostatic.toml", label, overrides, a.ranks, a.out)
-        if isinstance(s, str):
-            print(f"| {label} | failed: {s} | | | |", flush=True)
-            continue
-        m = s["metrics"]
-        print(f"| {label} | {100 * m['pressure_l2_relative']:.2f}% | {100 * m['pressure_linf_relative']:.2f}% | "
-              f"{m['max_speed_over_run_relative']:.2e} | {s['steps']} |", flush=True)
-        if label == "ratio 10":
-            shutil.copy(os.path.join(s["outdir"], "figures", "pressure.png"),
-                        os.path.join(FIGURES, "hydrostatic_pressure.png"))
-
-    print("\n| two_layer_poiseuille.toml, from rest to steady | profile L2 error | t (steady) | steps |")
-    print("| --- | --- | --- | --- |")
-    for label, overrides in TWO_LAYER:
-        s = run("two_layer_poiseuille.toml", label, overrides, a.ranks, a.out)
-        if isinstance(s, str):
-            print(f"| {label} | failed: {s} | | |", flush=True)
-            continue
-        m = s["metrics"]
-        print(f"| {label} | {100 * m['two_layer_poiseuille_l2_error']:.2f}% | {s['time']:.2f} | {s['steps']} |",
-              flush=True)
-        if "rho_A = 2" in label:
-            shutil.copy(os.path.join(s["outdir"], "figures", "profile.png"),
-                        os.path.join(FIGURES, "two_layer_profile.png"))
+    table("two_phase_hydrostatic.toml",
+          ["two_phase_hydrostatic.toml, t = 2", "pressure L2", "pressure Linf", "max speed / sqrt(gH)", "steps"],
+          HYDROSTATIC, lambda s, m: [f"{100 * m['pressure_l2_relative']:.2f}%",
+                                     f"{100 * m['pressure_linf_relative']:.2f}%",
+                                     f"{m['max_speed_over_run_relative']:.2e}", f"{s['steps']}"],
+          figure=("ratio 10", "pressure.png", "hydrostatic_pressure.png"), **where)
+    table("two_layer_poiseuille.toml",
+          ["two_layer_poiseuille.toml, from rest to steady", "profile L2 error", "t (steady)", "steps"],
+          TWO_LAYER, lambda s, m: [f"{100 * m['two_layer_poiseuille_l2_error']:.2f}%", f"{s['time']:.2f}",
+                                   f"{s['steps']}"],
+          figure=(TWO_LAYER[1][0], "profile.png", "two_layer_profile.png"), **where)
 
     s = run("rayleigh_taylor.toml", "full", [], a.ranks, a.out)
-    print("\n| rayleigh_taylor.toml (50 x 100) | t = 1 | t = 2 | t = 3 | t = 4 | t = 5 |")
+    print("| rayleigh_taylor.toml (50 x 100) | t = 1 | t = 2 | t = 3 | t = 4 | t = 5 |")
     print("| --- | --- | --- | --- | --- | --- |")
     if isinstance(s, str):
         print(f"| failed: {s} | | | | | |")
@@ -109,17 +111,11 @@ def main() -> None:
               f"{s['wall_seconds']:.0f} s on {s['ranks']} rank(s)")
         shutil.copy(os.path.join(s["outdir"], "figures", "rayleigh_taylor.png"),
                     os.path.join(FIGURES, "rayleigh_taylor.png"))
+    print()
 
-    print("\n| rayleigh_taylor_linear.toml | growth rate n | linear theory | error |")
-    print("| --- | --- | --- | --- |")
-    for label, overrides in LINEAR:
-        s = run("rayleigh_taylor_linear.toml", label, overrides, a.ranks, a.out)
-        if isinstance(s, str):
-            print(f"| {label} | failed: {s} | | |", flush=True)
-            continue
-        m = s["metrics"]
-        print(f"| {label} | {m['growth_rate_measured']:.3f} | {m['growth_rate_linear_theory']:.3f} | "
-              f"{100 * m['growth_rate_relative_error']:.1f}% |", flush=True)
+    table("rayleigh_taylor_linear.toml", ["rayleigh_taylor_linear.toml", "growth rate n", "linear theory", "error"],
+          LINEAR, lambda s, m: [f"{m['growth_rate_measured']:.3f}", f"{m['growth_rate_linear_theory']:.3f}",
+                                f"{100 * m['growth_rate_relative_error']:.1f}%"], **where)
 
 
 if __name__ == "__main__":

@@ -23,28 +23,36 @@ def nearest_distance_spread(comm, g: ops.PairGeometry):
     return np.sqrt(s[1] / s[2] - mean ** 2) / mean
 
 
-@pytest.mark.mpi3
-def test_perturbed_lattice_relaxes_toward_uniform_spacing(comm):
-    n, dim = 32, 2
+def relaxing_lattice(comm, n: int, iterations: int, amplitude: float = 0.25, seed: int = 3):
+    """A periodic n x n lattice perturbed by +-amplitude dx (the same noise on any rank
+    count), decomposed over the ranks.  Yields, per iteration, (particles, owned + halo
+    positions, geometry at h = dx): the caller moves ``particles["x"]`` before the next."""
+    dim = 2
     dx = 1.0 / n
-    h = dx
     box = Box(np.zeros(dim), np.ones(dim), (True, True))
     x, ids = lattice_chunk(comm, box, dx)
-    noise = np.random.default_rng(3).uniform(-0.25 * dx, 0.25 * dx, size=(n * n, dim))
+    noise = np.random.default_rng(seed).uniform(-amplitude * dx, amplitude * dx, size=(n * n, dim))
     particles = ParticleSet({"x": box.wrap(x + noise[ids]), "id": ids})
-    decomposition = Decomposition(comm, box, SUPPORT * h, min_width=dx)
+    decomposition = Decomposition(comm, box, SUPPORT * dx, min_width=dx)
     decomposition.partition(particles["x"])
-    spreads = []
-    for _ in range(30):
+    for _ in range(iterations):
         particles = decomposition.migrate(particles)
         x = particles["x"]
         halo = decomposition.build_halo(x)
         x_all = np.concatenate((x, halo.exchange_positions(x)))
-        g = ops.PairGeometry.from_pairs(find_pairs(x_all, len(x), SUPPORT * h), x_all, h)
+        yield particles, x_all, ops.PairGeometry.from_pairs(find_pairs(x_all, len(x), SUPPORT * dx),
+                                                            x_all, dx)
+
+
+@pytest.mark.mpi3
+def test_perturbed_lattice_relaxes_toward_uniform_spacing(comm):
+    dx = 1.0 / 32
+    spreads = []
+    for particles, _, g in relaxing_lattice(comm, 32, 30):
         spreads.append(nearest_distance_spread(comm, g))
         # alpha = v_max dt = dx / 4: a shift of a few percent of dx per iteration
         delta = shifting.xu_displacement(g, 0.1, 1.0, 0.25 * dx)
-        particles["x"] = x + delta
+        particles["x"] = particles["x"] + delta
     # measured: 0.147 -> 0.014 within 15 iterations, then a floor of about 0.015
     # set by the fixed shift amplitude
     assert spreads[-1] < 0.15 * spreads[0], spreads
@@ -155,26 +163,15 @@ def test_fickian_concentration_gradient_matches_a_stretched_lattice(comm):
 def test_fickian_shift_evens_out_the_concentration(comm):
     """A lattice perturbed by 0.25 dx: repeated Fickian shifts (A = 1) reduce the variance
     of the concentration C (measured: by 200 times in 10 iterations)."""
-    n, dim = 32, 2
-    dx = 1.0 / n
-    box = Box(np.zeros(dim), np.ones(dim), (True, True))
-    x, ids = lattice_chunk(comm, box, dx)
-    noise = np.random.default_rng(3).uniform(-0.25 * dx, 0.25 * dx, size=(n * n, dim))
-    particles = ParticleSet({"x": box.wrap(x + noise[ids]), "id": ids})
-    decomposition = Decomposition(comm, box, SUPPORT * dx, min_width=dx)
-    decomposition.partition(particles["x"])
+    dx = 1.0 / 32
+    box = Box(np.zeros(2), np.ones(2), (True, True))
     variances = []
-    for _ in range(11):
-        particles = decomposition.migrate(particles)
-        x = particles["x"]
-        halo = decomposition.build_halo(x)
-        x_all = np.concatenate((x, halo.exchange_positions(x)))
-        g = ops.PairGeometry.from_pairs(find_pairs(x_all, len(x), SUPPORT * dx), x_all, dx)
+    for particles, x_all, g in relaxing_lattice(comm, 32, 11):
         volume = np.full(len(x_all), dx * dx)
         c = shifting.concentration(g, volume)
         s = global_sum(comm, np.array([c.sum(), (c * c).sum(), len(c)]))
         variances.append(s[1] / s[2] - (s[0] / s[2]) ** 2)
-        particles["x"] = box.wrap(x + shifting.fickian_displacement(g, volume, 1.0))
+        particles["x"] = box.wrap(particles["x"] + shifting.fickian_displacement(g, volume, 1.0))
     assert all(b < a for a, b in zip(variances, variances[1:])), variances
     assert variances[-1] < 0.01 * variances[0], variances
 
