@@ -62,10 +62,13 @@ def assemble_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
     return indptr, indices, values
 
 
-PC_REUSE_STEPS = 5
-"""Steps that may reuse one preconditioner set-up after the step that built it (0: a
-fresh set-up every step); the PETSc option ``-mpisph_pc_reuse N`` (or
-``[solver.options] mpisph_pc_reuse = N``) overrides it.  Taylor-Green, 1 rank,
+PC_REUSE_STEPS = 0
+"""Steps that may reuse one preconditioner set-up after the step that built it (0, the
+default: a fresh set-up every step); the PETSc option ``-mpisph_pc_reuse N`` (or
+``[solver.options] mpisph_pc_reuse = N``) sets it.  Off by default because it changes
+the accuracy: runs/taylor_green.toml to t = 1 gives an L2 velocity error of 0.49% (Linf
+0.90%) with 5 against 0.46% (0.83%) without (likely cause, not checked: CG stops on the
+preconditioned residual, which a stale hierarchy measures differently).  Taylor-Green, 1 rank,
 CPU s of AMG set-up + KSP per step (``PressureSolver.setups`` set-ups), measured
 back-to-back on a shared machine: 2D, N = 10^5, 12 steps: 0.565 with a set-up every
 step (13), 0.382 with 5 (3), 0.379 with 10 (2), 4-6 CG iterations in all three;
