@@ -112,18 +112,16 @@ def _scan_rows(x, xs, order, cell_id, begin, offsets, reach, r2max, first, row_s
 
 
 @njit(cache=True)
-def find_pairs(x, n_owned, radius, reach):
+def find_pairs(x, n_owned, radius, reach, origin):
     """(row_start int64 (n_owned + 1), j int32): every j != i with |x_i - x_j| < radius.
 
     Cells of side radius / reach, counting-sorted; each owned particle scans the
     (2 reach + 1)^d cells around its own, as (2 reach + 1)^(d-1) runs of the
-    sorted order.  Within a row, j comes in cell order.
+    sorted order.  Within a row, j comes in cell order.  ``origin``: the lower
+    corner of the cell grid, at or below every position.
     """
     n, dim = x.shape
     cell = radius / reach
-    origin = np.empty(dim)
-    for k in range(dim):
-        origin[k] = x[:, k].min() - 1e-12
     coords = np.empty((n, dim), dtype=np.int64)
     ncell = np.zeros(dim, dtype=np.int64)
     for p in range(n):
@@ -186,9 +184,12 @@ def find_pairs(x, n_owned, radius, reach):
 def pair_geometry(x, row_start, j, cutoff, h, a):
     """The pairs with r < cutoff (the kernel support), same order, and their
     kernel factor F = (dW/dr) / r (grad_i W_ij = F x_ij): (row_start, j, F).
-    One pass into arrays of the search's length, then copied to their size: a
-    quarter faster than counting first (the pass is bound by reading x_j), at a
-    transient 12 bytes per searched pair."""
+    One pass into arrays of the search's length, returned as views of their
+    first ``count`` entries: a quarter faster than counting first (the pass is
+    bound by reading x_j), and, as the unwritten tail of a fresh allocation is
+    never touched, no more resident memory than arrays of their size (copying
+    them to their size made the step's peak, 2D, 10^6 particles: +0.2 kB a
+    particle)."""
     n_owned = len(row_start) - 1
     three = x.shape[1] == 3
     inv_h = 1.0 / h
@@ -207,7 +208,7 @@ def pair_geometry(x, row_start, j, cutoff, h, a):
                 factor[count] = _dwdr_over_r(np.sqrt(r2), inv_h, a)
                 count += 1
         out_start[i + 1] = count
-    return out_start, out_j[:count].copy(), factor[:count].copy()
+    return out_start, out_j[:count], factor[:count]
 
 
 # -- operators (eqs. 6-8), each one pass over the pairs -----------------------------
@@ -498,6 +499,42 @@ def assemble_csr(row_start, j, coefficients, row_of, first_row):
                 break
         indptr[i + 1] = count
     return indptr, indices[:count], values[:count]
+
+
+@njit(cache=True)
+def split_csr(indptr, indices, values, first_row, n_columns_owned):
+    """Split sorted CSR rows into PETSc's MPIAIJ blocks: the "diagonal" block
+    (columns ``first_row .. first_row + n_columns_owned - 1``, stored relative to
+    ``first_row``) and the "off-diagonal" one (global columns).  Sorted rows stay
+    sorted in both, as MatCreateMPIAIJWithSplitArrays needs."""
+    n = len(indptr) - 1
+    last = first_row + n_columns_owned
+    inside = 0
+    for e in range(len(indices)):
+        if first_row <= indices[e] < last:
+            inside += 1
+    d_ptr = np.zeros(n + 1, dtype=indptr.dtype)
+    d_col = np.empty(inside, dtype=indices.dtype)
+    d_val = np.empty(inside)
+    o_ptr = np.zeros(n + 1, dtype=indptr.dtype)
+    o_col = np.empty(len(indices) - inside, dtype=indices.dtype)
+    o_val = np.empty(len(indices) - inside)
+    d = 0
+    o = 0
+    for i in range(n):
+        for e in range(indptr[i], indptr[i + 1]):
+            c = indices[e]
+            if first_row <= c < last:
+                d_col[d] = c - first_row
+                d_val[d] = values[e]
+                d += 1
+            else:
+                o_col[o] = c
+                o_val[o] = values[e]
+                o += 1
+        d_ptr[i + 1] = d
+        o_ptr[i + 1] = o
+    return d_ptr, d_col, d_val, o_ptr, o_col, o_val
 
 
 # -- Xu shifting, eqs. (15)-(16) -----------------------------------------------------

@@ -54,7 +54,32 @@ def init_petsc(argv: list[str] | None = None):
     if "petsc4py.PETSc" not in sys.modules:
         petsc4py.init([sys.argv[0] if sys.argv else "mpisph"] + list(argv or []))
     from petsc4py import PETSc
+    release_freed_memory()
     return PETSc
+
+
+MMAP_THRESHOLD = 1 << 20
+"""Bytes from which glibc's malloc maps a block on its own, returned to the OS when freed."""
+
+
+def release_freed_memory() -> bool:
+    """Let glibc's malloc give freed memory back to the OS again (Linux; False elsewhere).
+
+    Loading Debian's PETSc loads SuperLU_DIST, which sets ``mallopt(M_MMAP_MAX, 0)``
+    and ``M_TRIM_THRESHOLD = -1`` for its own speed: from then on no freed block
+    goes back to the OS and every step's temporaries (pair geometries, matrix
+    rows) pile up in a heap that only grows.  Restoring mapped blocks from
+    ``MMAP_THRESHOLD`` on and trimming the heap's top cut the 2D benchmark's peak
+    memory at 10^6 particles (README, performance).  Called by ``init_petsc``.
+    """
+    import ctypes
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD, M_MMAP_MAX = -1, -3, -4
+    return bool(mallopt(M_MMAP_MAX, 65536) and mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)
+                and mallopt(M_TRIM_THRESHOLD, MMAP_THRESHOLD))
 
 
 def mpi():

@@ -19,7 +19,12 @@ Design
   outside the box (a wall particle) still has an owner and a halo.
 * ``migrate`` packs every field of a ``ParticleSet`` into one byte record per
   particle and sends them with a single ``Alltoallv``; the result is sorted by
-  ``id``, so the owned order does not depend on where particles came from.
+  ``id``, or, with ``order_cell`` set, by cell of that size (z, y, x, the
+  neighbour search's cell order) and by ``id`` within a cell: either way the
+  owned order does not depend on where particles came from.  The cell order
+  keeps neighbours close in memory however the flow mixes the particles, and
+  makes a neighbour search on the same cells return each row's owned
+  neighbours in increasing order, which the PPE rows need (ppe.py).
 * ``build_halo`` returns a ``Halo``: the pattern (which owned particle goes to
   which rank, with which periodic shift or wall mirror), built once per step
   and reused to refresh any field (``exchange``), the positions
@@ -219,6 +224,7 @@ class Decomposition:
         self.imbalance = float(imbalance)
         self.min_width = float(min_width)
         self.rebalance_count = 0
+        self.order_cell: float | None = None   # see migrate; None: owned order by id
         if self.halo_width < 0:
             raise DecompositionError(f"halo width {self.halo_width} is negative")
         for a in range(box.dim):
@@ -417,7 +423,7 @@ class Decomposition:
         """Send every particle, with all its fields, to its owner (collective).
 
         Positions are first wrapped into the periodic box.  The returned set
-        is sorted by ``id``.
+        is sorted by ``id``, or by cell and ``id`` with ``order_cell`` set.
         """
         fields = dict(particles.fields)
         fields["x"] = self.box.wrap(fields["x"])
@@ -429,8 +435,26 @@ class Decomposition:
         received = _alltoallv_rows(self.comm, [fields[k][order] for k in names],
                                    send_counts, recv_counts)
         received = dict(zip(names, received))
-        by_id = np.argsort(received["id"], kind="stable")
-        return ParticleSet({k: received[k][by_id] for k in fields})
+        order = self.owned_order(received["x"], received["id"])
+        return ParticleSet({k: received[k][order] for k in fields})
+
+    def owned_order(self, x: np.ndarray, ids: np.ndarray) -> np.ndarray:
+        """The permutation that puts particles in ``migrate``'s order (local)."""
+        ids = np.asarray(ids, dtype=np.int64)
+        if self.order_cell is None or len(ids) == 0:
+            return np.argsort(ids, kind="stable")
+        cells = np.floor((x - self.box.lower) / self.order_cell).astype(np.int64)
+        low = cells.min(axis=0)
+        span = cells.max(axis=0) - low + 1
+        key = np.zeros(len(ids), dtype=np.int64)
+        for axis in range(x.shape[1] - 1, -1, -1):      # z, then y, then x fastest
+            key = key * span[axis] + (cells[:, axis] - low[axis])
+        # one int64 key, unique by the id (a timsort: near linear, as the previous
+        # step's order is nearly this one)
+        id_span = int(ids.max()) + 1
+        if int(key.max()) < np.iinfo(np.int64).max // id_span:
+            return np.argsort(key * id_span + ids, kind="stable")
+        return np.lexsort((ids, key))
 
     def needs_rebalance(self, n_owned: int) -> bool:
         """Whether max/mean - 1 of the owned counts exceeds ``imbalance`` (collective)."""

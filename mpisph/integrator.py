@@ -15,7 +15,7 @@ from . import operators as ops
 from . import shifting
 from .errors import SolverError
 from .kernel import SUPPORT
-from .neighbours import find_pairs
+from .neighbours import CELLS_PER_RADIUS, find_pairs
 from .parallel import global_count, global_max_norm
 from .ppe import PressureSolver, assemble_csr
 from .timing import Timers
@@ -41,6 +41,18 @@ class Neighbourhood:
         self.ids = None        # owned particles' ids, for failure messages
         self.timers = timers if timers is not None else Timers(self.comm)
 
+    @property
+    def radius(self) -> float:
+        """The search radius: kernel support plus skin."""
+        return SUPPORT * self.h + self.skin
+
+    @property
+    def cell_size(self) -> float:
+        """The side of the search's cells, on the lattice through the box's lower
+        corner: ``Decomposition.order_cell`` set to it puts the owned particles in
+        the search's cell order."""
+        return self.radius / CELLS_PER_RADIUS
+
     def build(self, x_owned: np.ndarray, constants: dict[str, np.ndarray],
               ids: np.ndarray | None = None) -> None:
         """Collective: halo pattern, halo copies of the step's constant fields, pairs.
@@ -54,7 +66,8 @@ class Neighbourhood:
                               for name, a in constants.items()}
             self._search_x = np.concatenate((x_owned, self.halo.exchange_positions(x_owned)))
         with self.timers.phase("neighbour_search"):
-            self.pairs = find_pairs(self._search_x, len(x_owned), SUPPORT * self.h + self.skin)
+            self.pairs = find_pairs(self._search_x, len(x_owned), self.radius,
+                                    anchor=self.decomposition.box.lower)
         self.n_global = global_count(self.comm, len(x_owned))
 
     def _furthest(self, x_all: np.ndarray, n_owned: int) -> str:
@@ -183,6 +196,11 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     n = len(state)
     nb.step = step
     timers = nb.timers
+    # the last step's matrix and preconditioner go now, unless reused: they would
+    # otherwise sit beside this step's pair geometry and matrix rows (peak memory)
+    ids = nb.ids if nb.ids is not None and len(nb.ids) == n else None
+    with timers.phase("matrix_assembly"):
+        solver.prepare(ids)
 
     # (11): viscous term at x^n, the only operator there: on the search pairs, without a
     # geometry unless the Laplacian correction needs one
@@ -215,9 +233,10 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     first_row = int(row[0]) if n else 0
     with timers.phase("matrix_assembly"):
         indptr, indices, values = assemble_csr(g, coefficients, row, first_row)
-    # the particle ids name the rows: the AMG set-up is reused only for the same rows
-    ids = nb.ids if nb.ids is not None and len(nb.ids) == n else None
-    solver.set_matrix(indptr, indices, values, n_global=nb.n_global, row_ids=ids)
+    # the particle ids name the rows (prepare above): the AMG set-up is reused only
+    # for the same rows
+    solver.set_matrix(indptr, indices, values, n_global=nb.n_global, row_ids=ids,
+                      first_row=first_row)   # no rows, no entries: 0 is as good as any
     with timers.phase("operators"):
         # a ghost's pressure is its partner's unknown plus the hydrostatic offset,
         # which moves to the right-hand side: b_i += sum_j c_ij offset_j

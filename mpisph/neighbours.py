@@ -61,17 +61,30 @@ def _empty(n_owned: int, n_total: int, radius: float) -> PairList:
                     n_owned, n_total, radius)
 
 
-def find_pairs(x: np.ndarray, n_owned: int, radius: float) -> PairList:
+def find_pairs(x: np.ndarray, n_owned: int, radius: float,
+               anchor: np.ndarray | None = None) -> PairList:
     """All pairs (i owned, j in x) with 0 < |x_i - x_j| < radius, or i != j at r = 0.
 
     ``x`` holds owned positions first (rows < n_owned), then halo positions.
     Compiled; the same pairs as ``find_pairs_numpy``, j in cell order within a row.
+    With ``anchor`` (a point, e.g. the box's lower corner) the cells of side
+    ``radius / CELLS_PER_RADIUS`` are those of the lattice through it, the cells
+    of ``Decomposition.owned_order``: owned j then come in increasing order.
     """
     x = np.ascontiguousarray(x, dtype=np.float64)
     n_total = len(x)
     if n_owned == 0 or n_total < 2:
         return _empty(n_owned, n_total, radius)
-    row_start, j = _compiled.find_pairs(x, n_owned, float(radius), CELLS_PER_RADIUS)
+    cell = float(radius) / CELLS_PER_RADIUS
+    low = x.min(axis=0)
+    if anchor is None:
+        origin = low - 1e-12
+    else:
+        # a whole number of cells below the lowest particle; one cell more so
+        # that round-off in the floor cannot put it below the grid
+        origin = anchor + (np.floor((low - anchor) / cell) - 1.0) * cell
+    row_start, j = _compiled.find_pairs(x, n_owned, float(radius), CELLS_PER_RADIUS,
+                                        np.ascontiguousarray(origin, dtype=np.float64))
     return PairList(j, row_start, n_owned, n_total, radius)
 
 

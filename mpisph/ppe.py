@@ -145,32 +145,76 @@ class PressureSolver:
         self._setup_iterations = 0   # iterations of the solve right after it
         self._last_iterations = 0
         self._setup_ids = None       # the row ids at the last set-up
+        self._prepared = False       # prepare() ran for the coming matrix
 
     def set_matrix(self, indptr: np.ndarray, indices: np.ndarray, values: np.ndarray,
-                   n_global: int, row_ids: np.ndarray | None = None) -> None:
+                   n_global: int, row_ids: np.ndarray | None = None,
+                   first_row: int | None = None) -> None:
         """Replace the operator with the CSR rows of this rank (collective).
 
-        ``row_ids`` names the unknown of each owned row (the particle ids): the
+        ``first_row`` is the global number of this rank's first row (found by a
+        prefix sum of the row counts when not given).  ``row_ids`` names the unknown of each owned row (the particle ids): the
         preconditioner is reused only while every rank's rows name the same
         unknowns in the same order as at its set-up (a hierarchy built for other
         rows, after a migration, preconditions badly); without it, never."""
         with self.timers.phase("matrix_assembly"):
-            self._set_matrix(indptr, indices, values, n_global, row_ids)
+            if not self._prepared:
+                self.prepare(row_ids)
+            self._prepared = False
+            self._set_matrix(indptr, indices, values, n_global, first_row)
+
+    def prepare(self, row_ids: np.ndarray | None = None) -> None:
+        """Collective, before the next matrix is assembled (``set_matrix`` calls it
+        if not called): decide whether the next solve reuses the preconditioner
+        and, when it does not, drop the current operator and preconditioner
+        (``KSPReset``) now.  Otherwise the old matrix, hypre's copy of it and the
+        new rows live at once, the peak memory of the step (2D, 10^6 particles:
+        2.3 kB a particle with the old matrix held, README, performance)."""
+        same_rows = (row_ids is not None and self._setup_ids is not None
+                     and np.array_equal(row_ids, self._setup_ids))
+        # the iteration counts are global, the rows are compared on every rank
+        self._reusing = (self.reuse_steps > 0 and self.setups > 0 and not self._fresh_next
+                         and self._since_setup < self.reuse_steps
+                         and self._last_iterations <= self._setup_iterations
+                         + PC_REUSE_EXTRA_ITERATIONS
+                         and bool(self.comm.allreduce(same_rows, op=_mpi_land())))
+        self._fresh_next = False
+        if not self._reusing:
+            self._setup_ids = None if row_ids is None else np.array(row_ids, copy=True)
+            self._release()
+        self._prepared = True
+
+    def _release(self) -> None:
+        """Drop the operator, hypre's copy of it and the AMG hierarchy (collective)."""
+        if self.matrix is not None:
+            self.ksp.reset()        # type and options are kept
+            self.matrix.destroy()
+            self.matrix = None
 
     def _set_matrix(self, indptr: np.ndarray, indices: np.ndarray, values: np.ndarray,
-                    n_global: int, row_ids: np.ndarray | None) -> None:
+                    n_global: int, first_row: int | None) -> None:
         PETSc = self.PETSc
         n_local = len(indptr) - 1
         if self.matrix is not None:
             self.matrix.destroy()
-        # sorted, merged int32 CSR (assemble_csr): on one rank PETSc keeps these
-        # arrays as its storage (the Mat holds the references), 13x faster than
-        # createAIJ's copy through MatSetValues and one copy of the matrix fewer
+        csr = (np.ascontiguousarray(indptr, dtype=PETSc.IntType),
+               np.ascontiguousarray(indices, dtype=PETSc.IntType),
+               np.ascontiguousarray(values, dtype=PETSc.ScalarType))
+        if self.comm.size > 1:
+            if first_row is None:
+                first_row = int(self.comm.exscan(n_local) or 0)
+            # PETSc's diagonal and off-diagonal blocks, split here in one compiled
+            # pass: PETSc keeps them as they are (MatCreateMPIAIJWithSplitArrays),
+            # where the unsplit rows go through MatSetValues row by row (2 ranks,
+            # 2.5e5 particles: assembly 0.26 s a step, more than on 1 rank)
+            d_ptr, d_col, d_val, o_ptr, o_col, o_val = _compiled.split_csr(
+                *csr, int(first_row), n_local)
+            csr = ((d_ptr, d_col, d_val), (o_ptr, o_col, o_val))
+        # sorted, merged int32 CSR (assemble_csr): PETSc keeps these arrays as
+        # its storage (the Mat holds the references), 13x faster on one rank
+        # than createAIJ's copy through MatSetValues and one copy of the matrix fewer
         A = PETSc.Mat().createAIJWithArrays(
-            size=((n_local, n_global), (n_local, n_global)),
-            csr=(np.ascontiguousarray(indptr, dtype=PETSc.IntType),
-                 np.ascontiguousarray(indices, dtype=PETSc.IntType),
-                 np.ascontiguousarray(values, dtype=PETSc.ScalarType)), comm=self.comm)
+            size=((n_local, n_global), (n_local, n_global)), csr=csr, comm=self.comm)
         A.assemble()
         self.mallocs = int(A.getInfo()["mallocs"])
         if self.null_space is not None:
@@ -188,17 +232,6 @@ class PressureSolver:
             self.solution, self.rhs = A.createVecs()
             self.setups = self._since_setup = 0    # the reset dropped the set-up
         self.ksp.setOperators(A)
-        same_rows = (row_ids is not None and self._setup_ids is not None
-                     and np.array_equal(row_ids, self._setup_ids))
-        # the iteration counts are global, the rows are compared on every rank
-        self._reusing = (self.reuse_steps > 0 and self.setups > 0 and not self._fresh_next
-                         and self._since_setup < self.reuse_steps
-                         and self._last_iterations <= self._setup_iterations
-                         + PC_REUSE_EXTRA_ITERATIONS
-                         and bool(self.comm.allreduce(same_rows, op=_mpi_land())))
-        self._fresh_next = False
-        if not self._reusing:
-            self._setup_ids = None if row_ids is None else np.array(row_ids, copy=True)
         self.ksp.getPC().setReusePreconditioner(self._reusing)
 
     def set_up_afresh_next(self) -> None:
@@ -230,6 +263,11 @@ class PressureSolver:
                 f"pressure solve failed at step {step}: KSP {self.ksp.getType()} "
                 f"{_reason_name(self.PETSc, reason)} after {iterations} iterations "
                 f"(residual {self.ksp.getResidualNorm():.3e})")
+        if self.reuse_steps == 0:
+            # nothing of this solve serves the next: the matrix and hierarchy go
+            # now, not while the rest of the step and the next one's search run
+            # (2D, 10^6 particles: 0.7 kB a particle)
+            self._release()
         return self.solution.array.copy(), iterations
 
     def _solve(self, rhs_local: np.ndarray, guess_local: np.ndarray) -> tuple[int, int]:

@@ -243,6 +243,9 @@ class Simulation:
                      else XdmfIndex.resume(comm, outdir, restart.step))
         self.neighbourhood = Neighbourhood(self.decomposition, self.h, skin=self._max_skin(),
                                            timers=self.timers)
+        # every migration from here on keeps the owned particles in the search's
+        # cell order (memory locality; PPE rows come out nearly sorted)
+        self.decomposition.order_cell = self.neighbourhood.cell_size
         if restart is not None:
             restart.restore(self)   # step, time, histories, counters
 

@@ -135,3 +135,29 @@ def test_empty_rows_and_no_pairs():
     indptr, indices, values = assemble_csr(g, ops.pressure_laplacian_coefficients(
         g, volume, volume), np.arange(3), 0)
     assert list(indptr) == [0, 1, 3, 5] and values[0] == 0.0
+
+
+def test_split_rows_recombine_into_the_rows():
+    """The MPIAIJ split (several ranks): diagonal block relative to the rank's first
+    row, off-diagonal block global, both sorted, together the original rows."""
+    from mpisph._compiled import split_csr
+    g_np, g, _, _, f = cloud(2, seed=11)
+    volume = f["mass"] / f["rho"]
+    rows = f["rows"]
+    first_row, owned = 7, g.n_owned
+    indptr, indices, values = assemble_csr(g, ops.pressure_laplacian_coefficients(
+        g, volume, f["rho"]), rows + first_row, first_row)
+    d_ptr, d_col, d_val, o_ptr, o_col, o_val = split_csr(indptr, indices, values, first_row, owned)
+    assert len(d_col) > 0 and len(o_col) > 0
+    assert np.all((d_col >= 0) & (d_col < owned))
+    assert not np.any((o_col >= first_row) & (o_col < first_row + owned))
+    for i in range(owned):
+        d = slice(d_ptr[i], d_ptr[i + 1])
+        o = slice(o_ptr[i], o_ptr[i + 1])
+        assert np.all(np.diff(d_col[d]) > 0) and np.all(np.diff(o_col[o]) > 0)
+        cols = np.concatenate((d_col[d] + first_row, o_col[o]))
+        vals = np.concatenate((d_val[d], o_val[o]))
+        order = np.argsort(cols)
+        row = slice(indptr[i], indptr[i + 1])
+        assert np.array_equal(cols[order], indices[row])
+        assert np.array_equal(vals[order], values[row])

@@ -102,6 +102,46 @@ def halo_case(comm, name):
     return box, x, h, d, p
 
 
+# ------------------------------------------------------------- cell order
+@pytest.mark.mpi3
+@pytest.mark.parametrize("dim", [2, 3])
+def test_cell_order_gives_increasing_owned_neighbours(comm, dim):
+    """With ``order_cell`` the owned particles come in the search's cell order
+    (cell z, y, x, then id), whatever order the ids had, and the search on the same
+    cells returns each row's owned neighbours in increasing order."""
+    from mpisph.neighbours import CELLS_PER_RADIUS, find_pairs
+    box = Box([0.0] * dim, [1.0] * dim, (True,) * dim)
+    x, spacing = lattice(box, (12,) * dim, jitter=0.3, seed=4)
+    # ids that say nothing of position
+    x = x[np.random.default_rng(2).permutation(len(x))]
+    radius = 3.4 * spacing[0]
+    d = Decomposition(comm, box, halo_width=radius)
+    d.order_cell = radius / CELLS_PER_RADIUS
+    p = distribute(comm, x)
+    d.partition(p["x"])
+    p = d.migrate(p)
+    n = len(p)
+    all_ids = np.sort(np.concatenate(comm.allgather(p["id"])))
+    halo = d.build_halo(p["x"])
+    x_all = np.concatenate((p["x"], halo.exchange_positions(p["x"])))
+
+    np.testing.assert_array_equal(all_ids, np.arange(len(x)))
+    cells = np.floor((p["x"] - box.lower) / d.order_cell).astype(np.int64)
+    key = [p["id"]] + [cells[:, a] for a in range(dim)]     # lexsort: last key first
+    np.testing.assert_array_equal(np.lexsort(key), np.arange(n))
+    pairs = find_pairs(x_all, n, radius, anchor=box.lower)
+    for i in range(n):
+        row = pairs.j[pairs.row_start[i]:pairs.row_start[i + 1]]
+        owned = row[row < n]
+        assert np.all(np.diff(owned) > 0)
+    # the same pairs as a search on its own cells
+    reference = find_pairs(x_all, n, radius)
+    assert np.array_equal(pairs.row_start, reference.row_start)
+    for i in range(0, n, 7):
+        a, b = pairs.row_start[i], pairs.row_start[i + 1]
+        assert np.array_equal(np.sort(pairs.j[a:b]), np.sort(reference.j[a:b]))
+
+
 # ------------------------------------------------------ partition, migrate
 @pytest.mark.mpi3
 @pytest.mark.parametrize("start", ["scattered", "rank0"])

@@ -121,7 +121,8 @@ def test_preconditioner_reuse_keeps_the_solution(comm, reuse):
     rhs = centred(comm, rhs)
     solutions = []
     with PressureSolver(comm, PETSc, {**SOLVER, "mpisph_pc_reuse": reuse},
-                        null_space=True) as solver:
+                        null_space=True) as solver, \
+            PressureSolver(comm, PETSc, SOLVER, null_space=True) as checker:
         assert solver.reuse_steps == reuse
         for amplitude in (0.0, 0.05, 0.1):
             rho = 1.0 + amplitude * np.sin(TWO_PI * c.x[:, 0])
@@ -129,9 +130,12 @@ def test_preconditioner_reuse_keeps_the_solution(comm, reuse):
             csr = assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
             solver.set_matrix(*csr, c.n_global, row_ids=c.ids[:n])
             p, _ = solver.solve(rhs, np.zeros(n), step=1)
-            # the residual of the current matrix, not of the one the set-up saw
-            r = solver.matrix.createVecLeft()
-            solver.matrix.mult(solver.solution, r)
+            # the residual of the current matrix, not of the one the set-up saw (a
+            # solver without reuse drops its matrix after the solve: a second one holds it)
+            assert (solver.matrix is None) == (reuse == 0)
+            checker.set_matrix(*csr, c.n_global)
+            r = checker.matrix.createVecLeft()
+            checker.matrix.mult(solver.solution, r)
             from mpisph.parallel import global_sum
             residual = np.sqrt(global_sum(comm, np.sum((r.array - rhs) ** 2)))
             r.destroy()
