@@ -16,28 +16,39 @@ MPI are already resident when the guard runs, so they are not counted.
 How the constants were measured (Taylor-Green, runs/taylor_green.toml, 1 rank,
 3 steps, no snapshots, ``ru_maxrss`` of a fresh process; slopes between N = 10 000
 and 40 000, i.e. the change of peak memory over the change of N, so the fixed
-import cost of ~150 MB cancels; the code of issue #8's second round: compiled
-kernels, the CSR handed to PETSc without a copy, 3 steps of one AMG set-up):
+import cost of ~190 MiB cancels; the code of issue #8's third round: compiled
+kernels, the CSR handed to PETSc without a copy, freed memory returned to the OS
+again (glibc's release, which SuperLU_DIST's mallopt had turned off), the PPE
+matrix and the AMG hierarchy dropped right after the solve, the pair geometry
+without a transient copy; an AMG set-up every step, the default; the median of
+3 runs, which agreed within 2.2 MiB, i.e. 80 B per particle in the slope):
+
+    python -m mpisph runs/taylor_green.toml -o /tmp/... --set particles.h_over_dx=H
+        --set particles.spacing=0.01|0.005 --set time.max_steps=3
+        --set output.every=1000000 --set output.progress_seconds=1e9
+
+under ``/usr/bin/time -v`` ("Maximum resident set size"), OMP_NUM_THREADS=1:
 
 =========  ===============  ===============  ================
 h / dx     pairs/particle   matrix entries   ru_maxrss slope
 =========  ===============  ===============  ================
-1.0        38.5             29.3             2 737 B
-1.25       60.1             45.2             4 109 B
-1.5        86.6             64.6             5 352 B
-2.0        153.9            114.1            10 049 B
+1.0        38.5             29.3             1 713 B
+1.25       60.1             45.2             2 560 B
+1.5        86.6             64.6             3 496 B
+2.0        153.9            114.1            5 698 B
 =========  ===============  ===============  ================
 
 Pairs and matrix entries both grow as (h/dx)^d, so the two costs cannot be told
 apart from these slopes; the per-pair figure is what our arrays hold per searched
 pair at the peak (the int32 pair list, 4 B, and one pair geometry, 12 B per pair
 inside the support, ~9 B per searched pair, plus row pointers: 20 B), and a
-least-squares fit of the rest gives 142 B per particle + 59 B per matrix entry
+least-squares fit of the rest gives 446 B per particle + 19 B per matrix entry
 (PETSc's AIJ, hypre's copy, the BoomerAMG hierarchy and the operators'
-transients).  The model is within 6% of the 2D measurements (2 639, 4 010,
-5 686, 9 953 B) and 25% above the 3D one (runs/taylor_green_3d.toml, N = 8 000 ->
-32 768: 8 353 B per particle measured, 10 466 B estimated): it is a guard against
-cases an order of magnitude too large, not a prediction.
+transients, less what the allocator now gives back between them).  The model is
+within 4% of the 2D measurements (1 772, 2 507, 3 406, 5 693 B) and 8% above
+the 3D one (runs/taylor_green_3d.toml, N = 8 000 -> 32 768, particles.spacing
+0.05 and 0.03125: 5 743 B per particle measured, 6 206 B estimated): it is a
+guard against cases an order of magnitude too large, not a prediction.
 """
 from __future__ import annotations
 
@@ -51,13 +62,13 @@ from .errors import CaseError
 from .kernel import SUPPORT
 from .parallel import first_failure, global_min
 
-BYTES_PER_PARTICLE = 142
+BYTES_PER_PARTICLE = 446
 """Per owned particle: fields, halo copies, PETSc vectors (fit intercept, see above)."""
 
 BYTES_PER_PAIR = 20
 """Per neighbour pair within 3h + skin: the pair list and one pair geometry (see above)."""
 
-BYTES_PER_MATRIX_ENTRY = 59
+BYTES_PER_MATRIX_ENTRY = 19
 """Per PPE matrix entry: PETSc AIJ, hypre's copy, the BoomerAMG hierarchy (fit, see above)."""
 
 MEMORY_LIMIT_VARIABLE = "MPISPH_MEMORY_LIMIT_GB"

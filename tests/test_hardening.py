@@ -929,7 +929,7 @@ def test_an_unknown_fault_injection_mode_is_refused(tmp_path):
 # The memory guard
 # ---------------------------------------------------------------------------
 
-MEASURED_BYTES_PER_PARTICLE = {1.0: 2737, 1.25: 4109, 1.5: 5352, 2.0: 10049}
+MEASURED_BYTES_PER_PARTICLE = {1.0: 1713, 1.25: 2560, 1.5: 3496, 2.0: 5698}
 """ru_maxrss slope of Taylor-Green on 1 rank, N = 10 000 -> 40 000 (resources.py docstring)."""
 
 
@@ -946,8 +946,8 @@ def test_memory_model_in_3d_and_without_a_pressure_solve():
     case = load_case(CASE_3D)
     estimate = resources.estimate_memory(case, 1, 0.5 * case.h)
     assert estimate.particles == 32 ** 3
-    # measured 8 353 B per particle (resources.py): the guard errs on the safe side
-    assert 1.0 <= estimate.bytes_per_rank / estimate.particles / 8353 <= 1.3
+    # measured 5 743 B per particle (resources.py): the guard errs on the safe side
+    assert 1.0 <= estimate.bytes_per_rank / estimate.particles / 5743 <= 1.3
     assert estimate.pairs_per_particle == pytest.approx(180, rel=0.01)   # the case file's figure
     prescribed = load_case(CASE, ["flow.prescribed=true", 'flow.velocity=["1", "0"]'])
     assert resources.estimate_memory(prescribed, 1, 0.01).matrix_entries_per_row == 0
@@ -993,6 +993,6 @@ def test_case_too_large_for_memory_is_refused_before_allocating(tmp_path):
     assert result.returncode == 2, result.stderr
     lines = result.stderr.splitlines()
     assert len(lines) == 1 and re.match(
-        r"mpisph: error: \S+taylor_green\.toml: case needs about 2\.5 GiB per rank .* but "
-        r"1\.0 GiB are available: use at least 3 ranks", lines[0]), result.stderr
+        r"mpisph: error: \S+taylor_green\.toml: case needs about 1\.7 GiB per rank .* but "
+        r"1\.0 GiB are available: use at least 2 ranks", lines[0]), result.stderr
     assert not out.exists()
