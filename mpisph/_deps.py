@@ -61,6 +61,9 @@ def init_petsc(argv: list[str] | None = None):
 MMAP_THRESHOLD = 1 << 20
 """Bytes from which glibc's malloc maps a block on its own, returned to the OS when freed."""
 
+RELEASE_MEMORY_VARIABLE = "MPISPH_RELEASE_MEMORY"
+"""Set to 0 to keep SuperLU_DIST's malloc settings: faster, more memory (README, performance)."""
+
 
 def release_freed_memory() -> bool:
     """Let glibc's malloc give freed memory back to the OS again (Linux; False elsewhere).
@@ -70,8 +73,12 @@ def release_freed_memory() -> bool:
     goes back to the OS and every step's temporaries (pair geometries, matrix
     rows) pile up in a heap that only grows.  Restoring mapped blocks from
     ``MMAP_THRESHOLD`` on and trimming the heap's top cut the 2D benchmark's peak
-    memory at 10^6 particles (README, performance).  Called by ``init_petsc``.
+    memory at 10^6 particles (README, performance), at a price: every step's
+    large temporaries are fresh pages again (2D, 10^6: 16% slower).
+    ``MPISPH_RELEASE_MEMORY=0`` keeps SuperLU_DIST's settings.  Called by ``init_petsc``.
     """
+    if os.environ.get(RELEASE_MEMORY_VARIABLE, "1").strip() == "0":
+        return False
     import ctypes
     try:
         mallopt = ctypes.CDLL(None).mallopt

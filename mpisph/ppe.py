@@ -82,10 +82,18 @@ PC_REUSE_OPTION = "mpisph_pc_reuse"
 
 
 BOOMERAMG_DEFAULTS: dict[int, dict[str, object]] = {
-    2: {},
+    # 2D Taylor-Green, 1 rank (README, performance): a forward l1-Gauss-Seidel sweep
+    # down the V-cycle and a backward one up (a symmetric cycle, so CG still applies)
+    # instead of PETSc's symmetric sweeps both ways: half the smoothing work, KSP
+    # 0.247 -> 0.150 CPU s a step at N = 1e5 (5.0 CG iterations either way), set-up
+    # + KSP 4.74 -> 4.23 s at 1e6 (4.3 -> 5.0); hypre's l1 form stays convergent
+    # however the rows are split over ranks.  No coarsening or interpolation set
+    # measured better than PETSc's defaults (Falgout, classical).
+    2: {"pc_hypre_boomeramg_relax_type_down": "l1-Gauss-Seidel",
+        "pc_hypre_boomeramg_relax_type_up": "backward-l1-Gauss-Seidel"},
     # 3D Taylor-Green, N = 3e4, 1 rank (README, performance): AMG set-up + KSP
     # 1.47 -> 0.41 CPU s a step (4.3 -> 9.0 CG iterations) against PETSc's
-    # defaults (Falgout, classical interpolation); in 2D no set measured better.
+    # defaults (Falgout, classical interpolation).
     3: {"pc_hypre_boomeramg_coarsen_type": "HMIS",
         "pc_hypre_boomeramg_interp_type": "ext+i",
         "pc_hypre_boomeramg_P_max": 4,

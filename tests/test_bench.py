@@ -99,3 +99,27 @@ def test_command_line_writes_json_and_scaling_report(tmp_path):
                            cwd=REPO, capture_output=True, text=True, timeout=60)
     assert table.returncode == 0, table.stderr
     assert "| taylor_green | 400 | 1 |" in table.stdout
+
+
+@pytest.mark.serial
+def test_freed_memory_goes_back_to_the_os(monkeypatch):
+    """Loading PETSc (SuperLU_DIST) stops glibc from returning freed memory;
+    ``init_petsc`` restores it, unless MPISPH_RELEASE_MEMORY=0."""
+    import numpy as np
+    from mpisph import _deps
+
+    def resident() -> int:
+        with open("/proc/self/statm") as stream:
+            return int(stream.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+    def freed_after(megabytes: int) -> int:
+        block = np.ones(megabytes << 17)       # 8-byte ones: megabytes MiB, all touched
+        before = resident()
+        del block
+        return before - resident()
+
+    monkeypatch.setenv(_deps.RELEASE_MEMORY_VARIABLE, "0")
+    assert _deps.release_freed_memory() is False
+    monkeypatch.delenv(_deps.RELEASE_MEMORY_VARIABLE)
+    assert _deps.release_freed_memory() is True
+    assert freed_after(200) > 150 << 20

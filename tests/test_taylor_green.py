@@ -55,9 +55,13 @@ COARSE_T2 = [f"particles.spacing={1 / 30!r}", f"time.dt={1 / 240!r}", "time.end=
 @pytest.mark.slow
 def test_taylor_green_to_t2_keeps_the_particles_apart(comm, mpi_tmp_path):
     """The issue's asks at t = 2 (480 steps) on a 30 x 30 lattice (the README has dx = 1/50:
-    0.48%, 0.63 dx): with Xu shifting the relative L2 error is <= 1% and no two particles
-    come closer than 0.5 dx over the run (measured 0.84%, 0.59 dx); with the gradient
-    correction the error is smaller (measured 0.74%, 0.58 dx)."""
+    0.48%, 0.63 dx): with Xu shifting, with or without the gradient correction, the relative
+    L2 error is <= 1% and no two particles come closer than 0.5 dx over the run (measured
+    0.70% and 0.70%, 0.59 and 0.585 dx).  Which of the two is more accurate at t = 2 is
+    decided by round-off: translating the lattice by 1e-9 dx, or another rank count, moves
+    the plain run's error over 0.68-0.88% (runs/taylor_green.toml, README), so it is not
+    asserted here; at t = 0.2, before the particle paths diverge, the correction is clearly
+    better (below)."""
     plain = run(comm, mpi_tmp_path, *COARSE_T2)
     corrected = run(comm, mpi_tmp_path, *COARSE_T2, "consistency.gradient_correction=true")
     assert plain["steps"] == corrected["steps"] == 480
@@ -65,7 +69,17 @@ def test_taylor_green_to_t2_keeps_the_particles_apart(comm, mpi_tmp_path):
         m = summary["metrics"]
         assert m["velocity_l2_error"] <= 0.01
         assert m["min_distance_over_dx"] >= 0.5
-    assert corrected["metrics"]["velocity_l2_error"] < plain["metrics"]["velocity_l2_error"]
+
+
+@pytest.mark.slow
+def test_gradient_correction_is_more_accurate_before_the_paths_diverge(comm, mpi_tmp_path):
+    """runs/taylor_green.toml (dx = 1/50) to t = 0.2: L2 error 0.60% plain, 0.40% with the
+    Bonet & Lok gradient correction (the same to 3 digits after a 1e-9 dx translation of the
+    lattice)."""
+    plain = run(comm, mpi_tmp_path, "time.end=0.2")["metrics"]["velocity_l2_error"]
+    corrected = run(comm, mpi_tmp_path, "time.end=0.2",
+                    "consistency.gradient_correction=true")["metrics"]["velocity_l2_error"]
+    assert corrected < 0.8 * plain
 
 
 @pytest.mark.mpi3
