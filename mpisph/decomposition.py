@@ -19,9 +19,10 @@ Design
   outside the box (a wall particle) still has an owner and a halo.
 * ``migrate`` packs every field of a ``ParticleSet`` into one byte record per
   particle and sends them with a single ``Alltoallv``; the result is sorted by
-  ``id``, or, with ``order_cell`` set, by cell of that size (z, y, x, the
-  neighbour search's cell order) and by ``id`` within a cell: either way the
-  owned order does not depend on where particles came from.  The cell order
+  ``id``, or, with ``order_cell`` set, by strip of cells of that size (z, y),
+  then by x (the neighbour search's cell order) and ``id`` (the simulation
+  reorders every ``REORDER_EVERY`` steps and keeps the order in between):
+  either way the order follows from the particles held, not from timing.  The cell order
   keeps neighbours close in memory however the flow mixes the particles, and
   makes a neighbour search on the same cells return each row's owned
   neighbours in increasing order, which the PPE rows need (ppe.py).
@@ -419,11 +420,15 @@ class Decomposition:
         return t["leaf_rank"][node]
 
     # ------------------------------------------------------------- migration
-    def migrate(self, particles: ParticleSet) -> ParticleSet:
+    def migrate(self, particles: ParticleSet, reorder: bool = True) -> ParticleSet:
         """Send every particle, with all its fields, to its owner (collective).
 
         Positions are first wrapped into the periodic box.  The returned set
-        is sorted by ``id``, or by cell and ``id`` with ``order_cell`` set.
+        is sorted by ``id``, or by cell and ``id`` with ``order_cell`` set.  With
+        ``order_cell`` set and ``reorder`` false the received order is kept (the
+        senders' orders, in rank order: on one rank, the order held), so that the
+        rows of the PPE keep their unknowns between reorderings (the AMG set-up
+        reuse needs that).
         """
         fields = dict(particles.fields)
         fields["x"] = self.box.wrap(fields["x"])
@@ -435,26 +440,33 @@ class Decomposition:
         received = _alltoallv_rows(self.comm, [fields[k][order] for k in names],
                                    send_counts, recv_counts)
         received = dict(zip(names, received))
+        if self.order_cell is not None and not reorder:
+            return ParticleSet({k: received[k] for k in fields})
         order = self.owned_order(received["x"], received["id"])
         return ParticleSet({k: received[k][order] for k in fields})
 
     def owned_order(self, x: np.ndarray, ids: np.ndarray) -> np.ndarray:
-        """The permutation that puts particles in ``migrate``'s order (local)."""
+        """The permutation that puts particles in ``migrate``'s order (local).
+
+        With ``order_cell``: by strip (the cell along z, then y), then by x, then
+        by id.  Sorting by x itself inside a strip orders its cells along x, as the
+        neighbour search scans them, and on a lattice gives the lattice's own
+        row-by-row order, which BoomerAMG's Gauss-Seidel sweeps and the matrix
+        product run best in (cell by cell, the 2D benchmark's KSP was ~15% slower).
+        """
         ids = np.asarray(ids, dtype=np.int64)
         if self.order_cell is None or len(ids) == 0:
             return np.argsort(ids, kind="stable")
-        cells = np.floor((x - self.box.lower) / self.order_cell).astype(np.int64)
+        dim = x.shape[1]
+        if dim == 1:
+            return np.lexsort((ids, x[:, 0]))
+        cells = np.floor((x[:, 1:] - self.box.lower[1:]) / self.order_cell).astype(np.int64)
         low = cells.min(axis=0)
         span = cells.max(axis=0) - low + 1
-        key = np.zeros(len(ids), dtype=np.int64)
-        for axis in range(x.shape[1] - 1, -1, -1):      # z, then y, then x fastest
-            key = key * span[axis] + (cells[:, axis] - low[axis])
-        # one int64 key, unique by the id (a timsort: near linear, as the previous
-        # step's order is nearly this one)
-        id_span = int(ids.max()) + 1
-        if int(key.max()) < np.iinfo(np.int64).max // id_span:
-            return np.argsort(key * id_span + ids, kind="stable")
-        return np.lexsort((ids, key))
+        strip = np.zeros(len(ids), dtype=np.int64)
+        for axis in range(dim - 2, -1, -1):      # z, then y
+            strip = strip * span[axis] + (cells[:, axis] - low[axis])
+        return np.lexsort((ids, x[:, 0], strip))
 
     def needs_rebalance(self, n_owned: int) -> bool:
         """Whether max/mean - 1 of the owned counts exceeds ``imbalance`` (collective)."""

@@ -3,14 +3,17 @@
 Each rank assembles the rows of its owned particles, with global column
 numbers (halo copies carry their owner's row), straight from the pair arrays
 into CSR, which PETSc takes as it is (``createAIJWithArrays``: on one rank the
-arrays become the matrix's storage, no copy; on several PETSc splits them into
-its diagonal and off-diagonal blocks).  The KSP (hypre BoomerAMG by default) is
-created once per run and reused; a new matrix is made each step because
-particles move and the sparsity changes.  The preconditioner (the AMG
-hierarchy) is set up afresh only every few steps: the particles move a
-fraction of their spacing per step, so the hierarchy of a step ago still
-preconditions CG well (``PC_REUSE_STEPS``); CG itself always iterates on the
-current matrix to the same tolerance.
+arrays become the matrix's storage, no copy; on several they are first split
+into PETSc's diagonal and off-diagonal blocks, which PETSc then keeps as they
+are).  The KSP (hypre BoomerAMG by default) is created once per run and reused;
+a new matrix is made each step because particles move and the sparsity
+changes.  By default the preconditioner (the AMG hierarchy) is set up afresh
+every step and, with the matrix, dropped as soon as the solve is done, so that
+neither sits beside the next step's arrays (peak memory).  Opt-in
+(``PC_REUSE_STEPS``): the hierarchy of a step ago still preconditions CG well,
+as the particles move a fraction of their spacing per step, and may be reused
+for a few steps; CG itself always iterates on the current matrix to the same
+tolerance.
 """
 from __future__ import annotations
 

@@ -36,6 +36,11 @@ from .walls import Walls, outside_walls
 
 STEADY_WINDOW = 1.0   # default of time.steady_window
 
+REORDER_EVERY = 10
+"""Steps between reorderings of the owned particles into cell order (``Decomposition.
+migrate``): often enough for memory locality as particles mix, rarely enough for the
+opt-in AMG set-up reuse (``ppe.PC_REUSE_STEPS``), which needs the rows' unknowns to stay."""
+
 DIAGNOSTIC_COLUMNS = ["step", "time", "dt", "ksp_iterations", "max_speed",
                       "kinetic_energy", "max_shift", "neighbour_rebuilds"]
 
@@ -558,7 +563,8 @@ class Simulation:
                 if self.decomposition.needs_rebalance(len(self.particles)):
                     self.particles = self.decomposition.rebalance(self.particles)
                 else:
-                    self.particles = self.decomposition.migrate(self.particles)
+                    self.particles = self.decomposition.migrate(
+                        self.particles, reorder=self.step % REORDER_EVERY == 0)
             p = self.particles
             self.neighbourhood.build(p["x"], {
                 "mass": p["mass"], "rho": p["rho"], "mu": p["mu"],

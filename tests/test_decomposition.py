@@ -107,8 +107,8 @@ def halo_case(comm, name):
 @pytest.mark.parametrize("dim", [2, 3])
 def test_cell_order_gives_increasing_owned_neighbours(comm, dim):
     """With ``order_cell`` the owned particles come in the search's cell order
-    (cell z, y, x, then id), whatever order the ids had, and the search on the same
-    cells returns each row's owned neighbours in increasing order."""
+    (strip of cells along z, y, then x, then id), whatever order the ids had, and the
+    search on the same cells returns each row's owned neighbours in increasing order."""
     from mpisph.neighbours import CELLS_PER_RADIUS, find_pairs
     box = Box([0.0] * dim, [1.0] * dim, (True,) * dim)
     x, spacing = lattice(box, (12,) * dim, jitter=0.3, seed=4)
@@ -127,8 +127,11 @@ def test_cell_order_gives_increasing_owned_neighbours(comm, dim):
 
     np.testing.assert_array_equal(all_ids, np.arange(len(x)))
     cells = np.floor((p["x"] - box.lower) / d.order_cell).astype(np.int64)
-    key = [p["id"]] + [cells[:, a] for a in range(dim)]     # lexsort: last key first
+    key = [p["id"], p["x"][:, 0]] + [cells[:, a] for a in range(1, dim)]   # last key first
     np.testing.assert_array_equal(np.lexsort(key), np.arange(n))
+    # between reorderings the order held is kept (no particle moved: the same order)
+    kept = d.migrate(p, reorder=False)
+    np.testing.assert_array_equal(kept["id"], p["id"])
     pairs = find_pairs(x_all, n, radius, anchor=box.lower)
     for i in range(n):
         row = pairs.j[pairs.row_start[i]:pairs.row_start[i + 1]]
