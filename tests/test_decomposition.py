@@ -124,13 +124,14 @@ def test_cell_order_gives_increasing_owned_neighbours(comm, dim):
     all_ids = np.sort(np.concatenate(comm.allgather(p["id"])))
     halo = d.build_halo(p["x"])
     x_all = np.concatenate((p["x"], halo.exchange_positions(p["x"])))
+    kept = d.migrate(p, reorder=False)
+    # (collectives above, assertions below)
 
     np.testing.assert_array_equal(all_ids, np.arange(len(x)))
     cells = np.floor((p["x"] - box.lower) / d.order_cell).astype(np.int64)
     key = [p["id"], p["x"][:, 0]] + [cells[:, a] for a in range(1, dim)]   # last key first
     np.testing.assert_array_equal(np.lexsort(key), np.arange(n))
     # between reorderings the order held is kept (no particle moved: the same order)
-    kept = d.migrate(p, reorder=False)
     np.testing.assert_array_equal(kept["id"], p["id"])
     pairs = find_pairs(x_all, n, radius, anchor=box.lower)
     for i in range(n):
