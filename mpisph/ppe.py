@@ -68,14 +68,14 @@ def assemble_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
 PC_REUSE_STEPS = 0
 """Steps that may reuse one preconditioner set-up after the step that built it (0, the
 default: a fresh set-up every step); the PETSc option ``-mpisph_pc_reuse N`` (or
-``[solver.options] mpisph_pc_reuse = N``) sets it.  Off by default because it changes
-the accuracy: runs/taylor_green.toml to t = 1 gives an L2 velocity error of 0.49% (Linf
-0.90%) with 5 against 0.46% (0.83%) without (likely cause, not checked: CG stops on the
-preconditioned residual, which a stale hierarchy measures differently).  Taylor-Green, 1 rank,
-CPU s of AMG set-up + KSP per step (``PressureSolver.setups`` set-ups), measured
-back-to-back on a shared machine: 2D, N = 10^5, 12 steps: 0.565 with a set-up every
-step (13), 0.382 with 5 (3), 0.379 with 10 (2), 4-6 CG iterations in all three;
-3D, N = 3*10^4, 8 steps: 0.676 (9 set-ups, 9 iterations) -> 0.489 with 5 (2, 9-10)."""
+``[solver.options] mpisph_pc_reuse = N``) sets it.  Off by default for memory: a reused
+hierarchy, and hypre's copy of the matrix it was built for, stay alive between steps
+(2D Taylor-Green, 10^6 particles, 1 rank: peak 2.38 kB a particle with 5 against 1.81
+without, and 7.9 against 11.0 CPU s a step; 10^5: 0.69 against 1.12 s, README,
+performance); on several ranks migrations change the rows of most steps, and a fresh
+set-up follows anyway.  The accuracy moves within what round-off moves it: Taylor-Green
+to t = 1, L2 0.49% with 5 against 0.46% without, and 0.48% / 0.50% without reuse at
+``rtol`` 1e-10 / 1e-12."""
 
 PC_REUSE_EXTRA_ITERATIONS = 1
 """A reused set-up is dropped (the next step sets up afresh) once a solve took more
