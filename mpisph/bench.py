@@ -329,7 +329,10 @@ def parse_arguments(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     parser.add_argument("--markdown", action="store_true", help="also print a markdown table")
     parser.add_argument("--scaling-report", nargs="+", metavar="JSON",
                         help="print the strong-scaling table of earlier --json files and exit")
-    args, rest = parser.parse_known_args(argv)
+    # PETSc's -help would otherwise be read as -h plus "elp"
+    petsc_help = [w for w in argv if w == "-help"]
+    args, rest = parser.parse_known_args([w for w in argv if w != "-help"])
+    rest = petsc_help + rest
     if args.steps < 1 or args.repeat < 1:
         parser.error("--steps and --repeat must be at least 1")
     unknown = [w for w in rest if w.startswith("--")]

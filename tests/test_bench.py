@@ -123,3 +123,13 @@ def test_freed_memory_goes_back_to_the_os(monkeypatch):
     monkeypatch.delenv(_deps.RELEASE_MEMORY_VARIABLE)
     assert _deps.release_freed_memory() is True
     assert freed_after(200) > 150 << 20
+
+
+def test_petsc_options_pass_through_including_help():
+    """PETSc's single-dash options, -help among them, reach PETSc in their order."""
+    args, petsc = bench.parse_arguments(["--sizes", "1e4", "-help", "-pc_type", "hypre",
+                                         "-log_view"])
+    assert args.sizes == [1e4]
+    assert petsc == ["-help", "-pc_type", "hypre", "-log_view"]
+    with pytest.raises(SystemExit):
+        bench.parse_arguments(["--no-such-option"])
