@@ -164,10 +164,11 @@ class PressureSolver:
         """Replace the operator with the CSR rows of this rank (collective).
 
         ``first_row`` is the global number of this rank's first row (found by a
-        prefix sum of the row counts when not given).  ``row_ids`` names the unknown of each owned row (the particle ids): the
-        preconditioner is reused only while every rank's rows name the same
-        unknowns in the same order as at its set-up (a hierarchy built for other
-        rows, after a migration, preconditions badly); without it, never."""
+        prefix sum of the row counts when not given).  ``row_ids`` names the
+        unknown of each owned row (the particle ids): the preconditioner is
+        reused only while every rank's rows name the same unknowns in the same
+        order as at its set-up (a hierarchy built for other rows, after a
+        migration, preconditions badly); without it, never."""
         with self.timers.phase("matrix_assembly"):
             if not self._prepared:
                 self.prepare(row_ids)
