@@ -25,21 +25,22 @@ njit = numba().njit
 # -- the Morris quintic, eq. (9), and the separation of a pair -----------------------
 
 @njit(cache=True, inline="always")
-def _w(r, inv_h, a):
+def _clipped(r, inv_h):
+    """(3 - R)+, (2 - R)+, (1 - R)+ with R = r / h: the quintic's three pieces."""
     R = r * inv_h
-    q3 = max(3.0 - R, 0.0)
-    q2 = max(2.0 - R, 0.0)
-    q1 = max(1.0 - R, 0.0)
+    return max(3.0 - R, 0.0), max(2.0 - R, 0.0), max(1.0 - R, 0.0)
+
+
+@njit(cache=True, inline="always")
+def _w(r, inv_h, a):
+    q3, q2, q1 = _clipped(r, inv_h)
     return a * (q3 ** 5 - 6.0 * q2 ** 5 + 15.0 * q1 ** 5)
 
 
 @njit(cache=True, inline="always")
 def _dwdr(r, inv_h, a):
     """dW/dr; x_ij . grad_i W_ij = r dW/dr and grad_i W_ij = x_ij dW/dr / r."""
-    R = r * inv_h
-    q3 = max(3.0 - R, 0.0)
-    q2 = max(2.0 - R, 0.0)
-    q1 = max(1.0 - R, 0.0)
+    q3, q2, q1 = _clipped(r, inv_h)
     q3 *= q3
     q2 *= q2
     q1 *= q1
