@@ -43,7 +43,12 @@ class PairList:
 
     @cached_property
     def i(self) -> np.ndarray:
-        return np.repeat(np.arange(self.n_owned, dtype=np.int64), np.diff(self.row_start))
+        return row_of_pairs(self.row_start)
+
+
+def row_of_pairs(row_start: np.ndarray) -> np.ndarray:
+    """The row (owned particle) of every pair of CSR rows ``row_start``."""
+    return np.repeat(np.arange(len(row_start) - 1, dtype=np.int64), np.diff(row_start))
 
 
 def _cell_coordinates(x: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:

@@ -20,7 +20,7 @@ import numpy as np
 
 from . import _compiled as compiled
 from . import kernel
-from .neighbours import PairList
+from .neighbours import PairList, row_of_pairs
 
 ETA2_FACTOR = 0.01  # eta^2 = 0.01 h^2, the regularisation of eqs. (7)-(8)
 # Pairs at the edge of the support, where W and grad W vanish, are dropped with
@@ -28,6 +28,11 @@ ETA2_FACTOR = 0.01  # eta^2 = 0.01 h^2, the regularisation of eqs. (7)-(8)
 # lattice neighbours at r = 3h and not the other, and Xu's shifting sum (15),
 # whose weight does not vanish at 3h, would push particles of a perfect lattice.
 SUPPORT_EDGE_TOLERANCE = 1e-9
+
+
+def support_cutoff(h: float) -> float:
+    """The distance below which a pair is inside the support 3h (less the tolerance)."""
+    return kernel.SUPPORT * h * (1.0 - SUPPORT_EDGE_TOLERANCE)
 
 
 @dataclass
@@ -53,7 +58,7 @@ class PairGeometry:
         dim = x.shape[1]
         dx = x[pairs.i] - x[pairs.j]
         r = np.sqrt(np.einsum("ij,ij->i", dx, dx))
-        inside = r < kernel.SUPPORT * h * (1.0 - SUPPORT_EDGE_TOLERANCE)
+        inside = r < support_cutoff(h)
         if not inside.all():
             dx, r = dx[inside], r[inside]
             i, j = pairs.i[inside], pairs.j[inside]
@@ -104,7 +109,7 @@ class CompactGeometry:
     @classmethod
     def from_pairs(cls, pairs: PairList, x: np.ndarray, h: float) -> "CompactGeometry":
         x = np.ascontiguousarray(x, dtype=np.float64)
-        cutoff = kernel.SUPPORT * h * (1.0 - SUPPORT_EDGE_TOLERANCE)
+        cutoff = support_cutoff(h)
         a = kernel.normalisation(x.shape[1], h)
         return cls(x, *compiled.pair_geometry(x, pairs.row_start, pairs.j, cutoff, h, a), h)
 
@@ -124,7 +129,7 @@ class CompactGeometry:
 
     @cached_property
     def i(self) -> np.ndarray:
-        return np.repeat(np.arange(self.n_owned, dtype=np.int64), np.diff(self.row_start))
+        return row_of_pairs(self.row_start)
 
     @cached_property
     def dx(self) -> np.ndarray:
@@ -257,7 +262,7 @@ def viscous_acceleration_on_pairs(pairs: PairList, x: np.ndarray, h: float, mass
     without building (or storing) the geometry, for a stage that needs (7) alone."""
     x = _f64(x)
     dim = x.shape[1]
-    cutoff = kernel.SUPPORT * h * (1.0 - SUPPORT_EDGE_TOLERANCE)
+    cutoff = support_cutoff(h)
     return compiled.viscous_acceleration(x, pairs.row_start, pairs.j, np.zeros(0),
                                          ETA2_FACTOR * h * h, _f64(mass), _f64(rho), _f64(mu),
                                          _f64(v), cutoff, h, kernel.normalisation(dim, h))
@@ -319,10 +324,7 @@ def closest_pair(g: PairGeometry, identity: np.ndarray | None = None) -> tuple[f
     ghost at twice its distance to the wall, a periodic image) are left out; ghosts
     of other particles count."""
     if isinstance(g, CompactGeometry):
-        ids = (np.zeros(0, dtype=np.int64) if identity is None
-               else np.ascontiguousarray(identity, dtype=np.int64))
-        r_min, where = compiled.closest_pair(g.x, g.row_start, g.j, ids)
-        return (float(r_min), int(where)) if where >= 0 else (float("inf"), -1)
+        return closest_pair_on_pairs(g, g.x, identity)   # the same CSR rows
     r = g.r
     if identity is not None:
         r = np.where(identity[g.i] == identity[g.j], np.inf, r)

@@ -29,7 +29,7 @@ from .parallel import first_failure, global_count, global_max_norm, global_min, 
 from .particles import ParticleSet
 from .ppe import BOOMERAMG_DEFAULTS, PressureSolver
 from .resources import check_memory
-from .shifting import ShiftRule
+from .shifting import FICKIAN, XU, ShiftRule
 from .timing import Timers, max_over_ranks
 from .xdmf import XdmfIndex
 from .walls import Walls, outside_walls
@@ -376,9 +376,9 @@ class Simulation:
         shifting = self.case.shifting
         if not shifting.enabled:
             return None
-        if shifting.kind == "fickian":
-            return ShiftRule("fickian", shifting.fickian_coefficient)
-        return ShiftRule("xu", shifting.coefficient)
+        if shifting.kind == FICKIAN:
+            return ShiftRule(FICKIAN, shifting.fickian_coefficient)
+        return ShiftRule(XU, shifting.coefficient)
 
     def track_min_distance(self, report, step: int) -> None:
         """Collective: the run's minimum pair distance (from the pairs of the step's
