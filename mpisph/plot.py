@@ -38,8 +38,13 @@ def read_diagnostics(outdir: str) -> dict[str, np.ndarray]:
             for c in columns}
 
 
+def snapshot_paths(outdir: str) -> list[str]:
+    """The run's snapshot files in step order."""
+    return sorted(glob.glob(os.path.join(outdir, "snapshots", "step_*.h5")))
+
+
 def chosen_snapshots(outdir: str, count: int = 5) -> list[str]:
-    paths = sorted(glob.glob(os.path.join(outdir, "snapshots", "step_*.h5")))
+    paths = snapshot_paths(outdir)
     if len(paths) <= count:
         return paths
     picks = np.unique(np.linspace(0, len(paths) - 1, count).round().astype(int))
@@ -109,8 +114,7 @@ def _run_case(outdir: str):
 
 def snapshots_near(outdir: str, times) -> list[dict]:
     """The snapshot closest in time to each of ``times`` (in order, without repeats)."""
-    paths = sorted(glob.glob(os.path.join(outdir, "snapshots", "step_*.h5")))
-    snaps = [read_snapshot(p) for p in paths]
+    snaps = [read_snapshot(p) for p in snapshot_paths(outdir)]
     picks = []
     for t in times:
         best = min(range(len(snaps)), key=lambda k: abs(snaps[k]["attrs"]["time"] - t))
@@ -156,7 +160,7 @@ def pressure_profile_figure(outdir: str, path: str, case) -> None:
     plt = _pyplot()
     from .simulation import evaluate
 
-    snap = read_snapshot(sorted(glob.glob(os.path.join(outdir, "snapshots", "step_*.h5")))[-1])
+    snap = read_snapshot(snapshot_paths(outdir)[-1])
     x, p = snap["x"], snap["p"]
     volume = snap["mass"] / snap["rho"]
     exact = evaluate(case.analytic.pressure, x, snap["attrs"]["time"])
@@ -184,7 +188,7 @@ def two_layer_profile_figure(outdir: str, path: str, case) -> None:
 
     with open(os.path.join(outdir, "summary.json")) as f:
         metrics = json.load(f)["metrics"]
-    snap = read_snapshot(sorted(glob.glob(os.path.join(outdir, "snapshots", "step_*.h5")))[-1])
+    snap = read_snapshot(snapshot_paths(outdir)[-1])
     lower, width = case.box.lower[1], case.box.length[1]
     y = np.linspace(0.0, width, 400)
     a, b = case.phases
