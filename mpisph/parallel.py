@@ -7,6 +7,7 @@ every rank, so that no rank waits forever in a collective.
 from __future__ import annotations
 
 import os
+import sys
 
 import numpy as np
 
@@ -19,6 +20,16 @@ refused by default); harmless otherwise.  For scripts and tests that launch mpir
 def mpirun_environment() -> dict:
     """os.environ plus :data:`OPEN_MPI_ENV`, for a subprocess that calls mpirun."""
     return dict(os.environ, **OPEN_MPI_ENV)
+
+
+def mpisph_command(ranks: int, case: str, outdir: str, overrides=(),
+                   python: str = sys.executable) -> list[str]:
+    """``mpirun -n RANKS PYTHON -m mpisph CASE -o OUTDIR --overwrite --set ...``: a
+    script's run of a case (run it with :func:`mpirun_environment`)."""
+    args = ["mpirun", "-n", str(ranks), python, "-m", "mpisph", case, "-o", outdir, "--overwrite"]
+    for item in overrides:
+        args += ["--set", item]
+    return args
 
 
 def global_sum(comm, value):

@@ -9,9 +9,8 @@ import argparse
 import json
 import os
 import subprocess
-import sys
 
-from mpisph.parallel import mpirun_environment
+from mpisph.parallel import mpirun_environment, mpisph_command
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
@@ -53,10 +52,8 @@ def main() -> None:
     print("| --- | --- | --- | --- | --- |")
     for case, label, overrides in VARIANTS:
         outdir = os.path.join(a.out, case[0].replace(".toml", ""), label.split(" (")[0].replace(" ", "_"))
-        args = ["mpirun", "-n", str(a.ranks), sys.executable, "-m", "mpisph", os.path.join(HERE, case[0]),
-                "-o", outdir, "--overwrite", "--set", "output.every=0"]
-        for item in overrides:
-            args += ["--set", item]
+        args = mpisph_command(a.ranks, os.path.join(HERE, case[0]), outdir,
+                              ["output.every=0", *overrides])
         done = subprocess.run(args, capture_output=True, text=True, cwd=REPO, env=mpirun_environment())
         name = f"`{case[0]}`: {case[2]}"
         if done.returncode != 0:

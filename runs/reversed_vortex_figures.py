@@ -27,14 +27,13 @@ import csv
 import glob
 import json
 import os
-import shutil
 import subprocess
 import sys
 import time
 
 import numpy as np
 
-from mpisph.parallel import mpirun_environment
+from mpisph.parallel import mpirun_environment, mpisph_command
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
@@ -56,10 +55,7 @@ def run_variant(name: str, outdir: str, dx: float, ranks: int) -> float:
     overrides = list(VARIANTS[name][1])
     if dx is not None:
         overrides.append(f"particles.spacing={dx}")
-    command = [shutil.which("mpirun") or "mpirun", "-n", str(ranks), sys.executable, "-m", "mpisph",
-               CASE, "-o", outdir, "--overwrite"]
-    for item in overrides:
-        command += ["--set", item]
+    command = mpisph_command(ranks, CASE, outdir, overrides)
     print("+", " ".join(command), flush=True)
     started = time.perf_counter()
     subprocess.run(command, check=True, cwd=REPO, env=mpirun_environment())

@@ -13,7 +13,7 @@ import shutil
 import subprocess
 import sys
 
-from mpisph.parallel import mpirun_environment
+from mpisph.parallel import mpirun_environment, mpisph_command
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
@@ -43,10 +43,7 @@ LINEAR = [
 
 def run(case: str, label: str, overrides: list[str], ranks: int, out: str) -> dict | str:
     outdir = os.path.join(out, case.replace(".toml", ""), label.replace(" ", "_").replace("/", "-"))
-    args = ["mpirun", "-n", str(ranks), sys.executable, "-m", "mpisph", os.path.join(HERE, case),
-            "-o", outdir, "--overwrite"]
-    for item in overrides:
-        args += ["--set", item]
+    args = mpisph_command(ranks, os.path.join(HERE, case), outdir, overrides)
     done = subprocess.run(args, capture_output=True, text=True, cwd=REPO,
                           env=mpirun_environment())
     if done.returncode != 0:

@@ -33,7 +33,7 @@ import time
 
 import numpy as np
 
-from mpisph.parallel import mpirun_environment
+from mpisph.parallel import mpirun_environment, mpisph_command
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
@@ -51,12 +51,9 @@ PROFILE_TIMES = (0.02, 0.06, 0.1, 0.2, 0.4, 0.7)
 
 def run(name: str, outdir: str, ranks: int) -> float:
     case, overrides = RUNS[name]
-    env = mpirun_environment()
-    args = ["mpirun", "-n", str(ranks), PYTHON, "-m", "mpisph", case, "-o", outdir, "--overwrite"]
-    for item in overrides:
-        args += ["--set", item]
     started = time.perf_counter()
-    subprocess.run(args, check=True, env=env, cwd=REPO)
+    subprocess.run(mpisph_command(ranks, case, outdir, overrides, PYTHON), check=True,
+                   env=mpirun_environment(), cwd=REPO)
     return time.perf_counter() - started
 
 
