@@ -753,7 +753,7 @@ register_section("run", Section(
     {
         "wall_limit": Key("str", "stop the same way before this much wall time has passed "
                           "since the start, \"HH:MM:SS\"; the margin is twice the longest step "
-                          "plus the checkpoint write time", default=None, fixed=True,
+                          "plus the longest checkpoint write so far", default=None, fixed=True,
                           default_doc="unset (no limit)"),
     },
     checks=(_check_run,)))

@@ -623,7 +623,7 @@ class Schedule:
         self.wall_limit = (parse_wall_limit(case.run.wall_limit)
                            if case.run.wall_limit is not None else None)
         self.longest_step = 0.0
-        self.write_seconds: float | None = None
+        self.write_seconds: float | None = None   # the longest checkpoint write so far
         self.written = 0
         self._mark = self.started
         self._last_write = self.started
@@ -688,7 +688,9 @@ class Schedule:
         self._prune()
         sim.solver.set_up_afresh_next()   # the restarted run starts with a fresh set-up too
         self._last_write = perf_counter()
-        self.write_seconds = self._last_write - began
+        # the longest write, as the margin takes the longest step: one slow write among
+        # fast ones (ranks oversubscribed, a busy file system) must not be forgotten
+        self.write_seconds = max(self.write_seconds or 0.0, self._last_write - began)
         return path
 
     def _prune(self) -> None:
