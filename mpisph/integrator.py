@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import interface as two_phase
+from . import _compiled
 from . import operators as ops
 from . import shifting
 from .errors import SolverError
@@ -134,6 +135,32 @@ class Neighbourhood:
             self.build(x_owned, constants_owned)
             x_all = self._search_x
         return x_all
+
+
+def warm_up_kernels(dim: int) -> None:
+    """Load (or, the first time, compile) the compiled kernels of a step on a tiny
+    lattice, local and without PETSc, so that the first step takes as long as the
+    others: the wall-limit margin (twice the longest step) and the progress ETA rest
+    on step times, and loading the kernels made the first step 0.45 s against 0.02 s
+    for the next ones (Taylor-Green, 100 particles, 3 ranks)."""
+    side = 4
+    axes = [np.arange(side, dtype=np.float64)] * dim
+    x = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dim)
+    n, h = len(x), 1.0
+    ones, v = np.ones(n), np.zeros((n, dim))
+    rows = np.arange(n, dtype=np.int64)
+    pairs = find_pairs(x, n, SUPPORT * h + 0.5 * h, anchor=np.zeros(dim))
+    ops.closest_pair_on_pairs(pairs, x, rows)
+    ops.viscous_acceleration_on_pairs(pairs, x, h, ones, ones, ones, v)
+    g = ops.pair_geometry(pairs, x, h)
+    ops.viscous_acceleration(g, ones, ones, ones, v)
+    coefficients = ops.pressure_laplacian_coefficients(g, ones, ones)
+    csr = assemble_csr(g, coefficients, rows, 0)
+    _compiled.split_csr(*csr, 0, n)
+    ops.divergence(g, ones, v)
+    ops.pressure_acceleration(g, ones, ones, ones)
+    ops.gradient(g, ones, np.column_stack((v, ones)))
+    shifting.xu_displacement(g, 0.1, 1.0, 1.0)
 
 
 def _with_halo_predicted(nb: Neighbourhood, v_star: np.ndarray, body_force: np.ndarray,

@@ -23,7 +23,7 @@ from . import metrics
 from .decomposition import Decomposition, global_rows
 from .case import DT_FLOOR_FRACTION
 from .errors import CaseError, SolverError
-from .integrator import Neighbourhood, prescribed_step, projection_step
+from .integrator import Neighbourhood, prescribed_step, projection_step, warm_up_kernels
 from .kernel import SUPPORT
 from .parallel import first_failure, global_count, global_max_norm, global_min, global_sum
 from .particles import ParticleSet
@@ -251,6 +251,7 @@ class Simulation:
         # every migration from here on keeps the owned particles in the search's
         # cell order (memory locality; PPE rows come out nearly sorted)
         self.decomposition.order_cell = self.neighbourhood.cell_size
+        warm_up_kernels(self.dim)   # the first step is timed like the others
         if restart is not None:
             restart.restore(self)   # step, time, histories, counters
 
