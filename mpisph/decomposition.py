@@ -83,6 +83,17 @@ def _alltoallv_rows(comm, arrays: list[np.ndarray], send_counts: np.ndarray,
         if a.dtype.hasobject:
             raise TypeError(f"cannot send arrays of dtype {a.dtype} between ranks")
         widths.append(a.dtype.itemsize * int(np.prod(a.shape[1:], dtype=np.int64)))
+    send_counts = np.asarray(send_counts, dtype=np.int64)
+    recv_counts = np.asarray(recv_counts, dtype=np.int64)
+    if len(arrays) == 1 and widths[0]:
+        # one array (the per-step refreshes of x, v, p): sent as it is, received
+        # into the result, without packing into records and out again
+        a = np.ascontiguousarray(arrays[0])
+        w = widths[0]
+        recv = np.empty((n_recv,) + a.shape[1:], dtype=a.dtype)
+        comm.Alltoallv([a, (send_counts * w, _displacements(send_counts) * w), MPI.BYTE],
+                       [recv, (recv_counts * w, _displacements(recv_counts) * w), MPI.BYTE])
+        return [recv]
     record = max(sum(widths), 1)
     send = np.zeros((n_send, record), dtype=np.uint8)
     offset = 0
@@ -92,8 +103,6 @@ def _alltoallv_rows(comm, arrays: list[np.ndarray], send_counts: np.ndarray,
             send[:, offset:offset + w] = flat.view(np.uint8)
         offset += w
     recv = np.empty((n_recv, record), dtype=np.uint8)
-    send_counts = np.asarray(send_counts, dtype=np.int64)
-    recv_counts = np.asarray(recv_counts, dtype=np.int64)
     comm.Alltoallv([send, (send_counts * record, _displacements(send_counts) * record), MPI.BYTE],
                    [recv, (recv_counts * record, _displacements(recv_counts) * record), MPI.BYTE])
     out = []
@@ -433,13 +442,18 @@ class Decomposition:
         fields = dict(particles.fields)
         fields["x"] = self.box.wrap(fields["x"])
         dest = self.owner_of(fields["x"])
-        order = np.argsort(dest, kind="stable")
-        send_counts = np.bincount(dest, minlength=self.comm.size).astype(np.int64)
-        recv_counts = _alltoall_counts(self.comm, send_counts)
-        names = sorted(fields)
-        received = _alltoallv_rows(self.comm, [fields[k][order] for k in names],
-                                   send_counts, recv_counts)
-        received = dict(zip(names, received))
+        MPI = mpi()
+        if not self.comm.allreduce(bool(np.any(dest != self.comm.rank)), op=MPI.LOR):
+            # nobody leaves (one rank; most steps of a slow flow): what the exchange
+            # would return, the held order, without sending every field to itself
+            received = fields
+        else:
+            order = np.argsort(dest, kind="stable")
+            send_counts = np.bincount(dest, minlength=self.comm.size).astype(np.int64)
+            recv_counts = _alltoall_counts(self.comm, send_counts)
+            names = sorted(fields)
+            received = dict(zip(names, _alltoallv_rows(self.comm, [fields[k][order] for k in names],
+                                                       send_counts, recv_counts)))
         if self.order_cell is not None and not reorder:
             return ParticleSet({k: received[k] for k in fields})
         order = self.owned_order(received["x"], received["id"])

@@ -207,6 +207,12 @@ def test_migrate_carries_every_field(comm):
     for name in q.fields:
         np.testing.assert_array_equal(r[name], q[name])
     assert total == len(x)
+    # nobody leaves but positions are a period out: wrapped, the order held
+    d.order_cell = 0.25
+    shifted = ParticleSet({**q.fields, "x": q["x"] + np.array([1.0, -1.0, 0.0])})
+    s = d.migrate(shifted, reorder=False)
+    np.testing.assert_allclose(s["x"], q["x"], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(s["id"], q["id"])
 
 
 # -------------------------------------------------------------------- halo
