@@ -103,11 +103,11 @@ def _scan_rows(x, xs, order, cell_id, begin, offsets, reach, r2max, first, row_s
             c = ci + offsets[o]
             for s in range(begin[c - reach], begin[c + reach + 1]):
                 d2 = _separation(x, i, xs, s, three)[3]
-                if d2 < r2max:
-                    q = order[s]
-                    if q != i:
-                        j[count] = q
-                        count += 1
+                q = order[s]
+                # written always, kept by the count: no branch on a coin-flip test
+                # (half the candidates are pairs), twice as fast
+                j[count] = q
+                count += (d2 < r2max) & (q != i)
         row_start[i + 1] = count
     return n_owned, count
 
@@ -204,10 +204,11 @@ def pair_geometry(x, row_start, j, cutoff, h, a):
         for p in range(row_start[i], row_start[i + 1]):
             q = j[p]
             r2 = _separation(x, i, x, q, three)[3]
-            if _inside(r2, cutoff, below, above):
-                out_j[count] = q
-                factor[count] = _dwdr_over_r(np.sqrt(r2), inv_h, a)
-                count += 1
+            r = np.sqrt(r2)
+            # written always, kept by the count (no branch on inside/outside)
+            out_j[count] = q
+            factor[count] = _dwdr_over_r(r, inv_h, a)
+            count += (r2 < below) | ((r2 < above) & (r < cutoff))
         out_start[i + 1] = count
     return out_start, out_j[:count], factor[:count]
 
@@ -500,6 +501,29 @@ def assemble_csr(row_start, j, coefficients, row_of, first_row):
                 break
         indptr[i + 1] = count
     return indptr, indices[:count], values[:count]
+
+
+@njit(cache=True)
+def pairs_within(x, row_start, j, coefficients, cutoff):
+    """The pairs closer than ``cutoff`` and their coefficients, same order:
+    (row_start, j, coefficients) of the shorter-range operator that the
+    preconditioner is set up on (``ppe.preconditioner_csr``)."""
+    n_owned = len(row_start) - 1
+    three = x.shape[1] == 3
+    cutoff2 = cutoff * cutoff
+    out_start = np.zeros(n_owned + 1, dtype=np.int64)
+    out_j = np.empty(len(j), dtype=np.int32)
+    out_c = np.empty(len(j))
+    count = 0
+    for i in range(n_owned):
+        for p in range(row_start[i], row_start[i + 1]):
+            q = j[p]
+            if _separation(x, i, x, q, three)[3] < cutoff2:
+                out_j[count] = q
+                out_c[count] = coefficients[p]
+                count += 1
+        out_start[i + 1] = count
+    return out_start, out_j[:count], out_c[:count]
 
 
 @njit(cache=True)

@@ -21,6 +21,7 @@ import numpy as np
 
 from .errors import CaseError, SolverError
 from . import _compiled
+from .kernel import SUPPORT
 from .operators import CompactGeometry, PairGeometry
 from .timing import Timers
 
@@ -64,6 +65,43 @@ def assemble_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
     np.cumsum(np.bincount(row_idx, minlength=n), out=indptr[1:])
     return indptr, indices, values
 
+
+def preconditioner_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
+                       first_row: int, cutoff: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CSR rows of the matrix BoomerAMG is set up on: ``assemble_csr`` of the pairs
+    closer than ``cutoff`` alone, the Laplacian (8) of a shorter-range stencil
+    (rows still sum to zero; symmetric, as r_ij < cutoff is).  A particle with no
+    pair that close keeps a diagonal row, of the sum over all its pairs, so the
+    matrix stays nonsingular and symmetric.  See ``PC_SUPPORT``."""
+    if isinstance(g, CompactGeometry):
+        row_start, j, c = _compiled.pairs_within(g.x, g.row_start, g.j,
+                                                 np.ascontiguousarray(coefficients), float(cutoff))
+        indptr, indices, values = _compiled.assemble_csr(
+            row_start, j, c, np.ascontiguousarray(row_of, dtype=np.int64), int(first_row))
+        lonely = np.flatnonzero(np.diff(row_start) == 0)
+    else:
+        near = g.r < cutoff
+        sub = PairGeometry(g.i[near], g.j[near], g.dx[near], g.r[near], g.grad_w[near],
+                           g.n_owned, g.h, g.dim)
+        indptr, indices, values = assemble_csr(sub, coefficients[near], row_of, first_row)
+        lonely = np.flatnonzero(np.bincount(sub.i, minlength=g.n_owned) == 0)
+    if len(lonely):
+        # their one entry is the diagonal (0): the sum of all the row's c_ij instead
+        values[indptr[lonely]] = g.sum_over_j(coefficients)[lonely]
+    return indptr, indices, values
+
+
+PC_SUPPORT = 1.8
+"""BoomerAMG is set up on the Laplacian (8) of the pairs closer than this many h (the
+quintic's inner two pieces: a 9-point stencil on a 2D lattice against 29 points, 27
+against ~120 in 3D) instead of on A itself; CG still iterates on A, to the same
+tolerance, so only the preconditioner changes.  The hierarchy of the sparser matrix
+costs a fraction to set up and to apply, and preconditions A nearly as well (README,
+performance).  The PETSc option ``-mpisph_pc_support S`` (or ``[solver.options]
+mpisph_pc_support = S``) sets it; S >= 3 (the kernel support) sets up on A.  Other
+preconditioners than hypre's always get A."""
+
+PC_SUPPORT_OPTION = "mpisph_pc_support"
 
 PC_REUSE_STEPS = 0
 """Steps that may reuse one preconditioner set-up after the step that built it (0, the
@@ -127,6 +165,7 @@ class PressureSolver:
                 inserted.append(name)
         try:
             self.reuse_steps = _reuse_steps(PETSc, db)
+            pc_support = _pc_support(PETSc, db)
             self.ksp = PETSc.KSP().create(comm=comm)
             self.ksp.setInitialGuessNonzero(True)   # previous pressure as the guess
             try:
@@ -143,9 +182,13 @@ class PressureSolver:
             for name in inserted:
                 db.delValue(name)
         self.pc_type = self.ksp.getPC().getType()
+        # in units of h; None: the preconditioner is set up on A
+        self.pc_support = (pc_support if self.pc_type == "hypre" and pc_support < SUPPORT
+                           else None)
         self.use_null_space = null_space
         self.null_space = PETSc.NullSpace().create(constant=True, comm=comm) if null_space else None
         self.matrix = None
+        self.preconditioner_matrix = None   # the matrix the PC is set up on, if not A
         self.rhs = None
         self.solution = None
         self.mallocs = 0
@@ -160,8 +203,12 @@ class PressureSolver:
 
     def set_matrix(self, indptr: np.ndarray, indices: np.ndarray, values: np.ndarray,
                    n_global: int, row_ids: np.ndarray | None = None,
-                   first_row: int | None = None) -> None:
+                   first_row: int | None = None,
+                   preconditioner: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
         """Replace the operator with the CSR rows of this rank (collective).
+
+        ``preconditioner``: CSR rows (same rows and columns) of the matrix the
+        preconditioner is set up on (``preconditioner_csr``), or None: A itself.
 
         ``first_row`` is the global number of this rank's first row (found by a
         prefix sum of the row counts when not given).  ``row_ids`` names the
@@ -173,7 +220,7 @@ class PressureSolver:
             if not self._prepared:
                 self.prepare(row_ids)
             self._prepared = False
-            self._set_matrix(indptr, indices, values, n_global, first_row)
+            self._set_matrix(indptr, indices, values, n_global, first_row, preconditioner)
 
     def prepare(self, row_ids: np.ndarray | None = None) -> None:
         """Collective, before the next matrix is assembled (``set_matrix`` calls it
@@ -202,36 +249,28 @@ class PressureSolver:
             self.ksp.reset()        # type and options are kept
             self.matrix.destroy()
             self.matrix = None
+        if self.preconditioner_matrix is not None:
+            self.preconditioner_matrix.destroy()
+            self.preconditioner_matrix = None
 
     def _set_matrix(self, indptr: np.ndarray, indices: np.ndarray, values: np.ndarray,
-                    n_global: int, first_row: int | None) -> None:
+                    n_global: int, first_row: int | None,
+                    preconditioner: tuple[np.ndarray, np.ndarray, np.ndarray] | None) -> None:
         PETSc = self.PETSc
         n_local = len(indptr) - 1
-        if self.matrix is not None:
-            self.matrix.destroy()
-        csr = (np.ascontiguousarray(indptr, dtype=PETSc.IntType),
-               np.ascontiguousarray(indices, dtype=PETSc.IntType),
-               np.ascontiguousarray(values, dtype=PETSc.ScalarType))
-        if self.comm.size > 1:
-            if first_row is None:
-                first_row = int(self.comm.exscan(n_local) or 0)
-            # PETSc's diagonal and off-diagonal blocks, split here in one compiled
-            # pass: PETSc keeps them as they are (MatCreateMPIAIJWithSplitArrays),
-            # where the unsplit rows go through MatSetValues row by row (2 ranks,
-            # 2.5e5 particles: assembly 0.26 s a step, more than on 1 rank)
-            d_ptr, d_col, d_val, o_ptr, o_col, o_val = _compiled.split_csr(
-                *csr, int(first_row), n_local)
-            csr = ((d_ptr, d_col, d_val), (o_ptr, o_col, o_val))
-        # sorted, merged int32 CSR (assemble_csr): PETSc keeps these arrays as
-        # its storage (the Mat holds the references), 13x faster on one rank
-        # than createAIJ's copy through MatSetValues and one copy of the matrix fewer
-        A = PETSc.Mat().createAIJWithArrays(
-            size=((n_local, n_global), (n_local, n_global)), csr=csr, comm=self.comm)
-        A.assemble()
+        for mat in (self.matrix, self.preconditioner_matrix):
+            if mat is not None:
+                mat.destroy()
+        self.preconditioner_matrix = None
+        if self.comm.size > 1 and first_row is None:
+            first_row = int(self.comm.exscan(n_local) or 0)
+        A = self._petsc_matrix(indptr, indices, values, n_global, first_row)
         self.mallocs = int(A.getInfo()["mallocs"])
         if self.null_space is not None:
             A.setNullSpace(self.null_space)
         self.matrix = A
+        if preconditioner is not None:
+            self.preconditioner_matrix = self._petsc_matrix(*preconditioner, n_global, first_row)
         resized = self.rhs is None or self.rhs.getLocalSize() != n_local
         if self.comm.allreduce(resized, op=_mpi_lor()):
             # migration changed some rank's row count: PETSc's PC cannot change
@@ -243,8 +282,33 @@ class PressureSolver:
                     vec.destroy()
             self.solution, self.rhs = A.createVecs()
             self.setups = self._since_setup = 0    # the reset dropped the set-up
-        self.ksp.setOperators(A)
+        P = self.preconditioner_matrix
+        self.ksp.setOperators(A, P if P is not None else A)
         self.ksp.getPC().setReusePreconditioner(self._reusing)
+
+    def _petsc_matrix(self, indptr: np.ndarray, indices: np.ndarray, values: np.ndarray,
+                      n_global: int, first_row: int | None):
+        """An assembled MPIAIJ matrix on this rank's CSR rows (collective)."""
+        PETSc = self.PETSc
+        n_local = len(indptr) - 1
+        csr = (np.ascontiguousarray(indptr, dtype=PETSc.IntType),
+               np.ascontiguousarray(indices, dtype=PETSc.IntType),
+               np.ascontiguousarray(values, dtype=PETSc.ScalarType))
+        if self.comm.size > 1:
+            # PETSc's diagonal and off-diagonal blocks, split here in one compiled
+            # pass: PETSc keeps them as they are (MatCreateMPIAIJWithSplitArrays),
+            # where the unsplit rows go through MatSetValues row by row (2 ranks,
+            # 2.5e5 particles: assembly 0.26 s a step, more than on 1 rank)
+            d_ptr, d_col, d_val, o_ptr, o_col, o_val = _compiled.split_csr(
+                *csr, int(first_row), n_local)
+            csr = ((d_ptr, d_col, d_val), (o_ptr, o_col, o_val))
+        # sorted, merged int32 CSR (assemble_csr): PETSc keeps these arrays as
+        # its storage (the Mat holds the references), 13x faster on one rank
+        # than createAIJ's copy through MatSetValues and one copy of the matrix fewer
+        mat = PETSc.Mat().createAIJWithArrays(
+            size=((n_local, n_global), (n_local, n_global)), csr=csr, comm=self.comm)
+        mat.assemble()
+        return mat
 
     def set_up_afresh_next(self) -> None:
         """Make the next step build its preconditioner afresh.  Called after every
@@ -297,10 +361,12 @@ class PressureSolver:
 
     def close(self) -> None:
         """Destroy the PETSc objects (collective)."""
-        for obj in (self.matrix, self.rhs, self.solution, self.null_space, self.ksp):
+        for obj in (self.matrix, self.preconditioner_matrix, self.rhs, self.solution,
+                    self.null_space, self.ksp):
             if obj is not None:
                 obj.destroy()
-        self.matrix = self.rhs = self.solution = self.null_space = self.ksp = None
+        self.matrix = self.preconditioner_matrix = None
+        self.rhs = self.solution = self.null_space = self.ksp = None
 
     def __enter__(self):
         return self
@@ -319,6 +385,18 @@ def _reuse_steps(PETSc, db) -> int:
     if steps < 0:
         raise CaseError(f"{message}, got {steps}")
     return steps
+
+
+def _pc_support(PETSc, db) -> float:
+    """The ``mpisph_pc_support`` option (default ``PC_SUPPORT``); CaseError if not > 0."""
+    message = f"the option {PC_SUPPORT_OPTION} must be a number > 0 (in units of h)"
+    try:
+        support = float(db.getReal(PC_SUPPORT_OPTION, PC_SUPPORT))
+    except PETSc.Error:
+        raise CaseError(message) from None
+    if not support > 0.0:
+        raise CaseError(f"{message}, got {support}")
+    return support
 
 
 def _mpi_land():

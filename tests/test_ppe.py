@@ -154,3 +154,111 @@ def test_negative_reuse_is_a_case_error(comm):
         PressureSolver(comm, PETSc, {**SOLVER, "mpisph_pc_reuse": -1}, null_space=True)
     # the case's options left PETSc's database with the error
     assert not PETSc.Options().hasName("mpisph_pc_reuse")
+
+
+def _csr_entries(indptr, indices, values, first_row):
+    """{(global row, column): value} of CSR rows."""
+    rows = first_row + np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
+    return dict(zip(zip(rows.tolist(), indices.tolist()), values.tolist()))
+
+
+@pytest.mark.mpi3
+def test_preconditioner_matrix_is_the_laplacian_of_the_near_pairs(comm):
+    """P: the entries of A's pairs closer than the cutoff (same values), rows summing
+    to zero, symmetric (gathered over ranks), as many rows as A; the compiled pass
+    (``CompactGeometry``) equals the numpy reference (``PairGeometry``)."""
+    from mpisph.kernel import SUPPORT
+    from mpisph.neighbours import find_pairs
+    from mpisph.ppe import PC_SUPPORT, preconditioner_csr
+    c = periodic_cloud(comm, 2, 24, perturb=0.2)
+    rho = 1.0 + 0.5 * np.sin(TWO_PI * c.x[:, 1])   # unequal weights: a real Laplacian
+    first_row = int(c.rows[0]) if c.n_owned else 0
+    cutoff = PC_SUPPORT * c.h
+    compact = ops.pair_geometry(find_pairs(c.x, c.n_owned, SUPPORT * c.h), c.x, c.h)
+    built = {}
+    for name, g in (("compact", compact), ("reference", c.geometry)):
+        coefficients = ops.pressure_laplacian_coefficients(g, c.volume, rho)
+        a = assemble_csr(g, coefficients, c.rows, first_row)
+        p = preconditioner_csr(g, coefficients, c.rows, first_row, cutoff)
+        assert len(p[0]) == len(a[0])
+        assert 0.2 * len(a[2]) < len(p[2]) < 0.6 * len(a[2])   # 1.8 h of a 3 h support
+        row_sums = np.add.reduceat(p[2], p[0][:-1])
+        assert np.abs(row_sums).max() < 1e-9 * np.abs(p[2]).max()
+        entries_a = _csr_entries(*a, first_row)
+        entries_p = _csr_entries(*p, first_row)
+        for (row, col), value in entries_p.items():
+            if row != col:
+                assert value == entries_a[(row, col)]
+        built[name] = entries_p
+    assert built["compact"].keys() == built["reference"].keys()
+    for key, value in built["compact"].items():
+        assert np.isclose(built["reference"][key], value, rtol=1e-12, atol=1e-12)
+    gathered = {}
+    for part in comm.allgather(built["compact"]):
+        gathered.update(part)
+    for (row, col), value in gathered.items():
+        assert np.isclose(gathered[(col, row)], value, rtol=1e-12)
+    assert SUPPORT > PC_SUPPORT
+
+
+def test_preconditioner_matrix_keeps_a_diagonal_for_a_particle_without_near_pairs(comm):
+    """A particle with no pair closer than the cutoff keeps its row, with A's diagonal."""
+    from mpisph.neighbours import find_pairs
+    from mpisph.ppe import preconditioner_csr
+    x = np.array([[0.0, 0.0], [2.5, 0.0], [0.0, 1.0]])   # particle 1 is 2.5 h from both
+    pairs = find_pairs(x, 3, 3.0)
+    g = ops.pair_geometry(pairs, x, 1.0)
+    volume, rho = np.ones(3), np.ones(3)
+    coefficients = ops.pressure_laplacian_coefficients(g, volume, rho)
+    rows = np.arange(3, dtype=np.int64)
+    a = assemble_csr(g, coefficients, rows, 0)
+    indptr, indices, values = preconditioner_csr(g, coefficients, rows, 0, 1.8)
+    assert indptr[2] - indptr[1] == 1 and indices[indptr[1]] == 1
+    assert values[indptr[1]] == pytest.approx(_csr_entries(*a, 0)[(1, 1)]) and values[indptr[1]] > 0
+    assert np.abs(np.add.reduceat(values, indptr[:-1])[[0, 2]]).max() < 1e-12
+
+
+@pytest.mark.mpi3
+@pytest.mark.parametrize("support", [1.8, 2.1])
+def test_preconditioner_support_keeps_the_solution(comm, support):
+    """BoomerAMG set up on the near pairs' Laplacian: CG still solves A to rtol, and the
+    answer is the one of the set-up on A itself, to solver tolerance, in nearly as many
+    iterations (a 0.2 dx disorder)."""
+    from mpisph.ppe import preconditioner_csr
+    from mpisph.parallel import global_sum
+    c = periodic_cloud(comm, 2, 48, perturb=0.2)
+    n = c.n_owned
+    rho = np.ones(len(c.x))
+    coefficients = ops.pressure_laplacian_coefficients(c.geometry, c.volume, rho)
+    first_row = int(c.rows[0]) if n else 0
+    csr = assemble_csr(c.geometry, coefficients, c.rows, first_row)
+    rhs = centred(comm, -manufactured(c.x[:n]))
+    answers, counts = [], []
+    for s in (support, 3.0):
+        with PressureSolver(comm, PETSc, {**SOLVER, "mpisph_pc_support": s},
+                            null_space=True) as solver:
+            assert (solver.pc_support is None) == (s >= 3.0)
+            p = (None if solver.pc_support is None else
+                 preconditioner_csr(c.geometry, coefficients, c.rows, first_row,
+                                    solver.pc_support * c.geometry.h))
+            solver.set_matrix(*csr, c.n_global, first_row=first_row, preconditioner=p)
+            assert (solver.preconditioner_matrix is None) == (p is None)
+            answer, iterations = solver.solve(rhs, np.zeros(n), step=1)
+            assert solver.preconditioner_matrix is None and solver.matrix is None   # released
+            answers.append(centred(comm, answer))
+            counts.append(iterations)
+    assert counts[0] <= counts[1] + 3, counts
+    difference = np.sqrt(global_sum(comm, np.sum((answers[0] - answers[1]) ** 2)))
+    assert difference <= 1e-7 * np.sqrt(global_sum(comm, np.sum(answers[1] ** 2)))
+
+
+def test_preconditioner_support_applies_to_hypre_alone_and_must_be_positive(comm):
+    from mpisph.errors import CaseError
+    from mpisph.ppe import PC_SUPPORT
+    with PressureSolver(comm, PETSc, SOLVER, null_space=True) as solver:
+        assert solver.pc_support == PC_SUPPORT
+    with PressureSolver(comm, PETSc, {**SOLVER, "pc_type": "jacobi"}, null_space=True) as solver:
+        assert solver.pc_support is None
+    with pytest.raises(CaseError, match="mpisph_pc_support"):
+        PressureSolver(comm, PETSc, {**SOLVER, "mpisph_pc_support": 0}, null_space=True)
+    assert not PETSc.Options().hasName("mpisph_pc_support")

@@ -13,6 +13,7 @@ from mpisph import operators as ops
 from mpisph.case import load_case, parse_case
 from mpisph.decomposition import Decomposition, global_rows
 from mpisph.domain import Box
+from mpisph.metrics import read_columns
 from mpisph.errors import CaseError
 from mpisph.kernel import SUPPORT
 from mpisph.metrics import poiseuille_velocity
@@ -250,8 +251,12 @@ def test_walls_give_the_same_run_on_1_2_and_3_ranks(tmp_path):
 @pytest.mark.serial
 def test_cavity_stops_at_the_steady_state(comm, mpi_tmp_path):
     """A coarse cavity (dx = 1/20) stops once the kinetic energy changes by less than
-    1e-2 per unit time over a window of 1, long before time.end (measured: t = 6.39);
-    centreline deviations from Ghia et al. measured 0.024 (u) and 0.022 (v)."""
+    1e-2 per unit time over a window of 1, long before time.end.  Its centreline
+    deviations from Ghia et al. are at the mercy of round-off: over seven runs that
+    differ only in the solver's round-off (rtol 1e-8/1e-10/1e-12, BoomerAMG set up on
+    A or on the 1.8 h / 2.1 h pairs) it stopped at t = 4.0-5.8, with max deviations
+    0.024-0.042 (u and v) and RMS deviations 0.013-0.026 (the later the stop, the
+    smaller).  The bounds sit above that spread."""
     case = load_case(os.path.join(REPO, "runs", "lid_driven_cavity.toml"),
                      ["particles.spacing=0.05", "time.steady_tolerance=1e-2", "output.every=0"])
     with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
@@ -259,7 +264,12 @@ def test_cavity_stops_at_the_steady_state(comm, mpi_tmp_path):
     m = summary["metrics"]
     assert m["steady"] and m["steady_relative_change"] < 1e-2
     assert 1.0 < summary["time"] < 20.0
-    assert m["cavity_max_u_deviation"] < 0.035 and m["cavity_max_v_deviation"] < 0.035
+    assert m["cavity_max_u_deviation"] < 0.05 and m["cavity_max_v_deviation"] < 0.05
+    reference = read_columns(os.path.join(REPO, "runs", "data", "ghia1982_re100.csv"))
+    for axis, along in (("u", "y"), ("v", "x")):
+        inner = np.isfinite(reference[along]) & (reference[along] > 0) & (reference[along] < 1)
+        deviation = np.asarray(m[f"cavity_centreline_{axis}"]) - reference[axis][inner]
+        assert np.sqrt(np.mean(deviation ** 2)) < 0.03, axis
 
 
 def test_a_particle_beyond_a_wall_stops_the_run(comm, mpi_tmp_path):
