@@ -73,3 +73,15 @@ def test_migration_keeps_particles_and_rebalances(comm, mpi_tmp_path):
         assert rebalances > 0
         # cuts fall between lattice planes: the bound holds up to one plane (25 particles)
         assert max(counts) / np.mean(counts) - 1 <= 0.02 + 25 / np.mean(counts)
+
+
+@pytest.mark.mpi3
+def test_global_max_norm_is_the_longest_row_over_all_ranks(comm):
+    from mpisph.parallel import global_max_norm
+    rng = np.random.default_rng(3)
+    every = rng.normal(size=(3 * 50, 3))
+    every[77] = [3.0, -4.0, 12.0]                       # norm 13, the longest
+    mine = every[comm.rank::comm.size]
+    assert global_max_norm(comm, mine) == pytest.approx(13.0, rel=1e-15)
+    assert global_max_norm(comm, mine[:, :2] * 0.0) == 0.0
+    assert global_max_norm(comm, np.zeros((0, 2))) == 0.0   # no rows anywhere
