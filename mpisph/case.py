@@ -497,7 +497,11 @@ SCHEMA: dict[str, Section] = {
             "null_space": Key("str", "constant null space of the pressure: auto = always, as "
                               "every face is periodic or a Neumann wall", default="auto",
                               choices=("auto", "constant", "none")),
-            "options": FreeTable("extra PETSc options, fed to PETSc's options database",
+            "options": FreeTable("extra PETSc options, fed to PETSc's options database; also "
+                                 "mpisph's own: mpisph_pc_support (BoomerAMG is set up on the "
+                                 "pairs closer than this many h, default 1.8; 3 or more: on the "
+                                 "matrix itself) and mpisph_pc_reuse (steps that may reuse a "
+                                 "set-up, default 0)",
                                  ("str", "int", "float", "bool"), _check_petsc_option_name,
                                  name_doc="letters, digits and '_' (no leading '-')"),
         }),

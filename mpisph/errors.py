@@ -10,6 +10,10 @@ class MpisphError(Exception):
     """Base class: an error with a one-line, user-facing message."""
 
     exit_code = 1
+    collective = True
+    """Raised on every rank alike (rank 0 prints it); False: on this rank alone, where
+    the others may be waiting inside a collective call (the command line prints it
+    for this rank and aborts the run: no hang)."""
 
 
 class CaseError(MpisphError):

@@ -200,6 +200,7 @@ class PressureSolver:
         self._last_iterations = 0
         self._setup_ids = None       # the row ids at the last set-up
         self._prepared = False       # prepare() ran for the coming matrix
+        self._broken = False         # an error inside PETSc: the KSP is unusable
 
     def set_matrix(self, indptr: np.ndarray, indices: np.ndarray, values: np.ndarray,
                    n_global: int, row_ids: np.ndarray | None = None,
@@ -321,11 +322,11 @@ class PressureSolver:
 
         A solve that fails with a reused preconditioner is repeated once after a
         fresh set-up (the iterations of both are reported)."""
-        reason, iterations = self._solve(rhs_local, guess_local)
+        reason, iterations = self._solve(rhs_local, guess_local, step)
         if reason < 0 and self._reusing:
             self._reusing = False
             self.ksp.getPC().setReusePreconditioner(False)
-            reason, more = self._solve(rhs_local, guess_local)
+            reason, more = self._solve(rhs_local, guess_local, step)
             iterations += more
         if self._reusing:
             self._since_setup += 1
@@ -346,25 +347,49 @@ class PressureSolver:
             self._release()
         return self.solution.array.copy(), iterations
 
-    def _solve(self, rhs_local: np.ndarray, guess_local: np.ndarray) -> tuple[int, int]:
-        with self.timers.phase("amg_setup"):
-            # the PC set-up (AMG hierarchy), timed apart from the solve; a no-op
-            # when the preconditioner is reused
-            self.ksp.setUp()
-        with self.timers.phase("ksp_solve"):
-            self.rhs.array[:] = rhs_local
-            if self.null_space is not None:
-                self.null_space.remove(self.rhs)   # make b consistent with the null space
-            self.solution.array[:] = guess_local
-            self.ksp.solve(self.rhs, self.solution)
+    def _solve(self, rhs_local: np.ndarray, guess_local: np.ndarray, step: int) -> tuple[int, int]:
+        stage = "preconditioner set-up"
+        try:
+            with self.timers.phase("amg_setup"):
+                # the PC set-up (AMG hierarchy), timed apart from the solve; a no-op
+                # when the preconditioner is reused
+                self.ksp.setUp()
+            stage = "solve"
+            with self.timers.phase("ksp_solve"):
+                self.rhs.array[:] = rhs_local
+                if self.null_space is not None:
+                    self.null_space.remove(self.rhs)   # make b consistent with the null space
+                self.solution.array[:] = guess_local
+                self.ksp.solve(self.rhs, self.solution)
+        except self.PETSc.Error as exc:
+            # an error inside PETSc or hypre (a blown-up run's matrix made hypre fail:
+            # error 76, two-phase own-density case); the KSP is unusable from here on
+            self._broken = True
+            error = SolverError(
+                f"pressure solve failed at step {step}: PETSc error {exc.ierr} in the "
+                f"{stage} (KSP {self.ksp.getType()}, PC {self.pc_type}); the particle "
+                f"field has most likely blown up (a smaller time step?)")
+            # on several ranks the others may be waiting inside hypre for this one
+            # (measured: a two-phase blow-up failed the set-up on one rank of two)
+            error.collective = self.comm.size == 1
+            if not error.collective:
+                error.args = (f"{error}; no failure snapshot (the other ranks may be inside "
+                              f"the solve): the run is aborted, what it wrote is kept",)
+            raise error from None
         return self.ksp.getConvergedReason(), self.ksp.getIterationNumber()
 
     def close(self) -> None:
-        """Destroy the PETSc objects (collective)."""
+        """Destroy the PETSc objects (collective).  After an error inside PETSc the
+        objects may fail to destroy (hypre's, error 12): they are then left to the
+        process's end rather than hide the error that stopped the run."""
         for obj in (self.matrix, self.preconditioner_matrix, self.rhs, self.solution,
                     self.null_space, self.ksp):
             if obj is not None:
-                obj.destroy()
+                try:
+                    obj.destroy()
+                except self.PETSc.Error:
+                    if not self._broken:
+                        raise
         self.matrix = self.preconditioner_matrix = None
         self.rhs = self.solution = self.null_space = self.ksp = None
 

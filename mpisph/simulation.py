@@ -22,7 +22,7 @@ from . import io
 from . import metrics
 from .decomposition import Decomposition, global_rows
 from .case import DT_FLOOR_FRACTION
-from .errors import CaseError, SolverError
+from .errors import CaseError, MpisphError, SolverError
 from .integrator import Neighbourhood, prescribed_step, projection_step, warm_up_kernels
 from .kernel import SUPPORT
 from .parallel import first_failure, global_count, global_max_norm, global_min, global_sum
@@ -585,6 +585,8 @@ class Simulation:
                 self.time = self.step * dt if n_fixed is not None else self.time + dt
                 self.check_finite()
             except SolverError as err:   # collective: every rank is here
+                if not err.collective:   # this rank alone: no collective snapshot
+                    raise
                 raise SolverError(f"{err}; {self.write_failure_snapshot(failing_step)}") from None
             self.warn_ksp_growth(report.ksp_iterations)
             self.track_min_distance(report, failing_step)
@@ -844,7 +846,12 @@ class Simulation:
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, exc_type, exc, tb):
+        if exc is not None and not (isinstance(exc, MpisphError) and exc.collective):
+            # this rank alone failed (the run is about to be aborted): destroying the
+            # PETSc objects is collective and could wait for the others for ever
+            self.diagnostics.close()
+            return
         self.close()
 
 
