@@ -445,6 +445,62 @@ INSERTION_SORT_LIMIT = 48
 ~120) go through argsort, O(k log k) instead of O(k^2)."""
 
 
+@njit(cache=True, inline="always")
+def _assembled_row(row_start, j, coefficients, row_of, first_row, i, row_cols, row_vals,
+                   indices, values, count):
+    """Row i of A = -L into ``indices``/``values`` from ``count`` on: columns sorted,
+    repeats summed, the diagonal sum_j c_ij added; returns the new count."""
+    begin, end = row_start[i], row_start[i + 1]
+    m = end - begin + 1
+    # the row's entries: the diagonal (its sum added below), then -c_ij per pair
+    row_cols[0] = first_row + i
+    row_vals[0] = 0.0
+    diagonal = 0.0
+    for p in range(begin, end):
+        row_cols[p - begin + 1] = row_of[j[p]]
+        row_vals[p - begin + 1] = -coefficients[p]
+        diagonal += coefficients[p]
+    start = count
+    if m <= INSERTION_SORT_LIMIT:
+        for e in range(m):
+            c = row_cols[e]
+            pos = count
+            while pos > start and indices[pos - 1] > c:
+                pos -= 1
+            if pos > start and indices[pos - 1] == c:
+                values[pos - 1] += row_vals[e]
+                continue
+            for s in range(count, pos, -1):
+                indices[s] = indices[s - 1]
+                values[s] = values[s - 1]
+            indices[pos] = c
+            values[pos] = row_vals[e]
+            count += 1
+    else:
+        order = np.argsort(row_cols[:m])
+        for e in range(m):
+            c = row_cols[order[e]]
+            if count > start and indices[count - 1] == c:
+                values[count - 1] += row_vals[order[e]]
+            else:
+                indices[count] = c
+                values[count] = row_vals[order[e]]
+                count += 1
+    for s in range(start, count):
+        if indices[s] == first_row + i:
+            values[s] += diagonal
+            break
+    return count
+
+
+@njit(cache=True, inline="always")
+def _longest_row(row_start):
+    longest = 0
+    for i in range(len(row_start) - 1):
+        longest = max(longest, row_start[i + 1] - row_start[i] + 1)
+    return longest
+
+
 @njit(cache=True)
 def assemble_csr(row_start, j, coefficients, row_of, first_row):
     """CSR of A = -L (``ppe.assemble_csr``): columns sorted per row, repeats summed."""
@@ -452,55 +508,55 @@ def assemble_csr(row_start, j, coefficients, row_of, first_row):
     indptr = np.zeros(n_owned + 1, dtype=np.int32)
     indices = np.empty(len(j) + n_owned, dtype=np.int32)
     values = np.empty(len(j) + n_owned)
-    longest = 0
-    for i in range(n_owned):
-        longest = max(longest, row_start[i + 1] - row_start[i] + 1)
+    longest = _longest_row(row_start)
     row_cols = np.empty(longest, dtype=np.int64)
     row_vals = np.empty(longest)
     count = 0
     for i in range(n_owned):
-        begin, end = row_start[i], row_start[i + 1]
-        m = end - begin + 1
-        # the row's entries: the diagonal (its sum added below), then -c_ij per pair
-        row_cols[0] = first_row + i
-        row_vals[0] = 0.0
-        diagonal = 0.0
-        for p in range(begin, end):
-            row_cols[p - begin + 1] = row_of[j[p]]
-            row_vals[p - begin + 1] = -coefficients[p]
-            diagonal += coefficients[p]
-        start = count
-        if m <= INSERTION_SORT_LIMIT:
-            for e in range(m):
-                c = row_cols[e]
-                pos = count
-                while pos > start and indices[pos - 1] > c:
-                    pos -= 1
-                if pos > start and indices[pos - 1] == c:
-                    values[pos - 1] += row_vals[e]
-                    continue
-                for s in range(count, pos, -1):
-                    indices[s] = indices[s - 1]
-                    values[s] = values[s - 1]
-                indices[pos] = c
-                values[pos] = row_vals[e]
-                count += 1
-        else:
-            order = np.argsort(row_cols[:m])
-            for e in range(m):
-                c = row_cols[order[e]]
-                if count > start and indices[count - 1] == c:
-                    values[count - 1] += row_vals[order[e]]
-                else:
-                    indices[count] = c
-                    values[count] = row_vals[order[e]]
-                    count += 1
-        for s in range(start, count):
-            if indices[s] == first_row + i:
-                values[s] += diagonal
-                break
+        count = _assembled_row(row_start, j, coefficients, row_of, first_row, i, row_cols,
+                               row_vals, indices, values, count)
         indptr[i + 1] = count
     return indptr, indices[:count], values[:count]
+
+
+@njit(cache=True)
+def assemble_split_csr(row_start, j, coefficients, row_of, first_row, n_columns_owned):
+    """``assemble_csr`` straight into PETSc's MPIAIJ blocks (``split_csr`` of its
+    result, without the second pass over the whole matrix): each row is assembled
+    into a scratch row and dealt out while it is in cache."""
+    n_owned = len(row_start) - 1
+    capacity = len(j) + n_owned
+    last = first_row + n_columns_owned
+    d_ptr = np.zeros(n_owned + 1, dtype=np.int32)
+    d_col = np.empty(capacity, dtype=np.int32)
+    d_val = np.empty(capacity)
+    o_ptr = np.zeros(n_owned + 1, dtype=np.int32)
+    o_col = np.empty(capacity, dtype=np.int32)
+    o_val = np.empty(capacity)
+    longest = _longest_row(row_start)
+    row_cols = np.empty(longest, dtype=np.int64)
+    row_vals = np.empty(longest)
+    sorted_cols = np.empty(longest, dtype=np.int32)
+    sorted_vals = np.empty(longest)
+    d = 0
+    o = 0
+    for i in range(n_owned):
+        m = _assembled_row(row_start, j, coefficients, row_of, first_row, i, row_cols,
+                           row_vals, sorted_cols, sorted_vals, 0)
+        for e in range(m):
+            c = sorted_cols[e]
+            if first_row <= c < last:
+                d_col[d] = c - first_row
+                d_val[d] = sorted_vals[e]
+                d += 1
+            else:
+                o_col[o] = c
+                o_val[o] = sorted_vals[e]
+                o += 1
+        d_ptr[i + 1] = d
+        o_ptr[i + 1] = o
+    # views: the unwritten tails of fresh allocations are never resident (pair_geometry)
+    return d_ptr, d_col[:d], d_val[:d], o_ptr, o_col[:o], o_val[:o]
 
 
 @njit(cache=True)

@@ -156,6 +156,7 @@ def warm_up_kernels(dim: int) -> None:
     ops.viscous_acceleration(g, ones, ones, ones, v)
     coefficients = ops.pressure_laplacian_coefficients(g, ones, ones)
     csr = assemble_csr(g, coefficients, rows, 0)
+    assemble_csr(g, coefficients, rows, 0, n)
     preconditioner_csr(g, coefficients, rows, 0, 1.8 * h)
     _compiled.split_csr(*csr, 0, n)
     ops.divergence(g, ones, v)
@@ -259,21 +260,23 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     with timers.phase("operators"):
         coefficients = ops.pressure_laplacian_coefficients(g, volume, rho)
     first_row = int(row[0]) if n else 0
+    # on several ranks the rows come split into PETSc's blocks, in the assembly's pass
+    split = n if nb.comm.size > 1 else None
     with timers.phase("matrix_assembly"):
-        indptr, indices, values = assemble_csr(g, coefficients, row, first_row)
+        csr = assemble_csr(g, coefficients, row, first_row, split)
         preconditioner = (None if solver.pc_support is None else
                           preconditioner_csr(g, coefficients, row, first_row,
-                                             solver.pc_support * nb.h))
+                                             solver.pc_support * nb.h, split))
     # the particle ids name the rows (prepare above): the AMG set-up is reused only
     # for the same rows
-    solver.set_matrix(indptr, indices, values, n_global=nb.n_global, row_ids=ids,
+    solver.set_matrix(csr, n_global=nb.n_global, row_ids=ids,
                       first_row=first_row,   # no rows, no entries: 0 is as good as any
                       preconditioner=preconditioner)
     with timers.phase("operators"):
         # a ghost's pressure is its partner's unknown plus the hydrostatic offset,
         # which moves to the right-hand side: b_i += sum_j c_ij offset_j
         ghost_rhs = g.sum_over_j(coefficients * offset[g.j]) if np.any(offset) else 0.0
-    del coefficients, indptr, indices, values, preconditioner   # the matrices hold them
+    del coefficients, csr, preconditioner   # the matrices hold them
     with timers.phase("operators"):
         gc = ops.corrected_gradients(g, volume) if gradient_correction else g
         div_v_star = ops.divergence(gc, volume, _with_halo_predicted(nb, v_star, body_force, dt))

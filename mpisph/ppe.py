@@ -17,6 +17,8 @@ tolerance.
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from .errors import CaseError, SolverError
@@ -26,19 +28,50 @@ from .operators import CompactGeometry, PairGeometry
 from .timing import Timers
 
 
+class SplitCSR(NamedTuple):
+    """CSR rows split into PETSc's MPIAIJ blocks: ``diagonal`` (the columns of this
+    rank's rows, numbered from its first row) and ``off_diagonal`` (global columns),
+    each (indptr, indices, values)."""
+
+    diagonal: tuple[np.ndarray, np.ndarray, np.ndarray]
+    off_diagonal: tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
 def assemble_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
-                 first_row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 first_row: int, n_owned_columns: int | None = None):
     """CSR rows of A = -L (L the Laplacian of eq. 8) for the owned particles.
 
     (A p)_i = sum_j c_ij (p_i - p_j): diagonal sum_j c_ij, off-diagonal -c_ij at
     column ``row_of[j]``.  Entries falling on the same column (a periodic image
     of a neighbour, or of i itself in a tiny box) are summed.  Columns are
     sorted within each row, as PETSc's sequential AIJ requires.  Compiled for a
-    ``CompactGeometry`` (one pass, an insertion sort per row).
+    ``CompactGeometry`` (one pass, an insertion sort per row).  With
+    ``n_owned_columns`` (this rank's row count, on several ranks) the rows come
+    split (``SplitCSR``), in the same pass for a ``CompactGeometry``.
     """
     if isinstance(g, CompactGeometry):
-        return _compiled.assemble_csr(g.row_start, g.j, np.ascontiguousarray(coefficients),
-                                      np.ascontiguousarray(row_of, dtype=np.int64), int(first_row))
+        args = (g.row_start, g.j, np.ascontiguousarray(coefficients),
+                np.ascontiguousarray(row_of, dtype=np.int64), int(first_row))
+        if n_owned_columns is None:
+            return _compiled.assemble_csr(*args)
+        d_ptr, d_col, d_val, o_ptr, o_col, o_val = _compiled.assemble_split_csr(
+            *args, int(n_owned_columns))
+        return SplitCSR((d_ptr, d_col, d_val), (o_ptr, o_col, o_val))
+    csr = _numpy_csr(g, coefficients, row_of, first_row)
+    return csr if n_owned_columns is None else split(csr, first_row, n_owned_columns)
+
+
+def split(csr: tuple[np.ndarray, np.ndarray, np.ndarray], first_row: int,
+          n_owned_columns: int) -> SplitCSR:
+    """Sorted CSR rows split into PETSc's MPIAIJ blocks (one compiled pass)."""
+    d_ptr, d_col, d_val, o_ptr, o_col, o_val = _compiled.split_csr(
+        *csr, int(first_row), int(n_owned_columns))
+    return SplitCSR((d_ptr, d_col, d_val), (o_ptr, o_col, o_val))
+
+
+def _numpy_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
+               first_row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``assemble_csr`` in numpy (the reference of the compiled pass)."""
     n = g.n_owned
     owned_rows = np.arange(n, dtype=np.int64)
     rows = np.concatenate((g.i, owned_rows))
@@ -67,28 +100,31 @@ def assemble_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
 
 
 def preconditioner_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
-                       first_row: int, cutoff: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       first_row: int, cutoff: float, n_owned_columns: int | None = None):
     """CSR rows of the matrix BoomerAMG is set up on: ``assemble_csr`` of the pairs
     closer than ``cutoff`` alone, the Laplacian (8) of a shorter-range stencil
     (rows still sum to zero; symmetric, as r_ij < cutoff is).  A particle with no
     pair that close keeps a diagonal row, of the sum over all its pairs, so the
-    matrix stays nonsingular and symmetric.  See ``PC_SUPPORT``."""
+    matrix stays nonsingular and symmetric.  Split like ``assemble_csr`` with
+    ``n_owned_columns``.  See ``PC_SUPPORT``."""
     if isinstance(g, CompactGeometry):
         row_start, j, c = _compiled.pairs_within(g.x, g.row_start, g.j,
                                                  np.ascontiguousarray(coefficients), float(cutoff))
-        indptr, indices, values = _compiled.assemble_csr(
-            row_start, j, c, np.ascontiguousarray(row_of, dtype=np.int64), int(first_row))
+        near = CompactGeometry(g.x, row_start, j, np.zeros(0), g.h)
+        csr = assemble_csr(near, c, row_of, first_row, n_owned_columns)
         lonely = np.flatnonzero(np.diff(row_start) == 0)
     else:
         near = g.r < cutoff
         sub = PairGeometry(g.i[near], g.j[near], g.dx[near], g.r[near], g.grad_w[near],
                            g.n_owned, g.h, g.dim)
-        indptr, indices, values = assemble_csr(sub, coefficients[near], row_of, first_row)
+        csr = assemble_csr(sub, coefficients[near], row_of, first_row, n_owned_columns)
         lonely = np.flatnonzero(np.bincount(sub.i, minlength=g.n_owned) == 0)
     if len(lonely):
-        # their one entry is the diagonal (0): the sum of all the row's c_ij instead
+        # their one entry is the diagonal (0, in the diagonal block when split): the
+        # sum of all the row's c_ij instead
+        indptr, _, values = csr.diagonal if isinstance(csr, SplitCSR) else csr
         values[indptr[lonely]] = g.sum_over_j(coefficients)[lonely]
-    return indptr, indices, values
+    return csr
 
 
 PC_SUPPORT = 1.8
@@ -202,13 +238,12 @@ class PressureSolver:
         self._prepared = False       # prepare() ran for the coming matrix
         self._broken = False         # an error inside PETSc: the KSP is unusable
 
-    def set_matrix(self, indptr: np.ndarray, indices: np.ndarray, values: np.ndarray,
-                   n_global: int, row_ids: np.ndarray | None = None,
-                   first_row: int | None = None,
-                   preconditioner: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
-        """Replace the operator with the CSR rows of this rank (collective).
+    def set_matrix(self, csr, n_global: int, row_ids: np.ndarray | None = None,
+                   first_row: int | None = None, preconditioner=None) -> None:
+        """Replace the operator with the CSR rows of this rank (collective): ``csr`` is
+        (indptr, indices, values) of sorted rows, or already a ``SplitCSR``.
 
-        ``preconditioner``: CSR rows (same rows and columns) of the matrix the
+        ``preconditioner``: the rows, in either form, of the matrix the
         preconditioner is set up on (``preconditioner_csr``), or None: A itself.
 
         ``first_row`` is the global number of this rank's first row (found by a
@@ -221,7 +256,7 @@ class PressureSolver:
             if not self._prepared:
                 self.prepare(row_ids)
             self._prepared = False
-            self._set_matrix(indptr, indices, values, n_global, first_row, preconditioner)
+            self._set_matrix(csr, n_global, first_row, preconditioner)
 
     def prepare(self, row_ids: np.ndarray | None = None) -> None:
         """Collective, before the next matrix is assembled (``set_matrix`` calls it
@@ -254,24 +289,22 @@ class PressureSolver:
             self.preconditioner_matrix.destroy()
             self.preconditioner_matrix = None
 
-    def _set_matrix(self, indptr: np.ndarray, indices: np.ndarray, values: np.ndarray,
-                    n_global: int, first_row: int | None,
-                    preconditioner: tuple[np.ndarray, np.ndarray, np.ndarray] | None) -> None:
+    def _set_matrix(self, csr, n_global: int, first_row: int | None, preconditioner) -> None:
         PETSc = self.PETSc
-        n_local = len(indptr) - 1
+        n_local = len((csr.diagonal if isinstance(csr, SplitCSR) else csr)[0]) - 1
         for mat in (self.matrix, self.preconditioner_matrix):
             if mat is not None:
                 mat.destroy()
         self.preconditioner_matrix = None
         if self.comm.size > 1 and first_row is None:
             first_row = int(self.comm.exscan(n_local) or 0)
-        A = self._petsc_matrix(indptr, indices, values, n_global, first_row)
+        A = self._petsc_matrix(csr, n_global, first_row)
         self.mallocs = int(A.getInfo()["mallocs"])
         if self.null_space is not None:
             A.setNullSpace(self.null_space)
         self.matrix = A
         if preconditioner is not None:
-            self.preconditioner_matrix = self._petsc_matrix(*preconditioner, n_global, first_row)
+            self.preconditioner_matrix = self._petsc_matrix(preconditioner, n_global, first_row)
         resized = self.rhs is None or self.rhs.getLocalSize() != n_local
         if self.comm.allreduce(resized, op=_mpi_lor()):
             # migration changed some rank's row count: PETSc's PC cannot change
@@ -287,22 +320,30 @@ class PressureSolver:
         self.ksp.setOperators(A, P if P is not None else A)
         self.ksp.getPC().setReusePreconditioner(self._reusing)
 
-    def _petsc_matrix(self, indptr: np.ndarray, indices: np.ndarray, values: np.ndarray,
-                      n_global: int, first_row: int | None):
-        """An assembled MPIAIJ matrix on this rank's CSR rows (collective)."""
+    def _petsc_matrix(self, csr, n_global: int, first_row: int | None):
+        """An assembled MPIAIJ matrix on this rank's rows (collective)."""
         PETSc = self.PETSc
-        n_local = len(indptr) - 1
-        csr = (np.ascontiguousarray(indptr, dtype=PETSc.IntType),
-               np.ascontiguousarray(indices, dtype=PETSc.IntType),
-               np.ascontiguousarray(values, dtype=PETSc.ScalarType))
-        if self.comm.size > 1:
-            # PETSc's diagonal and off-diagonal blocks, split here in one compiled
-            # pass: PETSc keeps them as they are (MatCreateMPIAIJWithSplitArrays),
-            # where the unsplit rows go through MatSetValues row by row (2 ranks,
-            # 2.5e5 particles: assembly 0.26 s a step, more than on 1 rank)
-            d_ptr, d_col, d_val, o_ptr, o_col, o_val = _compiled.split_csr(
-                *csr, int(first_row), n_local)
-            csr = ((d_ptr, d_col, d_val), (o_ptr, o_col, o_val))
+
+        def petsc_arrays(block):
+            indptr, indices, values = block
+            return (np.ascontiguousarray(indptr, dtype=PETSc.IntType),
+                    np.ascontiguousarray(indices, dtype=PETSc.IntType),
+                    np.ascontiguousarray(values, dtype=PETSc.ScalarType))
+
+        if self.comm.size > 1 and not isinstance(csr, SplitCSR):
+            # PETSc's diagonal and off-diagonal blocks: PETSc keeps them as they are
+            # (MatCreateMPIAIJWithSplitArrays), where the unsplit rows go through
+            # MatSetValues row by row (2 ranks, 2.5e5 particles: assembly 0.26 s a
+            # step, more than on 1 rank); assemble_csr splits in its own pass
+            csr = split(csr, first_row, len(csr[0]) - 1)
+        if isinstance(csr, SplitCSR):
+            if self.comm.size == 1:
+                raise ValueError("split rows on one rank: pass the unsplit CSR")
+            n_local = len(csr.diagonal[0]) - 1
+            csr = (petsc_arrays(csr.diagonal), petsc_arrays(csr.off_diagonal))
+        else:
+            n_local = len(csr[0]) - 1
+            csr = petsc_arrays(csr)
         # sorted, merged int32 CSR (assemble_csr): PETSc keeps these arrays as
         # its storage (the Mat holds the references), 13x faster on one rank
         # than createAIJ's copy through MatSetValues and one copy of the matrix fewer

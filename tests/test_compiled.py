@@ -161,3 +161,23 @@ def test_split_rows_recombine_into_the_rows():
         row = slice(indptr[i], indptr[i + 1])
         assert np.array_equal(cols[order], indices[row])
         assert np.array_equal(vals[order], values[row])
+
+
+def test_assembly_split_in_its_own_pass_equals_the_split_of_the_rows():
+    """assemble_csr(..., n_owned_columns): the MPIAIJ blocks in the assembly's pass are
+    exactly split_csr of the unsplit rows, for A and for the preconditioner's matrix."""
+    from mpisph.ppe import SplitCSR, preconditioner_csr, split
+    g_np, g, _, _, f = cloud(2, seed=11)
+    volume = f["mass"] / f["rho"]
+    coefficients = ops.pressure_laplacian_coefficients(g, volume, f["rho"])
+    first_row, owned = 7, g.n_owned
+    rows = f["rows"] + first_row
+    for build in (lambda *a: assemble_csr(g, coefficients, rows, first_row, *a),
+                  lambda *a: preconditioner_csr(g, coefficients, rows, first_row, 1.8 * g.h, *a)):
+        fused = build(owned)
+        assert isinstance(fused, SplitCSR)
+        reference = split(build(), first_row, owned)
+        assert len(fused.off_diagonal[1]) > 0
+        for a, b in zip(fused.diagonal + fused.off_diagonal,
+                        reference.diagonal + reference.off_diagonal):
+            assert a.dtype == b.dtype and np.array_equal(a, b)

@@ -20,7 +20,7 @@ def solve_periodic(comm, n, rhs_of, rho_value=1.0):
     first_row = int(c.rows[0]) if c.n_owned else 0
     indptr, indices, values = assemble_csr(c.geometry, coefficients, c.rows, first_row)
     with PressureSolver(comm, PETSc, SOLVER, null_space=True) as solver:
-        solver.set_matrix(indptr, indices, values, c.n_global)
+        solver.set_matrix((indptr, indices, values), c.n_global)
         mallocs = solver.mallocs
         # A = -L: solve A p = -f for L p = f
         p, iterations = solver.solve(-rhs_of(c, rho), np.zeros(c.n_owned), step=0)
@@ -47,7 +47,7 @@ def test_matrix_rows_sum_to_zero_and_no_mallocs(comm):
     for a, b in zip(indptr[:-1], indptr[1:]):
         assert np.all(np.diff(indices[a:b]) > 0)          # sorted, no duplicates
     with PressureSolver(comm, PETSc, SOLVER, null_space=True) as solver:
-        solver.set_matrix(indptr, indices, values, c.n_global)
+        solver.set_matrix((indptr, indices, values), c.n_global)
         assert solver.mallocs == 0
         # the matrix applied to p equals -L p from the operator
         p = manufactured(c.x)
@@ -104,7 +104,7 @@ def test_non_convergence_is_an_error(comm):
     indptr, indices, values = assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
     options = {"ksp_type": "cg", "pc_type": "none", "ksp_rtol": 1e-12, "ksp_max_it": 3}
     with PressureSolver(comm, PETSc, options, null_space=True) as solver:
-        solver.set_matrix(indptr, indices, values, c.n_global)
+        solver.set_matrix((indptr, indices, values), c.n_global)
         with pytest.raises(SolverError, match="step 7: KSP cg DIVERGED_MAX_IT .* after 3 iterations"):
             # a rough right-hand side (a single Fourier mode would converge at once)
             rough = np.sin(37.0 * c.x[:c.n_owned, 0] ** 2 + 11.0 * c.x[:c.n_owned, 1])
@@ -128,12 +128,12 @@ def test_preconditioner_reuse_keeps_the_solution(comm, reuse):
             rho = 1.0 + amplitude * np.sin(TWO_PI * c.x[:, 0])
             coefficients = ops.pressure_laplacian_coefficients(c.geometry, c.volume, rho)
             csr = assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
-            solver.set_matrix(*csr, c.n_global, row_ids=c.ids[:n])
+            solver.set_matrix(csr, c.n_global, row_ids=c.ids[:n])
             p, _ = solver.solve(rhs, np.zeros(n), step=1)
             # the residual of the current matrix, not of the one the set-up saw (a
             # solver without reuse drops its matrix after the solve: a second one holds it)
             assert (solver.matrix is None) == (reuse == 0)
-            checker.set_matrix(*csr, c.n_global)
+            checker.set_matrix(csr, c.n_global)
             r = checker.matrix.createVecLeft()
             checker.matrix.mult(solver.solution, r)
             from mpisph.parallel import global_sum
@@ -143,7 +143,7 @@ def test_preconditioner_reuse_keeps_the_solution(comm, reuse):
             assert residual <= 1e-9 * np.sqrt(global_sum(comm, np.sum(rhs ** 2)))
         assert solver.setups == (1 if reuse else 3)
         # other rows (a migration): a fresh set-up whatever the option
-        solver.set_matrix(*csr, c.n_global, row_ids=c.ids[:n][::-1].copy())
+        solver.set_matrix(csr, c.n_global, row_ids=c.ids[:n][::-1].copy())
         solver.solve(rhs, np.zeros(n), step=2)
         assert solver.setups == (2 if reuse else 4)
 
@@ -241,7 +241,7 @@ def test_preconditioner_support_keeps_the_solution(comm, support):
             p = (None if solver.pc_support is None else
                  preconditioner_csr(c.geometry, coefficients, c.rows, first_row,
                                     solver.pc_support * c.geometry.h))
-            solver.set_matrix(*csr, c.n_global, first_row=first_row, preconditioner=p)
+            solver.set_matrix(csr, c.n_global, first_row=first_row, preconditioner=p)
             assert (solver.preconditioner_matrix is None) == (p is None)
             answer, iterations = solver.solve(rhs, np.zeros(n), step=1)
             assert solver.preconditioner_matrix is None and solver.matrix is None   # released
@@ -286,7 +286,7 @@ def test_an_error_inside_petsc_is_a_solver_error_naming_the_stage(comm):
     coefficients = ops.pressure_laplacian_coefficients(c.geometry, c.volume, np.ones(len(c.x)))
     csr = assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
     with PressureSolver(comm, PETSc, SOLVER, null_space=True) as solver:
-        solver.set_matrix(*csr, c.n_global)
+        solver.set_matrix(csr, c.n_global)
         real = solver.ksp
         solver.ksp = _FailingSetUp(real)
         try:
