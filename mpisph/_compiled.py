@@ -182,23 +182,22 @@ def find_pairs(x, n_owned, radius, reach, origin):
 
 
 @njit(cache=True)
-def pair_geometry(x, row_start, j, cutoff, h, a):
+def pair_geometry(x, row_start, j, cutoff, h, a, out_start, out_j, factor):
     """The pairs with r < cutoff (the kernel support), same order, and their
     kernel factor F = (dW/dr) / r (grad_i W_ij = F x_ij): (row_start, j, F).
-    One pass into arrays of the search's length, returned as views of their
-    first ``count`` entries: a quarter faster than counting first (the pass is
-    bound by reading x_j), and, as the unwritten tail of a fresh allocation is
-    never touched, no more resident memory than arrays of their size (copying
-    them to their size made the step's peak, 2D, 10^6 particles: +0.2 kB a
-    particle)."""
+    One pass into ``out_start`` (>= n_owned + 1 int64), ``out_j`` (int32) and
+    ``factor`` (>= len(j) each, fresh or reused: ``scratch``), returned as views
+    of their first ``count`` entries: a quarter faster than counting first (the
+    pass is bound by reading x_j), and, as the unwritten tail of a fresh
+    allocation is never touched, no more resident memory than arrays of their
+    size (copying them to their size made the step's peak, 2D, 10^6 particles:
+    +0.2 kB a particle)."""
     n_owned = len(row_start) - 1
     three = x.shape[1] == 3
     inv_h = 1.0 / h
     below = cutoff * cutoff * (1.0 - 1e-12)
     above = cutoff * cutoff * (1.0 + 1e-12)
-    out_start = np.zeros(n_owned + 1, dtype=np.int64)
-    out_j = np.empty(len(j), dtype=np.int32)
-    factor = np.empty(len(j))
+    out_start[0] = 0
     count = 0
     for i in range(n_owned):
         for p in range(row_start[i], row_start[i + 1]):
@@ -210,7 +209,7 @@ def pair_geometry(x, row_start, j, cutoff, h, a):
             factor[count] = _dwdr_over_r(r, inv_h, a)
             count += (r2 < below) | ((r2 < above) & (r < cutoff))
         out_start[i + 1] = count
-    return out_start, out_j[:count], factor[:count]
+    return out_start[:n_owned + 1], out_j[:count], factor[:count]
 
 
 # -- operators (eqs. 6-8), each one pass over the pairs -----------------------------
@@ -502,12 +501,12 @@ def _longest_row(row_start):
 
 
 @njit(cache=True)
-def assemble_csr(row_start, j, coefficients, row_of, first_row):
-    """CSR of A = -L (``ppe.assemble_csr``): columns sorted per row, repeats summed."""
+def assemble_csr(row_start, j, coefficients, row_of, first_row, indptr, indices, values):
+    """CSR of A = -L (``ppe.assemble_csr``): columns sorted per row, repeats summed.
+    Written into ``indptr`` (>= n_owned + 1 int32), ``indices`` (int32) and
+    ``values`` (>= len(j) + n_owned each); returns views of the filled parts."""
     n_owned = len(row_start) - 1
-    indptr = np.zeros(n_owned + 1, dtype=np.int32)
-    indices = np.empty(len(j) + n_owned, dtype=np.int32)
-    values = np.empty(len(j) + n_owned)
+    indptr[0] = 0
     longest = _longest_row(row_start)
     row_cols = np.empty(longest, dtype=np.int64)
     row_vals = np.empty(longest)
@@ -516,23 +515,21 @@ def assemble_csr(row_start, j, coefficients, row_of, first_row):
         count = _assembled_row(row_start, j, coefficients, row_of, first_row, i, row_cols,
                                row_vals, indices, values, count)
         indptr[i + 1] = count
-    return indptr, indices[:count], values[:count]
+    return indptr[:n_owned + 1], indices[:count], values[:count]
 
 
 @njit(cache=True)
-def assemble_split_csr(row_start, j, coefficients, row_of, first_row, n_columns_owned):
+def assemble_split_csr(row_start, j, coefficients, row_of, first_row, n_columns_owned,
+                       d_ptr, d_col, d_val, o_ptr, o_col, o_val):
     """``assemble_csr`` straight into PETSc's MPIAIJ blocks (``split_csr`` of its
     result, without the second pass over the whole matrix): each row is assembled
-    into a scratch row and dealt out while it is in cache."""
+    into a scratch row and dealt out while it is in cache.  Written into the
+    blocks' arrays (pointers >= n_owned + 1, the others >= len(j) + n_owned each;
+    views of the filled parts returned)."""
     n_owned = len(row_start) - 1
-    capacity = len(j) + n_owned
     last = first_row + n_columns_owned
-    d_ptr = np.zeros(n_owned + 1, dtype=np.int32)
-    d_col = np.empty(capacity, dtype=np.int32)
-    d_val = np.empty(capacity)
-    o_ptr = np.zeros(n_owned + 1, dtype=np.int32)
-    o_col = np.empty(capacity, dtype=np.int32)
-    o_val = np.empty(capacity)
+    d_ptr[0] = 0
+    o_ptr[0] = 0
     longest = _longest_row(row_start)
     row_cols = np.empty(longest, dtype=np.int64)
     row_vals = np.empty(longest)
@@ -555,21 +552,19 @@ def assemble_split_csr(row_start, j, coefficients, row_of, first_row, n_columns_
                 o += 1
         d_ptr[i + 1] = d
         o_ptr[i + 1] = o
-    # views: the unwritten tails of fresh allocations are never resident (pair_geometry)
-    return d_ptr, d_col[:d], d_val[:d], o_ptr, o_col[:o], o_val[:o]
+    return d_ptr[:n_owned + 1], d_col[:d], d_val[:d], o_ptr[:n_owned + 1], o_col[:o], o_val[:o]
 
 
 @njit(cache=True)
-def pairs_within(x, row_start, j, coefficients, cutoff):
+def pairs_within(x, row_start, j, coefficients, cutoff, out_start, out_j, out_c):
     """The pairs closer than ``cutoff`` and their coefficients, same order:
     (row_start, j, coefficients) of the shorter-range operator that the
-    preconditioner is set up on (``ppe.preconditioner_csr``)."""
+    preconditioner is set up on (``ppe.preconditioner_csr``), written into the
+    output arrays (>= n_owned + 1, >= len(j), >= len(j))."""
     n_owned = len(row_start) - 1
     three = x.shape[1] == 3
     cutoff2 = cutoff * cutoff
-    out_start = np.zeros(n_owned + 1, dtype=np.int64)
-    out_j = np.empty(len(j), dtype=np.int32)
-    out_c = np.empty(len(j))
+    out_start[0] = 0
     count = 0
     for i in range(n_owned):
         for p in range(row_start[i], row_start[i + 1]):
@@ -579,7 +574,7 @@ def pairs_within(x, row_start, j, coefficients, cutoff):
                 out_c[count] = coefficients[p]
                 count += 1
         out_start[i + 1] = count
-    return out_start, out_j[:count], out_c[:count]
+    return out_start[:n_owned + 1], out_j[:count], out_c[:count]
 
 
 @njit(cache=True)

@@ -19,6 +19,7 @@ from .kernel import SUPPORT
 from .neighbours import CELLS_PER_RADIUS, find_pairs
 from .parallel import global_count, global_max_norm
 from .ppe import PressureSolver, assemble_csr, preconditioner_csr
+from .scratch import Scratch
 from .timing import Timers
 from .walls import clip_shift
 
@@ -41,6 +42,8 @@ class Neighbourhood:
         self.halo = None
         self.ids = None        # owned particles' ids, for failure messages
         self.timers = timers if timers is not None else Timers(self.comm)
+        # the step's large arrays, mapped once per run (see scratch.py)
+        self.scratch = Scratch()
 
     @property
     def radius(self) -> float:
@@ -108,11 +111,14 @@ class Neighbourhood:
             return np.concatenate((np.zeros(n), self.halo.exchange_pressure_offset(
                 x_owned, rho[:n], force)))
 
-    def geometry(self, x_owned: np.ndarray) -> ops.PairGeometry:
-        """Pair geometry at new owned positions (collective: refreshes halo positions)."""
+    def geometry(self, x_owned: np.ndarray, in_scratch: bool = False) -> ops.PairGeometry:
+        """Pair geometry at new owned positions (collective: refreshes halo positions).
+        ``in_scratch``: in the reused arrays of ``scratch``, valid until the next
+        geometry built so (the caller drops it before)."""
         x_all = self.positions(x_owned)
         with self.timers.phase("operators"):
-            return ops.pair_geometry(self.pairs, x_all, self.h)
+            return ops.pair_geometry(self.pairs, x_all, self.h,
+                                     self.scratch if in_scratch else None)
 
     def positions(self, x_owned: np.ndarray) -> np.ndarray:
         """Owned + halo positions at new owned positions, the pairs still valid for them
@@ -252,7 +258,8 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
 
     # (10), (12): the pressure Poisson equation at x*
     x_star = x_n + dt * v_n
-    g = nb.geometry(x_star)
+    # the x* geometry is dropped before the x^{n+1} one is built: one set of scratch arrays
+    g = nb.geometry(x_star, in_scratch=True)
     # a rebuild of the halo changes the halo part of every array: fetch after geometry()
     mass, rho, row = (nb.constants[k] for k in ("mass", "rho", "row"))
     volume = mass / rho
@@ -262,11 +269,14 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     first_row = int(row[0]) if n else 0
     # on several ranks the rows come split into PETSc's blocks, in the assembly's pass
     split = n if nb.comm.size > 1 else None
+    # the matrices live on the rows until released after the solve, unless a set-up
+    # may be reused (then the last step's matrix is alive while these are written)
+    scratch = nb.scratch if solver.reuse_steps == 0 else None
     with timers.phase("matrix_assembly"):
-        csr = assemble_csr(g, coefficients, row, first_row, split)
+        csr = assemble_csr(g, coefficients, row, first_row, split, scratch)
         preconditioner = (None if solver.pc_support is None else
                           preconditioner_csr(g, coefficients, row, first_row,
-                                             solver.pc_support * nb.h, split))
+                                             solver.pc_support * nb.h, split, scratch))
     # the particle ids name the rows (prepare above): the AMG set-up is reused only
     # for the same rows
     solver.set_matrix(csr, n_global=nb.n_global, row_ids=ids,
@@ -296,7 +306,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     max_shift = 0.0
     phase_changes = 0
     if shift_coefficient is not None:
-        g = nb.geometry(x_new)
+        g = nb.geometry(x_new, in_scratch=True)   # the x* one is gone (del above)
         with timers.phase("shifting"):
             volume = nb.constants["mass"] / nb.constants["rho"]
             max_speed = global_max_norm(nb.comm, v_new)

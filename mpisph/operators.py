@@ -21,6 +21,7 @@ import numpy as np
 from . import _compiled as compiled
 from . import kernel
 from .neighbours import PairList, row_of_pairs
+from .scratch import Scratch, array as scratch_array
 
 ETA2_FACTOR = 0.01  # eta^2 = 0.01 h^2, the regularisation of eqs. (7)-(8)
 # Pairs at the edge of the support, where W and grad W vanish, are dropped with
@@ -107,11 +108,19 @@ class CompactGeometry:
         self.a = kernel.normalisation(self.dim, h)
 
     @classmethod
-    def from_pairs(cls, pairs: PairList, x: np.ndarray, h: float) -> "CompactGeometry":
+    def from_pairs(cls, pairs: PairList, x: np.ndarray, h: float,
+                   scratch: Scratch | None = None) -> "CompactGeometry":
+        """The geometry at ``x``; with ``scratch``, in its reused arrays (valid until the
+        next geometry built with the same scratch)."""
         x = np.ascontiguousarray(x, dtype=np.float64)
         cutoff = support_cutoff(h)
         a = kernel.normalisation(x.shape[1], h)
-        return cls(x, *compiled.pair_geometry(x, pairs.row_start, pairs.j, cutoff, h, a), h)
+        n, m = pairs.n_owned, len(pairs.j)
+        return cls(x, *compiled.pair_geometry(
+            x, pairs.row_start, pairs.j, cutoff, h, a,
+            scratch_array(scratch, "geometry.row_start", n + 1, np.int64),
+            scratch_array(scratch, "geometry.j", m, np.int32),
+            scratch_array(scratch, "geometry.factor", m)), h)
 
     def __len__(self) -> int:
         return len(self.j)
@@ -150,9 +159,11 @@ class CompactGeometry:
     x_dot_grad_w = PairGeometry.x_dot_grad_w
 
 
-def pair_geometry(pairs: PairList, x: np.ndarray, h: float) -> CompactGeometry:
-    """The solver's pair geometry: pairs inside the support at positions ``x``."""
-    return CompactGeometry.from_pairs(pairs, x, h)
+def pair_geometry(pairs: PairList, x: np.ndarray, h: float,
+                  scratch: Scratch | None = None) -> CompactGeometry:
+    """The solver's pair geometry: pairs inside the support at positions ``x`` (in the
+    reused arrays of ``scratch``, if given: see ``CompactGeometry.from_pairs``)."""
+    return CompactGeometry.from_pairs(pairs, x, h, scratch)
 
 
 def _f64(a: np.ndarray) -> np.ndarray:

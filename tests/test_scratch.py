@@ -1,0 +1,54 @@
+"""Scratch arrays (scratch.py): reuse, regrowth, and kernels writing into them."""
+import numpy as np
+
+from mpisph import operators as ops
+from mpisph.kernel import SUPPORT
+from mpisph.neighbours import find_pairs
+from mpisph.ppe import SplitCSR, assemble_csr, preconditioner_csr
+from mpisph.scratch import Scratch
+
+
+def test_take_reuses_an_array_until_it_is_too_short_or_of_another_type():
+    s = Scratch()
+    a = s.take("a", 100, np.int32)
+    assert len(a) >= 100 and a.dtype == np.int32
+    assert s.take("a", 90, np.int32) is a               # shorter: the same array
+    b = s.take("a", 10 * len(a), np.int32)                # longer: regrown
+    assert b is not a and len(b) >= 10 * len(a)
+    assert s.take("a", 10, np.float64).dtype == np.float64
+    assert s.take("b", 5) is not s.take("a", 5)
+    assert s.nbytes == sum(s.take(k, 1).nbytes for k in ("a", "b"))
+
+
+def _lattice_cloud(n=20, perturb=0.2, seed=0):
+    rng = np.random.default_rng(seed)
+    dx = 1.0 / n
+    g = np.stack(np.meshgrid(np.arange(n), np.arange(n), indexing="ij"), -1).reshape(-1, 2) * dx
+    x = g + rng.uniform(-perturb * dx, perturb * dx, g.shape)
+    return x, dx
+
+
+def test_geometry_and_matrices_in_scratch_equal_fresh_ones_step_after_step():
+    """Built twice into the same scratch (the second over the first, as the steps do),
+    the geometry and the CSR rows, unsplit and split, equal freshly allocated ones."""
+    scratch = Scratch()
+    for seed in (0, 1):       # the second round writes over the first's arrays
+        x, h = _lattice_cloud(seed=seed)
+        n = len(x) // 2      # half owned: columns beyond them stand for another rank
+        pairs = find_pairs(x, n, SUPPORT * h + 0.5 * h)
+        fresh = ops.pair_geometry(pairs, x, h)
+        reused = ops.pair_geometry(pairs, x, h, scratch)
+        for name in ("row_start", "j", "factor"):
+            assert np.array_equal(getattr(fresh, name), getattr(reused, name))
+        volume, rho = np.full(len(x), h * h), np.ones(len(x))
+        c = ops.pressure_laplacian_coefficients(reused, volume, rho)
+        rows = np.arange(len(x), dtype=np.int64)
+        for split in (None, n):
+            for build in (lambda *a: assemble_csr(reused, c, rows, 0, split, *a),
+                          lambda *a: preconditioner_csr(reused, c, rows, 0, 1.8 * h, split, *a)):
+                new, old = build(scratch), build()
+                if split is not None:
+                    assert isinstance(new, SplitCSR)
+                    new, old = new.diagonal + new.off_diagonal, old.diagonal + old.off_diagonal
+                for a, b in zip(new, old):
+                    assert a.dtype == b.dtype and np.array_equal(a, b)
