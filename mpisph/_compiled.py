@@ -518,6 +518,24 @@ def assemble_csr(row_start, j, coefficients, row_of, first_row, indptr, indices,
     return indptr[:n_owned + 1], indices[:count], values[:count]
 
 
+@njit(cache=True, inline="always")
+def _dealt_row(cols, vals, begin, end, first_row, last, d_col, d_val, d, o_col, o_val, o):
+    """Entries begin..end of a sorted row dealt into the MPIAIJ blocks: columns
+    first_row..last-1 to the diagonal one (from first_row), the rest to the
+    off-diagonal one (global); returns the blocks' new counts."""
+    for e in range(begin, end):
+        c = cols[e]
+        if first_row <= c < last:
+            d_col[d] = c - first_row
+            d_val[d] = vals[e]
+            d += 1
+        else:
+            o_col[o] = c
+            o_val[o] = vals[e]
+            o += 1
+    return d, o
+
+
 @njit(cache=True)
 def assemble_split_csr(row_start, j, coefficients, row_of, first_row, n_columns_owned,
                        d_ptr, d_col, d_val, o_ptr, o_col, o_val):
@@ -540,16 +558,8 @@ def assemble_split_csr(row_start, j, coefficients, row_of, first_row, n_columns_
     for i in range(n_owned):
         m = _assembled_row(row_start, j, coefficients, row_of, first_row, i, row_cols,
                            row_vals, sorted_cols, sorted_vals, 0)
-        for e in range(m):
-            c = sorted_cols[e]
-            if first_row <= c < last:
-                d_col[d] = c - first_row
-                d_val[d] = sorted_vals[e]
-                d += 1
-            else:
-                o_col[o] = c
-                o_val[o] = sorted_vals[e]
-                o += 1
+        d, o = _dealt_row(sorted_cols, sorted_vals, 0, m, first_row, last,
+                          d_col, d_val, d, o_col, o_val, o)
         d_ptr[i + 1] = d
         o_ptr[i + 1] = o
     return d_ptr[:n_owned + 1], d_col[:d], d_val[:d], o_ptr[:n_owned + 1], o_col[:o], o_val[:o]
@@ -598,16 +608,8 @@ def split_csr(indptr, indices, values, first_row, n_columns_owned):
     d = 0
     o = 0
     for i in range(n):
-        for e in range(indptr[i], indptr[i + 1]):
-            c = indices[e]
-            if first_row <= c < last:
-                d_col[d] = c - first_row
-                d_val[d] = values[e]
-                d += 1
-            else:
-                o_col[o] = c
-                o_val[o] = values[e]
-                o += 1
+        d, o = _dealt_row(indices, values, indptr[i], indptr[i + 1], first_row, last,
+                          d_col, d_val, d, o_col, o_val, o)
         d_ptr[i + 1] = d
         o_ptr[i + 1] = o
     return d_ptr, d_col, d_val, o_ptr, o_col, o_val

@@ -464,26 +464,26 @@ class PressureSolver:
 
 def _reuse_steps(PETSc, db) -> int:
     """The ``mpisph_pc_reuse`` option (default ``PC_REUSE_STEPS``); CaseError if not >= 0."""
-    message = f"the option {PC_REUSE_OPTION} must be an integer >= 0"
-    try:
-        steps = int(db.getInt(PC_REUSE_OPTION, PC_REUSE_STEPS))
-    except PETSc.Error:
-        raise CaseError(message) from None
-    if steps < 0:
-        raise CaseError(f"{message}, got {steps}")
-    return steps
+    return int(_mpisph_option(PETSc, db, PC_REUSE_OPTION, PC_REUSE_STEPS, db.getInt,
+                              lambda steps: steps >= 0, "an integer >= 0"))
 
 
 def _pc_support(PETSc, db) -> float:
     """The ``mpisph_pc_support`` option (default ``PC_SUPPORT``); CaseError if not > 0."""
-    message = f"the option {PC_SUPPORT_OPTION} must be a number > 0 (in units of h)"
+    return float(_mpisph_option(PETSc, db, PC_SUPPORT_OPTION, PC_SUPPORT, db.getReal,
+                                lambda support: support > 0.0, "a number > 0 (in units of h)"))
+
+
+def _mpisph_option(PETSc, db, name: str, default, get, valid, requirement: str):
+    """One of mpisph's own options from PETSc's database; CaseError naming it if invalid."""
+    message = f"the option {name} must be {requirement}"
     try:
-        support = float(db.getReal(PC_SUPPORT_OPTION, PC_SUPPORT))
+        value = get(name, default)
     except PETSc.Error:
         raise CaseError(message) from None
-    if not support > 0.0:
-        raise CaseError(f"{message}, got {support}")
-    return support
+    if not valid(value):
+        raise CaseError(f"{message}, got {value}")
+    return value
 
 
 def _mpi_land():
