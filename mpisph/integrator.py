@@ -18,7 +18,7 @@ from .errors import SolverError
 from .kernel import SUPPORT
 from .neighbours import CELLS_PER_RADIUS, find_pairs
 from .parallel import global_count, global_max_norm
-from .ppe import PressureSolver, assemble_csr, preconditioner_csr
+from .ppe import PC_SUPPORT, PressureSolver, assemble_csr, preconditioner_csr
 from .scratch import Scratch
 from .timing import Timers
 from .walls import clip_shift
@@ -163,7 +163,7 @@ def warm_up_kernels(dim: int) -> None:
     coefficients = ops.pressure_laplacian_coefficients(g, ones, ones)
     csr = assemble_csr(g, coefficients, rows, 0)
     assemble_csr(g, coefficients, rows, 0, n)
-    preconditioner_csr(g, coefficients, rows, 0, 1.8 * h)
+    preconditioner_csr(g, coefficients, rows, 0, PC_SUPPORT * h)
     _compiled.split_csr(*csr, 0, n)
     ops.divergence(g, ones, v)
     ops.pressure_acceleration(g, ones, ones, ones)
