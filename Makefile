@@ -31,7 +31,7 @@ run: setup
 	$(MPIRUN) -n $(NP) $(PY) -m mpisph $(CASE) -o $(OUT) --overwrite
 	$(PY) -m mpisph.plot $(OUT)
 
-# the paper's Figs. 3-5: four variants of the reversed vortex (about 20 min at dx = 0.01 on 2 cores)
+# the paper's Figs. 3-5: four variants of the reversed vortex (about 3 min at dx = 0.01 on 2 cores, measured 175 s)
 figures: setup
 	$(PY) runs/reversed_vortex_figures.py --ranks $(NP)
 
