@@ -140,11 +140,27 @@ def _initial_interface(case, fields: dict, cell_volume: float) -> None:
 
 INJECT_FAULT = "MPISPH_INJECT_FAULT"
 """Fault injection (tests): ``RANK:STEP`` makes rank RANK raise InjectedFault as step STEP
-begins; ``RANK:STEP:kill`` makes it SIGKILL itself there instead."""
+begins; ``RANK:STEP:kill`` makes it SIGKILL itself there instead; ``RANK:STEP:petsc`` makes
+its pressure solve fail inside PETSc (error 76) in that step, on that rank alone, as hypre's
+set-up did for a blown-up two-phase run."""
 
 
 class InjectedFault(RuntimeError):
     """Raised on one rank by MPISPH_INJECT_FAULT=RANK:STEP (fault-injection tests)."""
+
+
+class _FailingSetUp:
+    """The KSP of MPISPH_INJECT_FAULT=RANK:STEP:petsc: its set-up fails inside PETSc."""
+
+    def __init__(self, ksp, PETSc):
+        self._ksp = ksp
+        self._PETSc = PETSc
+
+    def setUp(self):
+        raise self._PETSc.Error(76)
+
+    def __getattr__(self, name):
+        return getattr(self._ksp, name)
 
 
 def _injected_fault() -> tuple[int, int, str] | None:
@@ -153,8 +169,8 @@ def _injected_fault() -> tuple[int, int, str] | None:
         return None
     rank, _, rest = spec.partition(":")
     step, _, mode = rest.partition(":")
-    if mode not in ("", "raise", "kill"):
-        raise CaseError(f"{INJECT_FAULT}={spec}: the mode must be 'raise' or 'kill'")
+    if mode not in ("", "raise", "kill", "petsc"):
+        raise CaseError(f"{INJECT_FAULT}={spec}: the mode must be 'raise', 'kill' or 'petsc'")
     return int(rank), int(step or 1), mode or "raise"
 
 
@@ -554,7 +570,10 @@ class Simulation:
             if fault and fault[:2] == (self.comm.rank, self.step + 1):
                 if fault[2] == "kill":      # a rank that dies without a word
                     os.kill(os.getpid(), signal.SIGKILL)
-                raise InjectedFault(f"fault injected at step {self.step + 1}")
+                if fault[2] == "petsc":     # this rank's solve fails inside PETSc
+                    self.solver.ksp = _FailingSetUp(self.solver.ksp, self.PETSc)
+                else:
+                    raise InjectedFault(f"fault injected at step {self.step + 1}")
             failing_step = self.step + 1
             try:
                 dt = self.next_dt(self.max_speed())

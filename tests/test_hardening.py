@@ -831,6 +831,21 @@ def test_two_ranks_a_rank_that_raises_ends_the_job_naming_it(tmp_path):
 
 
 @pytest.mark.serial
+def test_two_ranks_an_error_inside_petsc_on_one_rank_ends_the_job_without_a_hang(tmp_path):
+    """PETSc failing inside the solve on one rank (hypre's set-up did, for a blown-up run,
+    while the other rank waited inside hypre for ever): that rank names the step, the
+    PETSc error and the stage, and aborts the job; what was written is kept."""
+    failure = fail_on_two_ranks(tmp_path, *TINY, env={"MPISPH_INJECT_FAULT": "1:5:petsc"})
+    assert failure.code == 3, failure.stderr
+    assert failure.error == ("mpisph: error: rank 1: pressure solve failed at step 5: PETSc "
+                             "error 76 in the preconditioner set-up (KSP cg, PC hypre); the "
+                             "particle field has most likely blown up (a smaller time step?); "
+                             "no failure snapshot (the other ranks may be inside the solve): "
+                             "the run is aborted, what it wrote is kept")
+    assert_outputs_intact(failure.outdir, 5, failure_snapshot=False)
+
+
+@pytest.mark.serial
 def test_two_ranks_a_rank_killed_ends_the_job_with_128_plus_the_signal(tmp_path):
     failure = fail_on_two_ranks(tmp_path, *TINY, env={"MPISPH_INJECT_FAULT": "1:5:kill"})
     assert failure.code == 128 + signal.SIGKILL, failure.stderr
@@ -921,7 +936,7 @@ def test_an_unknown_fault_injection_mode_is_refused(tmp_path):
                         env={"MPISPH_INJECT_FAULT": "0:2:explode"})
     assert result.returncode == 2, result.stderr
     assert result.stderr.splitlines() == ["mpisph: error: MPISPH_INJECT_FAULT=0:2:explode: the "
-                                          "mode must be 'raise' or 'kill'"]
+                                          "mode must be 'raise', 'kill' or 'petsc'"]
     assert not (tmp_path / "out").exists()
 
 
