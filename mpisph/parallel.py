@@ -7,7 +7,10 @@ every rank, so that no rank waits forever in a collective.
 from __future__ import annotations
 
 import os
+import shutil
 import sys
+import tempfile
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -39,6 +42,19 @@ def global_sum(comm, value):
     out = np.empty_like(arr)
     comm.Allreduce(arr, out, op=MPI.SUM)
     return out if out.ndim else float(out)
+
+
+@contextmanager
+def temporary_directory(comm, prefix: str = "mpisph-"):
+    """A directory every rank sees (made by rank 0), removed when the block ends
+    (collective: every rank leaves the block, as after a collective error)."""
+    path = comm.bcast(tempfile.mkdtemp(prefix=prefix) if comm.rank == 0 else None, root=0)
+    try:
+        yield path
+    finally:
+        comm.barrier()
+        if comm.rank == 0:
+            shutil.rmtree(path, ignore_errors=True)
 
 
 def global_max(comm, value: float) -> float:

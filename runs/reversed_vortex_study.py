@@ -9,7 +9,6 @@ import argparse
 import io
 import os
 import sys
-import tempfile
 
 from mpisph._deps import init_petsc, mpi
 
@@ -18,6 +17,7 @@ comm = mpi().COMM_WORLD
 
 from mpisph.case import load_case          # noqa: E402  (after PETSc's init)
 from mpisph.errors import MpisphError      # noqa: E402
+from mpisph.parallel import temporary_directory   # noqa: E402
 from mpisph.simulation import Simulation   # noqa: E402
 
 CASE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "reversed_vortex.toml")
@@ -37,16 +37,17 @@ def main() -> None:
     rows = []
     for T in args.times:
         for label, overrides in VARIANTS:
-            outdir = comm.bcast(tempfile.mkdtemp() if comm.rank == 0 else None)
             case = load_case(CASE, [f"particles.spacing={args.dx}", f"time.end={T}",
                                     f"time.dt={T / 800}", "output.every=0", *overrides])
-            try:
-                with Simulation(comm, case, outdir, PETSc, overwrite=True, out=io.StringIO()) as sim:
-                    m = sim.run()["metrics"]
-                rows.append(f"| {T:g} | {label} | {100 * m['misclassified_fraction']:.3f}% | "
-                            f"{100 * m['area_error']:.3f}% | {m['max_volume_deviation']:.2e} |")
-            except MpisphError as err:
-                rows.append(f"| {T:g} | {label} | failed: {str(err)[:70]} | | |")
+            with temporary_directory(comm) as outdir:
+                try:
+                    with Simulation(comm, case, outdir, PETSc, overwrite=True,
+                                    out=io.StringIO()) as sim:
+                        m = sim.run()["metrics"]
+                    rows.append(f"| {T:g} | {label} | {100 * m['misclassified_fraction']:.3f}% | "
+                                f"{100 * m['area_error']:.3f}% | {m['max_volume_deviation']:.2e} |")
+                except MpisphError as err:
+                    rows.append(f"| {T:g} | {label} | failed: {str(err)[:70]} | | |")
             if comm.rank == 0:
                 print(rows[-1], file=sys.stderr, flush=True)
     if comm.rank == 0:

@@ -14,7 +14,6 @@ import argparse
 import io
 import os
 import sys
-import tempfile
 
 from mpisph._deps import init_petsc, mpi
 
@@ -23,6 +22,7 @@ comm = mpi().COMM_WORLD
 
 from mpisph.case import load_case          # noqa: E402  (after PETSc's init)
 from mpisph.errors import MpisphError      # noqa: E402
+from mpisph.parallel import temporary_directory   # noqa: E402
 from mpisph.simulation import Simulation   # noqa: E402
 
 CASE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "taylor_green.toml")
@@ -48,13 +48,13 @@ LONG = [
 
 
 def run(label: str, overrides: list[str]) -> dict | str:
-    outdir = comm.bcast(tempfile.mkdtemp() if comm.rank == 0 else None)
     case = load_case(CASE, ["output.every=0", *overrides])
-    try:
-        with Simulation(comm, case, outdir, PETSc, overwrite=True, out=io.StringIO()) as sim:
-            return sim.run()
-    except MpisphError as err:
-        return str(err)
+    with temporary_directory(comm) as outdir:
+        try:
+            with Simulation(comm, case, outdir, PETSc, overwrite=True, out=io.StringIO()) as sim:
+                return sim.run()
+        except MpisphError as err:
+            return str(err)
 
 
 def table(header: list[str], variants, cells, failed_width: int) -> list[str]:
