@@ -168,7 +168,8 @@ hierarchy, and hypre's copy of the matrix it was built for, stay alive between s
 without, and 7.9 against 11.0 CPU s a step; 10^5: 0.69 against 1.12 s, README,
 performance); on several ranks migrations change the rows of most steps, and a fresh
 set-up follows anyway.  Since the set-up is on the near pairs (``PC_SUPPORT``) it no
-longer pays either: 10^6, 6.66 against 6.56 CPU s a step, 2.41 against 1.80 kB.  The accuracy moves within what round-off moves it: Taylor-Green
+longer pays either: 10^6, 6.66 against 6.56 CPU s a step, 2.41 against 1.80 kB.  The
+accuracy moves within what round-off moves it: Taylor-Green
 to t = 1, L2 0.49% with 5 against 0.46% without, and 0.48% / 0.50% without reuse at
 ``rtol`` 1e-10 / 1e-12."""
 
