@@ -66,9 +66,10 @@ def _separation(x, i, y, q, three):
 
 
 @njit(cache=True, inline="always")
-def _inside(r2, cutoff, below, above):
-    """r < cutoff, decided on r^2 away from the edge and on r (as numpy does) near it."""
-    return r2 < below or (r2 < above and np.sqrt(r2) < cutoff)
+def _inside(r2, r, cutoff, below, above):
+    """r < cutoff, decided on r^2 away from the edge and on r (as numpy does) near it;
+    no branch (a coin-flip test for search pairs)."""
+    return (r2 < below) | ((r2 < above) & (r < cutoff))
 
 
 @njit(cache=True, inline="always")
@@ -77,8 +78,11 @@ def _factor_of(factor, p, r2, cutoff, below, above, inv_h, a):
     computed from r, 0 beyond the support."""
     if factor.shape[0] > 0:
         return factor[p]
-    if _inside(r2, cutoff, below, above):
-        return _dwdr_over_r(np.sqrt(r2), inv_h, a)
+    if r2 >= above:
+        return 0.0     # most pairs beyond the support: no square root for them
+    r = np.sqrt(r2)
+    if _inside(r2, r, cutoff, below, above):
+        return _dwdr_over_r(r, inv_h, a)
     return 0.0
 
 
@@ -207,7 +211,7 @@ def pair_geometry(x, row_start, j, cutoff, h, a, out_start, out_j, factor):
             # written always, kept by the count (no branch on inside/outside)
             out_j[count] = q
             factor[count] = _dwdr_over_r(r, inv_h, a)
-            count += (r2 < below) | ((r2 < above) & (r < cutoff))
+            count += _inside(r2, r, cutoff, below, above)
         out_start[i + 1] = count
     return out_start[:n_owned + 1], out_j[:count], factor[:count]
 
