@@ -428,16 +428,17 @@ class PressureSolver:
             # an error inside PETSc or hypre (a blown-up run's matrix made hypre fail:
             # error 76, two-phase own-density case); the KSP is unusable from here on
             self._broken = True
-            error = SolverError(
-                f"pressure solve failed at step {step}: PETSc error {exc.ierr} in the "
-                f"{stage} (KSP {self.ksp.getType()}, PC {self.pc_type}); the particle "
-                f"field has most likely blown up (a smaller time step?)")
+            message = (f"pressure solve failed at step {step}: PETSc error {exc.ierr} in the "
+                       f"{stage} (KSP {self.ksp.getType()}, PC {self.pc_type}); the particle "
+                       f"field has most likely blown up (a smaller time step?)")
             # on several ranks the others may be waiting inside hypre for this one
             # (measured: a two-phase blow-up failed the set-up on one rank of two)
-            error.collective = self.comm.size == 1
-            if not error.collective:
-                error.args = (f"{error}; no failure snapshot (the other ranks may be inside "
-                              f"the solve): the run is aborted, what it wrote is kept",)
+            alone = self.comm.size > 1
+            if alone:
+                message += ("; no failure snapshot (the other ranks may be inside the "
+                            "solve): the run is aborted, what it wrote is kept")
+            error = SolverError(message)
+            error.collective = not alone
             raise error from None
         return self.ksp.getConvergedReason(), self.ksp.getIterationNumber()
 

@@ -264,31 +264,19 @@ def test_preconditioner_support_applies_to_hypre_alone_and_must_be_positive(comm
     assert not PETSc.Options().hasName("mpisph_pc_support")
 
 
-class _FailingSetUp:
-    """A KSP whose set-up fails inside PETSc, as hypre's did for a blown-up run."""
-
-    def __init__(self, ksp):
-        self._ksp = ksp
-
-    def setUp(self):
-        raise PETSc.Error(76)
-
-    def __getattr__(self, name):
-        return getattr(self._ksp, name)
-
-
 @pytest.mark.mpi3
 def test_an_error_inside_petsc_is_a_solver_error_naming_the_stage(comm):
     """One line naming the step, PETSc's error code and the stage; on several ranks it is
     this rank's own (the others may wait inside hypre): the CLI aborts instead of hanging."""
     from mpisph.errors import SolverError
+    from mpisph.simulation import _FailingSetUp   # the fault injection's failing KSP
     c = periodic_cloud(comm, 2, 16)
     coefficients = ops.pressure_laplacian_coefficients(c.geometry, c.volume, np.ones(len(c.x)))
     csr = assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
     with PressureSolver(comm, PETSc, SOLVER, null_space=True) as solver:
         solver.set_matrix(csr, c.n_global)
         real = solver.ksp
-        solver.ksp = _FailingSetUp(real)
+        solver.ksp = _FailingSetUp(real, PETSc)
         try:
             with pytest.raises(SolverError, match=r"pressure solve failed at step 9: PETSc error 76 "
                                                   r"in the preconditioner set-up \(KSP cg, PC hypre\)") as err:
