@@ -44,13 +44,12 @@ import math
 import os
 import platform
 import resource
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from .parallel import temporary_directory
 from .timing import OTHER, PHASES, fractions, max_over_ranks
 
 RUNS = Path(__file__).resolve().parent.parent / "runs"
@@ -132,11 +131,6 @@ def _peak_rss_bytes() -> int:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * scale
 
 
-def _shared_tmpdir(comm) -> str:
-    path = tempfile.mkdtemp(prefix="mpisph-bench-") if comm.rank == 0 else None
-    return comm.bcast(path, root=0)
-
-
 def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: bool = True) -> dict:
     """Run one size (collective) and return its measurements (the same on every rank)."""
     from mpi4py import MPI
@@ -147,30 +141,28 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: boo
     base = load_case(str(case_path))
     lattice, layout = (tiled_lattice if tile else refined_lattice)(base, n_target)
     case = load_case(str(case_path), lattice + run_overrides(base, steps))
-    outdir = _shared_tmpdir(comm)
-    gc.collect()
-    _release_free_memory()
-    comm.barrier()
-    reset = all(comm.allgather(_reset_peak_rss()))
-    baseline = comm.allreduce(_current_rss_bytes(), op=MPI.SUM)
-    load_before = os.getloadavg()[0]
-    try:
-        with open(os.devnull, "w") as quiet, \
-                Simulation(comm, case, outdir, PETSc, overwrite=True, out=quiet) as sim:
-            sim.timers.step_marks = []
-            sim.timers.track_cpu()
-            sim.run()
-            wall, seconds = sim.timers.window(WARMUP_STEPS - 1, WARMUP_STEPS + steps - 1)
-            cpu, cpu_seconds = sim.timers.cpu_window(WARMUP_STEPS - 1, WARMUP_STEPS + steps - 1)
-            its = sim.ksp_iterations[WARMUP_STEPS:WARMUP_STEPS + steps]
-            n = sim.n_global
-            rebuilds = sim.neighbourhood.rebuilds
-        peak = comm.allreduce(_peak_rss_bytes(), op=MPI.SUM)
-    finally:
+    with temporary_directory(comm, prefix="mpisph-bench-") as outdir:
         gc.collect()
+        _release_free_memory()
         comm.barrier()
-        if comm.rank == 0:
-            shutil.rmtree(outdir, ignore_errors=True)
+        reset = all(comm.allgather(_reset_peak_rss()))
+        baseline = comm.allreduce(_current_rss_bytes(), op=MPI.SUM)
+        load_before = os.getloadavg()[0]
+        try:
+            with open(os.devnull, "w") as quiet, \
+                    Simulation(comm, case, outdir, PETSc, overwrite=True, out=quiet) as sim:
+                sim.timers.step_marks = []
+                sim.timers.track_cpu()
+                sim.run()
+                wall, seconds = sim.timers.window(WARMUP_STEPS - 1, WARMUP_STEPS + steps - 1)
+                cpu, cpu_seconds = sim.timers.cpu_window(WARMUP_STEPS - 1,
+                                                         WARMUP_STEPS + steps - 1)
+                its = sim.ksp_iterations[WARMUP_STEPS:WARMUP_STEPS + steps]
+                n = sim.n_global
+                rebuilds = sim.neighbourhood.rebuilds
+            peak = comm.allreduce(_peak_rss_bytes(), op=MPI.SUM)
+        finally:
+            gc.collect()
     wall = comm.allreduce(wall, op=MPI.MAX)
     cpu = comm.allreduce(cpu, op=MPI.MAX)
     seconds = max_over_ranks(comm, seconds)
