@@ -11,6 +11,13 @@ kernel against them to 1e-12.  No fastmath (results stay within round-off of
 numpy's), no threads (one rank per core), ``cache=True`` (compiled once per
 source version, see the README for the first-call cost).
 
+A step makes one pass over its pairs at each of its three positions (fifth round
+of issue #8): the viscous term with the closest pair at x^n (``viscous_acceleration``),
+the pressure system at x* (``ppe_rows``: geometry, coefficients, both matrices'
+rows, div v*) and the shift at x^{n+1} (``xu_shift_pass``: geometry, Xu's sum, the
+Jacobian); the single-purpose kernels stay for the other configurations and as the
+separate passes those are tested against, bit for bit.
+
 Arrays only, no MPI, no PETSc; ``operators.CompactGeometry`` is the interface.
 """
 from __future__ import annotations
@@ -19,7 +26,15 @@ import numpy as np
 
 from ._deps import numba
 
-njit = numba().njit
+_numba_njit = numba().njit
+
+
+def njit(*args, **options):
+    """numba's ``njit`` with numpy's error model: a float division by zero gives inf
+    or nan instead of a check for it on every division, which kept LLVM from
+    vectorising the loops (no kernel divides by zero on valid input)."""
+    options.setdefault("error_model", "numpy")
+    return _numba_njit(*args, **options)
 
 
 # -- the Morris quintic, eq. (9), and the separation of a pair -----------------------
@@ -48,11 +63,10 @@ def _dwdr(r, inv_h, a):
 
 
 @njit(cache=True, inline="always")
-def _dwdr_over_r(r, inv_h, a):
-    """(dW/dr) / r, zero at r = 0 (the kernel is flat at its centre)."""
-    if r <= 0.0:
-        return 0.0
-    return _dwdr(r, inv_h, a) / r
+def _at(j, p):
+    """j[p] as an unsigned index: numba then skips the negative-index wraparound on
+    every array it indexes (a fifth faster per gathered pair)."""
+    return np.uint32(j[p])
 
 
 @njit(cache=True, inline="always")
@@ -72,18 +86,79 @@ def _inside(r2, r, cutoff, below, above):
     return (r2 < below) | ((r2 < above) & (r < cutoff))
 
 
+# -- a row's pairs staged in buffers ---------------------------------------------------
+# The square roots and divisions of a row's pairs are done in a function of their own
+# over the row's staged r^2 (not inlined: inlined into the loop over rows, LLVM left
+# those loops scalar), which LLVM vectorises: the pair geometry 30% faster.  Every
+# value is computed as before, bit for bit; only the order of work changes.
+
 @njit(cache=True, inline="always")
-def _factor_of(factor, p, r2, cutoff, below, above, inv_h, a):
-    """F of pair p: stored (a pair geometry), or for search pairs (``factor`` empty)
-    computed from r, 0 beyond the support."""
-    if factor.shape[0] > 0:
-        return factor[p]
-    if r2 >= above:
-        return 0.0     # most pairs beyond the support: no square root for them
-    r = np.sqrt(r2)
-    if _inside(r2, r, cutoff, below, above):
-        return _dwdr_over_r(r, inv_h, a)
-    return 0.0
+def _longest_row(row_start):
+    longest = 0
+    for i in range(len(row_start) - 1):
+        longest = max(longest, row_start[i + 1] - row_start[i] + 1)
+    return longest
+
+
+@njit(cache=True, inline="always")
+def _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2):
+    """x_i - x_j (three components, the third 0 in 2D) and r^2 of the pairs begin..end
+    of row i into the buffers, from their first entry on."""
+    xi0 = x[i, 0]
+    xi1 = x[i, 1]
+    xi2 = x[i, 2] if three else 0.0
+    for k in range(end - begin):
+        q = _at(j, begin + k)
+        a0 = xi0 - x[q, 0]
+        a1 = xi1 - x[q, 1]
+        a2 = xi2 - x[q, 2] if three else 0.0
+        d0[k] = a0
+        d1[k] = a1
+        d2[k] = a2
+        r2[k] = a0 * a0 + a1 * a1 + a2 * a2
+
+
+@njit(cache=True, inline="never")
+def _row_factors(r2, m, inv_h, a, cutoff, below, above, r, factor, inside):
+    """r, F = (dW/dr) / r (0 at r = 0: the kernel is flat at its centre) and r < cutoff
+    (``_inside``) of a row's m staged pairs."""
+    for k in range(m):
+        rk = np.sqrt(r2[k])
+        f = _dwdr(rk, inv_h, a) / rk
+        r[k] = rk
+        factor[k] = 0.0 if rk <= 0.0 else f
+        inside[k] = _inside(r2[k], rk, cutoff, below, above)
+
+
+@njit(cache=True, inline="never")
+def _row_laplacian(r2, factor, volume_j, rho_j, rho_i, eta2, m, out):
+    """Eq. (8)'s c_ij of a row's m staged pairs (``pressure_laplacian_coefficients``)."""
+    for k in range(m):
+        out[k] = (-4.0 * volume_j[k] / (rho_i + rho_j[k])) * (r2[k] * factor[k]) / (r2[k] + eta2)
+
+
+@njit(cache=True, inline="never")
+def _row_viscous(r2, factor, inside, mass_j, mu_j, rho_j, mu_i, rho_i, eta2, m, out):
+    """Eq. (7)'s pair coefficient m_j (mu_i + mu_j) (x_ij . grad W) / (rho_i rho_j
+    (r^2 + eta^2)) of a row's m staged pairs, 0 where ``inside`` is 0."""
+    for k in range(m):
+        f = factor[k] if inside[k] else 0.0
+        out[k] = (mass_j[k] * (mu_i + mu_j[k]) * (r2[k] * f)
+                  / (rho_i * rho_j[k] * (r2[k] + eta2)))
+
+
+@njit(cache=True, inline="never")
+def _row_sqrt(r2, m, out):
+    for k in range(m):
+        out[k] = np.sqrt(r2[k])
+
+
+@njit(cache=True, inline="never")
+def _row_xu_weights(r2, r, rbar2, m, out):
+    """rbar_i^2 / r^3 of a row's m staged pairs, 0 for coincident ones (eq. 16)."""
+    for k in range(m):
+        w = rbar2 / (r[k] * r[k] * r[k])
+        out[k] = w if r2[k] > 0.0 else 0.0
 
 
 # -- neighbour search --------------------------------------------------------------
@@ -117,8 +192,10 @@ def _scan_rows(x, xs, order, cell_id, begin, offsets, reach, r2max, first, row_s
 
 
 @njit(cache=True)
-def find_pairs(x, n_owned, radius, reach, origin):
-    """(row_start int64 (n_owned + 1), j int32): every j != i with |x_i - x_j| < radius.
+def find_pairs(x, n_owned, radius, reach, origin, j):
+    """(row_start int64 (n_owned + 1), j int32, the array j is a view of): every
+    j != i with |x_i - x_j| < radius, written into ``j`` (int32, any length: replaced
+    by one twice as long, returned, while too short).
 
     Cells of side radius / reach, counting-sorted; each owned particle scans the
     (2 reach + 1)^d cells around its own, as (2 reach + 1)^(d-1) runs of the
@@ -172,7 +249,8 @@ def find_pairs(x, n_owned, radius, reach, origin):
             offsets[o] += (rest % width - reach) * strides[k]
             rest //= width
     row_start = np.zeros(n_owned + 1, dtype=np.int64)
-    j = np.empty(max(1024, 48 * n_owned), dtype=np.int32)
+    if len(j) < 1024:
+        j = np.empty(max(1024, 48 * n_owned), dtype=np.int32)
     row, count = 0, 0
     while True:
         row, count = _scan_rows(x, xs, order, cell_id, begin, offsets, reach, radius * radius,
@@ -182,7 +260,7 @@ def find_pairs(x, n_owned, radius, reach, origin):
         grown = np.empty(2 * len(j), dtype=np.int32)
         grown[:count] = j[:count]
         j = grown
-    return row_start, j[:count].copy()
+    return row_start, j[:count], j
 
 
 @njit(cache=True)
@@ -201,17 +279,22 @@ def pair_geometry(x, row_start, j, cutoff, h, a, out_start, out_j, factor):
     inv_h = 1.0 / h
     below = cutoff * cutoff * (1.0 - 1e-12)
     above = cutoff * cutoff * (1.0 + 1e-12)
+    longest = _longest_row(row_start)
+    d0, d1, d2, r2, f = (np.empty(longest), np.empty(longest), np.empty(longest),
+                         np.empty(longest), np.empty(longest))
+    r = np.empty(longest)
+    inside = np.empty(longest, dtype=np.int8)
     out_start[0] = 0
     count = 0
     for i in range(n_owned):
-        for p in range(row_start[i], row_start[i + 1]):
-            q = j[p]
-            r2 = _separation(x, i, x, q, three)[3]
-            r = np.sqrt(r2)
+        begin, end = row_start[i], row_start[i + 1]
+        _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
+        _row_factors(r2, end - begin, inv_h, a, cutoff, below, above, r, f, inside)
+        for k in range(end - begin):
             # written always, kept by the count (no branch on inside/outside)
-            out_j[count] = q
-            factor[count] = _dwdr_over_r(r, inv_h, a)
-            count += _inside(r2, r, cutoff, below, above)
+            out_j[count] = j[begin + k]
+            factor[count] = f[k]
+            count += inside[k]
         out_start[i + 1] = count
     return out_start[:n_owned + 1], out_j[:count], factor[:count]
 
@@ -228,7 +311,7 @@ def kernel_sum(x, row_start, j, h, a):
     for i in range(n_owned):
         total = 0.0
         for p in range(row_start[i], row_start[i + 1]):
-            total += _w(np.sqrt(_separation(x, i, x, j[p], three)[3]), inv_h, a)
+            total += _w(np.sqrt(_separation(x, i, x, _at(j, p), three)[3]), inv_h, a)
         out[i] = total + w0
     return out
 
@@ -248,7 +331,7 @@ def jacobian_sums(x, row_start, j, factor, volume, f, correction):
         for i in range(n_owned):
             s0 = s1 = s2 = 0.0
             for p in range(row_start[i], row_start[i + 1]):
-                q = j[p]
+                q = _at(j, p)
                 d0, d1, d2, _ = _separation(x, i, x, q, three)
                 df = (f[q, 0] - f[i, 0]) * (volume[q] * factor[p])
                 s0 += df * d0
@@ -263,7 +346,7 @@ def jacobian_sums(x, row_start, j, factor, volume, f, correction):
     for i in range(n_owned):
         acc[:, :] = 0.0
         for p in range(row_start[i], row_start[i + 1]):
-            q = j[p]
+            q = _at(j, p)
             d0, d1, d2, _ = _separation(x, i, x, q, three)
             vw = volume[q] * factor[p]
             for c in range(nf):
@@ -303,7 +386,7 @@ def divergence(x, row_start, j, factor, volume, v, correction):
     for i in range(n_owned):
         total = 0.0
         for p in range(row_start[i], row_start[i + 1]):
-            q = j[p]
+            q = _at(j, p)
             d0, d1, d2, _ = _separation(x, i, x, q, three)
             dv = (v[q, 0] - v[i, 0]) * d0 + (v[q, 1] - v[i, 1]) * d1
             if three:
@@ -324,7 +407,7 @@ def closest_pair(x, row_start, j, identity):
     where = -1
     for i in range(n_owned):
         for k in range(row_start[i], row_start[i + 1]):
-            q = j[k]
+            q = _at(j, k)
             if check and identity[q] == identity[i]:
                 continue
             _, _, _, r2 = _separation(x, i, x, q, three)
@@ -346,7 +429,7 @@ def pressure_acceleration(x, row_start, j, factor, volume, rho, p, correction):
     for i in range(n_owned):
         s0 = s1 = s2 = 0.0
         for k in range(row_start[i], row_start[i + 1]):
-            q = j[k]
+            q = _at(j, k)
             d0, d1, d2, _ = _separation(x, i, x, q, three)
             w = volume[q] * (2.0 / (rho[i] + rho[q])) * (p[q] - p[i]) * factor[k]
             s0 += w * d0
@@ -374,7 +457,7 @@ def moment_matrices(x, row_start, j, factor, volume):
     dx = np.empty(dim)
     for i in range(n_owned):
         for p in range(row_start[i], row_start[i + 1]):
-            q = j[p]
+            q = _at(j, p)
             for k in range(dim):
                 dx[k] = x[i, k] - x[q, k]
             vw = volume[q] * factor[p]
@@ -385,48 +468,71 @@ def moment_matrices(x, row_start, j, factor, volume):
 
 
 @njit(cache=True)
-def viscous_acceleration(x, row_start, j, factor, eta2, mass, rho, mu, v, cutoff, h, a):
+def viscous_acceleration(x, row_start, j, factor, eta2, mass, rho, mu, v, cutoff, h, a,
+                         closest, identity):
     """Eq. (7): sum_j m_j (mu_i + mu_j) (x_ij . grad W) / (rho_i rho_j (r^2 + eta^2)) v_ij.
 
     On a pair geometry (``factor`` per pair), or with an empty ``factor`` straight on
     search pairs (``j`` of a ``PairList``), skipping those beyond ``cutoff``; ``h``
-    and ``a`` (the kernel's normalisation) are used only then."""
+    and ``a`` (the kernel's normalisation) are used only then.  Returns (the sums,
+    r_min, i): with ``closest``, the closest pair of the pairs given, as
+    ``closest_pair(x, row_start, j, identity)`` finds it, in the same pass; (inf, -1)
+    without."""
     n_owned = len(row_start) - 1
     three = x.shape[1] == 3
     nv = v.shape[1]
+    searching = factor.shape[0] == 0
     inv_h = 1.0 / h
     below = cutoff * cutoff * (1.0 - 1e-12)
     above = cutoff * cutoff * (1.0 + 1e-12)
+    longest = _longest_row(row_start)
+    d0, d1, d2, r2, f, coeff = (np.empty(longest), np.empty(longest), np.empty(longest),
+                                np.empty(longest), np.empty(longest), np.empty(longest))
+    r = np.empty(longest)
+    mass_j, mu_j, rho_j = np.empty(longest), np.empty(longest), np.empty(longest)
+    inside = np.ones(longest, dtype=np.int8)
     out = np.zeros((n_owned, nv))
-    if nv == x.shape[1]:
-        # a velocity: scalar accumulators (a third faster than an array row)
-        for i in range(n_owned):
+    check = identity.shape[0] > 0
+    best = np.inf
+    where = -1
+    for i in range(n_owned):
+        begin, end = row_start[i], row_start[i + 1]
+        m = end - begin
+        _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
+        if closest:
+            for k in range(m):
+                if r2[k] < best and not (check and identity[_at(j, begin + k)] == identity[i]):
+                    best = r2[k]
+                    where = i
+        if searching:
+            _row_factors(r2, m, inv_h, a, cutoff, below, above, r, f, inside)
+        else:
+            f[:m] = factor[begin:end]
+        for k in range(m):
+            q = _at(j, begin + k)
+            mass_j[k] = mass[q]
+            mu_j[k] = mu[q]
+            rho_j[k] = rho[q]
+        _row_viscous(r2, f, inside, mass_j, mu_j, rho_j, mu[i], rho[i], eta2, m, coeff)
+        if nv == x.shape[1]:
+            # a velocity: scalar accumulators (a third faster than an array row)
             s0 = s1 = s2 = 0.0
-            for p in range(row_start[i], row_start[i + 1]):
-                q = j[p]
-                r2 = _separation(x, i, x, q, three)[3]
-                f = _factor_of(factor, p, r2, cutoff, below, above, inv_h, a)
-                coeff = (mass[q] * (mu[i] + mu[q]) * (r2 * f)
-                         / (rho[i] * rho[q] * (r2 + eta2)))
-                s0 += coeff * (v[i, 0] - v[q, 0])
-                s1 += coeff * (v[i, 1] - v[q, 1])
+            for k in range(m):
+                q = _at(j, begin + k)
+                s0 += coeff[k] * (v[i, 0] - v[q, 0])
+                s1 += coeff[k] * (v[i, 1] - v[q, 1])
                 if three:
-                    s2 += coeff * (v[i, 2] - v[q, 2])
+                    s2 += coeff[k] * (v[i, 2] - v[q, 2])
             out[i, 0] = s0
             out[i, 1] = s1
             if three:
                 out[i, 2] = s2
-        return out
-    for i in range(n_owned):
-        for p in range(row_start[i], row_start[i + 1]):
-            q = j[p]
-            r2 = _separation(x, i, x, q, three)[3]
-            f = _factor_of(factor, p, r2, cutoff, below, above, inv_h, a)
-            coeff = (mass[q] * (mu[i] + mu[q]) * (r2 * f)
-                     / (rho[i] * rho[q] * (r2 + eta2)))
-            for k in range(nv):
-                out[i, k] += coeff * (v[i, k] - v[q, k])
-    return out
+        else:
+            for k in range(m):
+                q = _at(j, begin + k)
+                for c in range(nv):
+                    out[i, c] += coeff[k] * (v[i, c] - v[q, c])
+    return out, np.sqrt(best), where
 
 
 @njit(cache=True)
@@ -434,12 +540,19 @@ def pressure_laplacian_coefficients(x, row_start, j, factor, eta2, volume, rho):
     """Eq. (8) per pair: c_ij = -4 V_j / (rho_i + rho_j) (x_ij . grad W) / (r^2 + eta^2)."""
     n_owned = len(row_start) - 1
     three = x.shape[1] == 3
+    longest = _longest_row(row_start)
+    d0, d1, d2, r2 = np.empty(longest), np.empty(longest), np.empty(longest), np.empty(longest)
+    volume_j, rho_j = np.empty(longest), np.empty(longest)
     out = np.empty(len(j))
     for i in range(n_owned):
-        for p in range(row_start[i], row_start[i + 1]):
-            q = j[p]
-            r2 = _separation(x, i, x, q, three)[3]
-            out[p] = (-4.0 * volume[q] / (rho[i] + rho[q])) * (r2 * factor[p]) / (r2 + eta2)
+        begin, end = row_start[i], row_start[i + 1]
+        _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
+        for k in range(end - begin):
+            q = _at(j, begin + k)
+            volume_j[k] = volume[q]
+            rho_j[k] = rho[q]
+        _row_laplacian(r2, factor[begin:end], volume_j, rho_j, rho[i], eta2, end - begin,
+                       out[begin:end])
     return out
 
 
@@ -449,37 +562,44 @@ INSERTION_SORT_LIMIT = 48
 
 
 @njit(cache=True, inline="always")
-def _assembled_row(row_start, j, coefficients, row_of, first_row, i, row_cols, row_vals,
+def _assembled_row(begin, end, j, coefficients, row_of, diagonal_column, row_cols, row_vals,
                    indices, values, count):
-    """Row i of A = -L into ``indices``/``values`` from ``count`` on: columns sorted,
-    repeats summed, the diagonal sum_j c_ij added; returns the new count."""
-    begin, end = row_start[i], row_start[i + 1]
-    m = end - begin + 1
-    # the row's entries: the diagonal (its sum added below), then -c_ij per pair
-    row_cols[0] = first_row + i
-    row_vals[0] = 0.0
-    diagonal = 0.0
-    for p in range(begin, end):
-        row_cols[p - begin + 1] = row_of[j[p]]
-        row_vals[p - begin + 1] = -coefficients[p]
-        diagonal += coefficients[p]
+    """The row of A = -L of pairs begin..end into ``indices``/``values`` from ``count``
+    on: columns sorted, repeats summed, the diagonal (at ``diagonal_column``) sum_j
+    c_ij added; returns the new count and that sum.  ``row_cols``/``row_vals``: room
+    for a long row (argsort)."""
     start = count
-    if m <= INSERTION_SORT_LIMIT:
-        for e in range(m):
-            c = row_cols[e]
+    diagonal = 0.0
+    if end - begin + 1 <= INSERTION_SORT_LIMIT:
+        # the diagonal first (0, its sum added below), each pair's -c_ij inserted
+        # straight into the output (a quarter faster than sorting a copy)
+        indices[count] = diagonal_column
+        values[count] = 0.0
+        count += 1
+        for p in range(begin, end):
+            c = row_of[_at(j, p)]
+            value = -coefficients[p]
+            diagonal += coefficients[p]
             pos = count
             while pos > start and indices[pos - 1] > c:
                 pos -= 1
             if pos > start and indices[pos - 1] == c:
-                values[pos - 1] += row_vals[e]
+                values[pos - 1] += value
                 continue
             for s in range(count, pos, -1):
                 indices[s] = indices[s - 1]
                 values[s] = values[s - 1]
             indices[pos] = c
-            values[pos] = row_vals[e]
+            values[pos] = value
             count += 1
     else:
+        m = end - begin + 1
+        row_cols[0] = diagonal_column
+        row_vals[0] = 0.0
+        for p in range(begin, end):
+            row_cols[p - begin + 1] = row_of[_at(j, p)]
+            row_vals[p - begin + 1] = -coefficients[p]
+            diagonal += coefficients[p]
         order = np.argsort(row_cols[:m])
         for e in range(m):
             c = row_cols[order[e]]
@@ -490,18 +610,10 @@ def _assembled_row(row_start, j, coefficients, row_of, first_row, i, row_cols, r
                 values[count] = row_vals[order[e]]
                 count += 1
     for s in range(start, count):
-        if indices[s] == first_row + i:
+        if indices[s] == diagonal_column:
             values[s] += diagonal
             break
-    return count
-
-
-@njit(cache=True, inline="always")
-def _longest_row(row_start):
-    longest = 0
-    for i in range(len(row_start) - 1):
-        longest = max(longest, row_start[i + 1] - row_start[i] + 1)
-    return longest
+    return count, diagonal
 
 
 @njit(cache=True)
@@ -516,8 +628,8 @@ def assemble_csr(row_start, j, coefficients, row_of, first_row, indptr, indices,
     row_vals = np.empty(longest)
     count = 0
     for i in range(n_owned):
-        count = _assembled_row(row_start, j, coefficients, row_of, first_row, i, row_cols,
-                               row_vals, indices, values, count)
+        count = _assembled_row(row_start[i], row_start[i + 1], j, coefficients, row_of,
+                               first_row + i, row_cols, row_vals, indices, values, count)[0]
         indptr[i + 1] = count
     return indptr[:n_owned + 1], indices[:count], values[:count]
 
@@ -560,8 +672,8 @@ def assemble_split_csr(row_start, j, coefficients, row_of, first_row, n_columns_
     d = 0
     o = 0
     for i in range(n_owned):
-        m = _assembled_row(row_start, j, coefficients, row_of, first_row, i, row_cols,
-                           row_vals, sorted_cols, sorted_vals, 0)
+        m = _assembled_row(row_start[i], row_start[i + 1], j, coefficients, row_of,
+                           first_row + i, row_cols, row_vals, sorted_cols, sorted_vals, 0)[0]
         d, o = _dealt_row(sorted_cols, sorted_vals, 0, m, first_row, last,
                           d_col, d_val, d, o_col, o_val, o)
         d_ptr[i + 1] = d
@@ -582,13 +694,204 @@ def pairs_within(x, row_start, j, coefficients, cutoff, out_start, out_j, out_c)
     count = 0
     for i in range(n_owned):
         for p in range(row_start[i], row_start[i + 1]):
-            q = j[p]
+            q = _at(j, p)
             if _separation(x, i, x, q, three)[3] < cutoff2:
                 out_j[count] = q
                 out_c[count] = coefficients[p]
                 count += 1
         out_start[i + 1] = count
     return out_start[:n_owned + 1], out_j[:count], out_c[:count]
+
+
+ALL_COLUMNS = np.int64(1) << 62
+"""An upper column bound no matrix reaches: rows dealt with it go whole into the
+first block (``ppe_rows`` without a split)."""
+
+
+@njit(cache=True, inline="always")
+def _assembled_row_pair(begin, end, j, coefficients, near, row_of, diagonal_column,
+                        cols, vals, near_vals, near_flags):
+    """A's row (``_assembled_row``) and, in the same insertion sort, the row of the
+    preconditioner's matrix (the pairs where ``near[p - begin]``) into row buffers:
+    ``near_vals`` its values, ``near_flags`` its entries (the diagonal always).
+    Each sum is taken in the order of the pairs, as in two separate assemblies.
+    Returns the entries, sum_j c_ij and the sum over the near pairs."""
+    cols[0] = diagonal_column
+    vals[0] = 0.0
+    near_vals[0] = 0.0
+    near_flags[0] = 1
+    count = 1
+    diagonal = 0.0
+    near_diagonal = 0.0
+    for p in range(begin, end):
+        c = row_of[_at(j, p)]
+        value = -coefficients[p]
+        is_near = near[p - begin]
+        near_value = value if is_near else 0.0
+        diagonal += coefficients[p]
+        if is_near:
+            near_diagonal += coefficients[p]
+        pos = count
+        while pos > 0 and cols[pos - 1] > c:
+            pos -= 1
+        if pos > 0 and cols[pos - 1] == c:
+            vals[pos - 1] += value
+            if is_near:
+                near_vals[pos - 1] += near_value
+                near_flags[pos - 1] = 1
+            continue
+        for s in range(count, pos, -1):
+            cols[s] = cols[s - 1]
+            vals[s] = vals[s - 1]
+            near_vals[s] = near_vals[s - 1]
+            near_flags[s] = near_flags[s - 1]
+        cols[pos] = c
+        vals[pos] = value
+        near_vals[pos] = near_value
+        near_flags[pos] = is_near
+        count += 1
+    for s in range(count):
+        if cols[s] == diagonal_column:
+            vals[s] += diagonal
+            near_vals[s] += near_diagonal
+            break
+    return count, diagonal, near_diagonal
+
+
+@njit(cache=True)
+def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row,
+             n_columns_owned, pc_cutoff, v, g_start, g_j, g_factor, coefficients,
+             a_ptr, a_col, a_val, b_ptr, b_col, b_val, p_ptr, p_col, p_val, q_ptr, q_col, q_val):
+    """The pressure system at positions ``x`` in one pass over the search pairs:
+    ``pair_geometry``, the eq. (8) coefficients of its pairs
+    (``pressure_laplacian_coefficients``), the rows of A = -L (``assemble_csr``) and
+    of the preconditioner's matrix (``pairs_within`` ``pc_cutoff`` and
+    ``assemble_csr``, a row without such pair keeping its sum of all c_ij on the
+    diagonal: ``ppe.preconditioner_csr``).  Each row is measured, its coefficients
+    computed and its two matrix rows assembled (in one insertion sort) while its
+    pairs are in cache; the results are those of the separate passes, bit for bit.
+
+    ``n_columns_owned`` < 0: whole rows, A into ``a_*`` and the preconditioner into
+    ``p_*`` (``b_*``, ``q_*`` untouched); >= 0: split into PETSc's MPIAIJ blocks
+    (``split_csr``), A's diagonal block into ``a_*``, its off-diagonal one into
+    ``b_*``, the preconditioner's into ``p_*`` and ``q_*``.  ``pc_cutoff`` <= 0: no
+    preconditioner rows (``p_*``, ``q_*`` untouched); an empty ``coefficients``: not
+    kept (the rows are made from each row's own).  With ``v`` (owned + halo, not
+    empty) the divergence of v on the geometry (``divergence``) comes too, else
+    an empty array.  Outputs as in ``pair_geometry``
+    and ``assemble_csr``, sized for every search pair (+ n_owned for the rows); the
+    pointers ``a_ptr`` and ``b_ptr`` always n_owned + 1 long; views of the filled parts
+    returned."""
+    n_owned = len(row_start) - 1
+    three = x.shape[1] == 3
+    inv_h = 1.0 / h
+    below = cutoff * cutoff * (1.0 - 1e-12)
+    above = cutoff * cutoff * (1.0 + 1e-12)
+    near2 = pc_cutoff * pc_cutoff
+    with_pc = pc_cutoff > 0.0
+    keep_coefficients = coefficients.shape[0] > 0
+    with_divergence = v.shape[0] > 0
+    div = np.empty(n_owned if with_divergence else 0)
+    if n_columns_owned < 0:
+        low, high = np.int64(0), ALL_COLUMNS
+    else:
+        low, high = np.int64(first_row), np.int64(first_row + n_columns_owned)
+    longest = _longest_row(row_start)
+    d0, d1, d2, r2, f = (np.empty(longest), np.empty(longest), np.empty(longest),
+                         np.empty(longest), np.empty(longest))
+    r = np.empty(longest)
+    inside = np.empty(longest, dtype=np.int8)
+    near = np.empty(longest, dtype=np.int8)
+    volume_j, rho_j, c_row = np.empty(longest), np.empty(longest), np.empty(longest)
+    row_cols = np.empty(longest, dtype=np.int64)
+    row_vals = np.empty(longest)
+    sorted_cols = np.empty(longest, dtype=np.int32)
+    sorted_vals = np.empty(longest)
+    sorted_near = np.empty(longest)
+    sorted_flags = np.empty(longest, dtype=np.int8)
+    near_j = np.empty(longest, dtype=np.int32)
+    near_c = np.empty(longest)
+    g_start[0] = 0
+    a_ptr[0] = b_ptr[0] = 0
+    if with_pc:
+        p_ptr[0] = q_ptr[0] = 0
+    count = na = nb = npc = nq = 0
+    for i in range(n_owned):
+        begin, end = row_start[i], row_start[i + 1]
+        _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
+        _row_factors(r2, end - begin, inv_h, a, cutoff, below, above, r, f, inside)
+        # the row's pairs inside the support, compacted (written always, kept by
+        # the count), then their coefficients
+        first = count
+        for k in range(end - begin):
+            g_j[count] = j[begin + k]
+            g_factor[count] = f[k]
+            r2[count - first] = r2[k]
+            d0[count - first] = d0[k]
+            d1[count - first] = d1[k]
+            d2[count - first] = d2[k]
+            count += inside[k]
+        g_start[i + 1] = count
+        m = count - first
+        n_near_pairs = 0
+        for k in range(m):
+            q = _at(g_j, first + k)
+            volume_j[k] = volume[q]
+            rho_j[k] = rho[q]
+            near[k] = r2[k] < near2
+            n_near_pairs += near[k]
+        _row_laplacian(r2, g_factor[first:count], volume_j, rho_j, rho[i], eta2, m, c_row)
+        if with_divergence:
+            total = 0.0
+            for k in range(m):
+                q = _at(g_j, first + k)
+                dv = (v[q, 0] - v[i, 0]) * d0[k] + (v[q, 1] - v[i, 1]) * d1[k]
+                if three:
+                    dv += (v[q, 2] - v[i, 2]) * d2[k]
+                total += volume_j[k] * g_factor[first + k] * dv
+            div[i] = total
+        if keep_coefficients:
+            coefficients[first:count] = c_row[:m]
+        row_j = g_j[first:count]
+        if m + 1 <= INSERTION_SORT_LIMIT:
+            n_row, diagonal, _ = _assembled_row_pair(0, m, row_j, c_row, near, row_of,
+                                                     first_row + i, sorted_cols, sorted_vals,
+                                                     sorted_near, sorted_flags)
+        else:
+            n_row, diagonal = _assembled_row(0, m, row_j, c_row, row_of, first_row + i,
+                                             row_cols, row_vals, sorted_cols, sorted_vals, 0)
+        na, nb = _dealt_row(sorted_cols, sorted_vals, 0, n_row, low, high,
+                            a_col, a_val, na, b_col, b_val, nb)
+        a_ptr[i + 1] = na
+        b_ptr[i + 1] = nb
+        if not with_pc:
+            continue
+        if m + 1 <= INSERTION_SORT_LIMIT:
+            # the near entries of the sorted row, in place
+            n_near = 0
+            for e in range(n_row):
+                sorted_cols[n_near] = sorted_cols[e]
+                sorted_vals[n_near] = sorted_near[e]
+                n_near += sorted_flags[e]
+        else:
+            m_near = 0
+            for k in range(m):
+                near_j[m_near] = row_j[k]
+                near_c[m_near] = c_row[k]
+                m_near += near[k]
+            n_near = _assembled_row(0, m_near, near_j, near_c, row_of, first_row + i,
+                                    row_cols, row_vals, sorted_cols, sorted_vals, 0)[0]
+        if n_near_pairs == 0:
+            # its one entry, the diagonal, gets all the row's c_ij (nonsingular, symmetric)
+            sorted_vals[0] = diagonal
+        npc, nq = _dealt_row(sorted_cols, sorted_vals, 0, n_near, low, high,
+                             p_col, p_val, npc, q_col, q_val, nq)
+        p_ptr[i + 1] = npc
+        q_ptr[i + 1] = nq
+    n1 = n_owned + 1
+    return (g_start[:n1], g_j[:count], g_factor[:count],
+            coefficients[:count] if keep_coefficients else coefficients, a_ptr[:n1], a_col[:na], a_val[:na], b_ptr[:n1], b_col[:nb], b_val[:nb],
+            p_ptr[:n1], p_col[:npc], p_val[:npc], q_ptr[:n1], q_col[:nq], q_val[:nq], div)
 
 
 @njit(cache=True)
@@ -627,26 +930,132 @@ def xu_shift_sum(x, row_start, j):
     n_owned = len(row_start) - 1
     dim = x.shape[1]
     three = dim == 3
+    longest = _longest_row(row_start)
+    d0, d1, d2, r2 = np.empty(longest), np.empty(longest), np.empty(longest), np.empty(longest)
+    r, w = np.empty(longest), np.empty(longest)
     out = np.zeros((n_owned, dim))
     for i in range(n_owned):
         begin, end = row_start[i], row_start[i + 1]
-        if end == begin:
+        m = end - begin
+        if m == 0:
             continue
+        _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
+        _row_sqrt(r2, m, r)
         total = 0.0
-        for p in range(begin, end):
-            total += np.sqrt(_separation(x, i, x, j[p], three)[3])
-        rbar2 = (total / (end - begin)) ** 2
+        for k in range(m):
+            total += r[k]
+        rbar2 = (total / m) ** 2
+        _row_xu_weights(r2, r, rbar2, m, w)
         s0 = s1 = s2 = 0.0
-        for p in range(begin, end):
-            d0, d1, d2, r2 = _separation(x, i, x, j[p], three)
-            if r2 > 0.0:
-                r = np.sqrt(r2)
-                weight = rbar2 / (r * r * r)
-                s0 += weight * d0
-                s1 += weight * d1
-                s2 += weight * d2
+        for k in range(m):
+            s0 += w[k] * d0[k]
+            s1 += w[k] * d1[k]
+            s2 += w[k] * d2[k]
         out[i, 0] = s0
         out[i, 1] = s1
         if three:
             out[i, 2] = s2
     return out
+
+
+@njit(cache=True)
+def xu_shift_pass(x, row_start, j, cutoff, h, a, volume, f, out_start, out_j, factor):
+    """``pair_geometry`` at ``x`` from the search pairs, with, in the same pass over
+    each row, Xu's sum X_i (``xu_shift_sum``) and the Jacobian of ``f`` (owned +
+    halo, (n_total, k)) in form (6) (``jacobian_sums``, no correction) on it: the
+    three of the shift and its Taylor correction (eqs. 15-17), bit for bit.
+    Returns the geometry's (row_start, j, F) as ``pair_geometry``, X (n_owned, dim)
+    and the Jacobian (n_owned, k, dim)."""
+    n_owned = len(row_start) - 1
+    dim = x.shape[1]
+    three = dim == 3
+    nf = f.shape[1]
+    inv_h = 1.0 / h
+    below = cutoff * cutoff * (1.0 - 1e-12)
+    above = cutoff * cutoff * (1.0 + 1e-12)
+    longest = _longest_row(row_start)
+    d0, d1, d2, r2, fac = (np.empty(longest), np.empty(longest), np.empty(longest),
+                           np.empty(longest), np.empty(longest))
+    r, w, vw = np.empty(longest), np.empty(longest), np.empty(longest)
+    inside = np.empty(longest, dtype=np.int8)
+    x_sum = np.zeros((n_owned, dim))
+    jac = np.empty((n_owned, nf, dim))
+    out_start[0] = 0
+    count = 0
+    for i in range(n_owned):
+        begin, end = row_start[i], row_start[i + 1]
+        _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
+        _row_factors(r2, end - begin, inv_h, a, cutoff, below, above, r, fac, inside)
+        first = count
+        for k in range(end - begin):
+            # written always, kept by the count; the row's buffers compacted alike
+            out_j[count] = j[begin + k]
+            factor[count] = fac[k]
+            e = count - first
+            r2[e] = r2[k]
+            r[e] = r[k]
+            d0[e] = d0[k]
+            d1[e] = d1[k]
+            d2[e] = d2[k]
+            count += inside[k]
+        out_start[i + 1] = count
+        m = count - first
+        for c in range(nf):
+            for b in range(dim):
+                jac[i, c, b] = 0.0
+        if m == 0:
+            continue
+        # Xu (15)-(16), as xu_shift_sum
+        total = 0.0
+        for k in range(m):
+            total += r[k]
+        rbar2 = (total / m) ** 2
+        _row_xu_weights(r2, r, rbar2, m, w)
+        s0 = s1 = s2 = 0.0
+        for k in range(m):
+            s0 += w[k] * d0[k]
+            s1 += w[k] * d1[k]
+            s2 += w[k] * d2[k]
+        x_sum[i, 0] = s0
+        x_sum[i, 1] = s1
+        if three:
+            x_sum[i, 2] = s2
+        # the Jacobian (6), as jacobian_sums
+        for k in range(m):
+            vw[k] = volume[_at(out_j, first + k)] * factor[first + k]
+        if nf == 3 and not three:
+            # (u, v, p) in 2D: the six sums side by side, each still in pair order (one
+            # chain of additions at a time left the pass waiting on their latency)
+            f0, f1, f2 = f[i, 0], f[i, 1], f[i, 2]
+            s00 = s01 = s10 = s11 = s20 = s21 = 0.0
+            for k in range(m):
+                q = _at(out_j, first + k)
+                e0 = (f[q, 0] - f0) * vw[k]
+                e1 = (f[q, 1] - f1) * vw[k]
+                e2 = (f[q, 2] - f2) * vw[k]
+                s00 += e0 * d0[k]
+                s01 += e0 * d1[k]
+                s10 += e1 * d0[k]
+                s11 += e1 * d1[k]
+                s20 += e2 * d0[k]
+                s21 += e2 * d1[k]
+            jac[i, 0, 0] = s00
+            jac[i, 0, 1] = s01
+            jac[i, 1, 0] = s10
+            jac[i, 1, 1] = s11
+            jac[i, 2, 0] = s20
+            jac[i, 2, 1] = s21
+            continue
+        for c in range(nf):
+            fi = f[i, c]
+            s0 = s1 = s2 = 0.0
+            for k in range(m):
+                df = (f[_at(out_j, first + k), c] - fi) * vw[k]
+                s0 += df * d0[k]
+                s1 += df * d1[k]
+                s2 += df * d2[k]
+            jac[i, c, 0] = s0
+            jac[i, c, 1] = s1
+            if three:
+                jac[i, c, 2] = s2
+    return out_start[:n_owned + 1], out_j[:count], factor[:count], x_sum, jac

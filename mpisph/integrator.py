@@ -11,14 +11,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import interface as two_phase
-from . import _compiled
 from . import operators as ops
 from . import shifting
 from .errors import SolverError
 from .kernel import SUPPORT
 from .neighbours import CELLS_PER_RADIUS, find_pairs
 from .parallel import global_count, global_max_norm
-from .ppe import PC_SUPPORT, PressureSolver, assemble_csr, preconditioner_csr
+from .ppe import PC_SUPPORT, PressureSolver, assemble_system
 from .scratch import Scratch
 from .timing import Timers
 from .walls import clip_shift
@@ -70,8 +69,9 @@ class Neighbourhood:
                               for name, a in constants.items()}
             self._search_x = np.concatenate((x_owned, self.halo.exchange_positions(x_owned)))
         with self.timers.phase("neighbour_search"):
+            # j in the scratch arrays: the last pairs are replaced by these
             self.pairs = find_pairs(self._search_x, len(x_owned), self.radius,
-                                    anchor=self.decomposition.box.lower)
+                                    anchor=self.decomposition.box.lower, scratch=self.scratch)
         self.n_global = global_count(self.comm, len(x_owned))
 
     def _furthest(self, x_all: np.ndarray, n_owned: int) -> str:
@@ -156,18 +156,14 @@ def warm_up_kernels(dim: int) -> None:
     ones, v = np.ones(n), np.zeros((n, dim))
     rows = np.arange(n, dtype=np.int64)
     pairs = find_pairs(x, n, SUPPORT * h + 0.5 * h, anchor=np.zeros(dim))
-    ops.closest_pair_on_pairs(pairs, x, rows)
-    ops.viscous_acceleration_on_pairs(pairs, x, h, ones, ones, ones, v)
+    ops.viscous_acceleration_on_pairs(pairs, x, h, ones, ones, ones, v, rows, closest=True)
     g = ops.pair_geometry(pairs, x, h)
     ops.viscous_acceleration(g, ones, ones, ones, v)
-    coefficients = ops.pressure_laplacian_coefficients(g, ones, ones)
-    csr = assemble_csr(g, coefficients, rows, 0)
-    assemble_csr(g, coefficients, rows, 0, n)
-    preconditioner_csr(g, coefficients, rows, 0, PC_SUPPORT * h)
-    _compiled.split_csr(*csr, 0, n)
+    assemble_system(pairs, x, h, ones, ones, rows, 0, None, PC_SUPPORT * h, velocity=v)
     ops.divergence(g, ones, v)
     ops.pressure_acceleration(g, ones, ones, ones)
     ops.gradient(g, ones, np.column_stack((v, ones)))
+    shifting.xu_pass(pairs, x, h, ones, np.column_stack((v, ones)))
     shifting.xu_displacement(g, 0.1, 1.0, 1.0)
 
 
@@ -240,57 +236,65 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     # (11): viscous term at x^n, the only operator there: on the search pairs, without a
     # geometry unless the Laplacian correction needs one
     x_all = nb.positions(x_n)
-    # the clustering measure, not counting a particle's own ghost
-    min_distance, closest = ops.closest_pair_on_pairs(nb.pairs, x_all, nb.constants["row"])
-    closest_position = x_n[closest].copy() if closest >= 0 else None
     with timers.phase("operators"):
         mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
         v_all = nb.with_halo_velocity(v_n)
+        # the clustering measure: the closest pair, not counting a particle's own ghost
         if laplacian_correction:
+            min_distance, closest = ops.closest_pair_on_pairs(nb.pairs, x_all, nb.constants["row"])
             g = ops.pair_geometry(nb.pairs, x_all, nb.h)   # x_all is current: no second refresh
             viscous = ops.viscous_acceleration(g, mass, rho, mu, v_all)
             viscous *= ops.laplacian_normalisation(g, mass / rho)[:, None]
             del g
-        else:
-            viscous = ops.viscous_acceleration_on_pairs(nb.pairs, x_all, nb.h, mass, rho, mu, v_all)
+        else:   # found in the viscous term's pass
+            viscous, (min_distance, closest) = ops.viscous_acceleration_on_pairs(
+                nb.pairs, x_all, nb.h, mass, rho, mu, v_all, nb.constants["row"], closest=True)
         v_star = v_n + dt * (viscous + body_force)
+    closest_position = x_n[closest].copy() if closest >= 0 else None
     del x_all, v_all
 
     # (10), (12): the pressure Poisson equation at x*
     x_star = x_n + dt * v_n
-    # the x* geometry is dropped before the x^{n+1} one is built: one set of scratch arrays
-    g = nb.geometry(x_star, in_scratch=True)
-    # a rebuild of the halo changes the halo part of every array: fetch after geometry()
+    x_all = nb.positions(x_star)
+    # a rebuild of the halo changes the halo part of every array: fetch after positions()
     mass, rho, row = (nb.constants[k] for k in ("mass", "rho", "row"))
     volume = mass / rho
     offset = nb.ghost_pressure_offset(x_star, body_force)
-    with timers.phase("operators"):
-        coefficients = ops.pressure_laplacian_coefficients(g, volume, rho)
     first_row = int(row[0]) if n else 0
     # on several ranks the rows come split into PETSc's blocks, in the assembly's pass
     split = n if nb.comm.size > 1 else None
-    # the matrices live on the rows until released after the solve, unless a set-up
-    # may be reused (then the last step's matrix is alive while these are written)
-    scratch = nb.scratch if solver.reuse_steps == 0 else None
+    pc_cutoff = None if solver.pc_support is None else solver.pc_support * nb.h
+    # div v* in the assembly's pass, unless on corrected gradients (after the geometry)
+    v_star_all = _with_halo_predicted(nb, v_star, body_force, dt)
     with timers.phase("matrix_assembly"):
-        csr = assemble_csr(g, coefficients, row, first_row, split, scratch)
-        preconditioner = (None if solver.pc_support is None else
-                          preconditioner_csr(g, coefficients, row, first_row,
-                                             solver.pc_support * nb.h, split, scratch))
+        # one pass: the x* pair geometry (in the scratch arrays: dropped before the x^{n+1}
+        # one is built), eq. (8)'s coefficients, the rows of A and of the preconditioner's
+        # matrix; the rows in scratch too unless a set-up may be reused (then the last
+        # step's matrix is alive while these are written)
+        system = assemble_system(
+            nb.pairs, x_all, nb.h, volume, rho, row, first_row, split, pc_cutoff, nb.scratch,
+            rows_in_scratch=solver.reuse_steps == 0, keep_coefficients=bool(np.any(offset)),
+            velocity=None if gradient_correction else v_star_all)
+    del x_all
+    g = system.geometry
     # the particle ids name the rows (prepare above): the AMG set-up is reused only
     # for the same rows
-    solver.set_matrix(csr, n_global=nb.n_global, row_ids=ids,
+    solver.set_matrix(system.matrix, n_global=nb.n_global, row_ids=ids,
                       first_row=first_row,   # no rows, no entries: 0 is as good as any
-                      preconditioner=preconditioner)
+                      preconditioner=system.preconditioner)
     with timers.phase("operators"):
         # a ghost's pressure is its partner's unknown plus the hydrostatic offset,
         # which moves to the right-hand side: b_i += sum_j c_ij offset_j
-        ghost_rhs = g.sum_over_j(coefficients * offset[g.j]) if np.any(offset) else 0.0
-    del coefficients, csr, preconditioner   # the matrices hold them
-    with timers.phase("operators"):
-        gc = ops.corrected_gradients(g, volume) if gradient_correction else g
-        div_v_star = ops.divergence(gc, volume, _with_halo_predicted(nb, v_star, body_force, dt))
+        ghost_rhs = (g.sum_over_j(system.coefficients * offset[g.j]) if np.any(offset)
+                     else 0.0)
+        if gradient_correction:
+            gc = ops.corrected_gradients(g, volume)
+            div_v_star = ops.divergence(gc, volume, v_star_all)
+        else:
+            gc = g
+            div_v_star = system.divergence
         rhs = -div_v_star / dt + ghost_rhs   # A = -L, so A p = -(1/dt) div v* + ...
+    del system, v_star_all   # the matrices hold their rows
     p_new, iterations = solver.solve(rhs, state["p"], step)
 
     with timers.phase("operators"):
@@ -306,17 +310,32 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     max_shift = 0.0
     phase_changes = 0
     if shift_coefficient is not None:
-        g = nb.geometry(x_new, in_scratch=True)   # the x* one is gone (del above)
+        rule = shifting.as_rule(shift_coefficient)
+        # Xu's shift without corrected gradients: the x^{n+1} geometry, Xu's sum and
+        # the Jacobian of (v, p) in one pass (shifting.xu_pass)
+        one_pass = rule.kind == shifting.XU and not gradient_correction
+        if one_pass:
+            x_all = nb.positions(x_new)
+        else:
+            g = nb.geometry(x_new, in_scratch=True)   # the x* one is gone (del above)
         with timers.phase("shifting"):
             volume = nb.constants["mass"] / nb.constants["rho"]
             max_speed = global_max_norm(nb.comm, v_new)
-            delta = shifting.displacement(shift_coefficient, g, volume, max_speed, dt)
+            # (v, p) on owned + halo: columns 0..dim-1 v, dim p (its ghosts' offset added)
+            p_all = nb.with_halo(p_new) + nb.ghost_pressure_offset(x_new, body_force)
+            fields = np.column_stack((nb.with_halo_velocity(v_new), p_all))
+            if one_pass:
+                g, x_sum, jacobian = shifting.xu_pass(nb.pairs, x_all, nb.h, volume, fields,
+                                                      nb.scratch)
+                del x_all
+                delta = shifting.xu_scaled(rule.coefficient, max_speed, dt, x_sum)
+            else:
+                delta = shifting.displacement(rule, g, volume, max_speed, dt)
             if wall_limits is not None:
                 delta = clip_shift(x_new, delta, *wall_limits)
-            gc = ops.corrected_gradients(g, volume) if gradient_correction else g
-            # the Jacobian of (v, p) in one pass over the pairs: rows 0..dim-1 grad v, dim grad p
-            p_all = nb.with_halo(p_new) + nb.ghost_pressure_offset(x_new, body_force)
-            jacobian = ops.gradient(gc, volume, np.column_stack((nb.with_halo_velocity(v_new), p_all)))
+            if not one_pass:
+                gc = ops.corrected_gradients(g, volume) if gradient_correction else g
+                jacobian = ops.gradient(gc, volume, fields)
             grad_v, grad_p = jacobian[:, :-1, :], jacobian[:, -1, :]
             v_new = shifting.taylor_correct(v_new, grad_v, delta)
             p_new = shifting.taylor_correct(p_new, grad_p, delta)

@@ -21,6 +21,9 @@ from functools import cached_property
 import numpy as np
 
 from . import _compiled
+from .scratch import Scratch
+
+SCRATCH_J = "pairs.j"
 
 
 @dataclass
@@ -67,7 +70,7 @@ def _empty(n_owned: int, n_total: int, radius: float) -> PairList:
 
 
 def find_pairs(x: np.ndarray, n_owned: int, radius: float,
-               anchor: np.ndarray | None = None) -> PairList:
+               anchor: np.ndarray | None = None, scratch: Scratch | None = None) -> PairList:
     """All pairs (i owned, j in x) with 0 < |x_i - x_j| < radius, or i != j at r = 0.
 
     ``x`` holds owned positions first (rows < n_owned), then halo positions.
@@ -75,6 +78,8 @@ def find_pairs(x: np.ndarray, n_owned: int, radius: float,
     With ``anchor`` (a point, e.g. the box's lower corner) the cells of side
     ``radius / CELLS_PER_RADIUS`` are those of the lattice through it, the cells
     of ``Decomposition.owned_order``: owned j then come in increasing order.
+    With ``scratch``, ``j`` is a view of its array "pairs.j" (valid until the next
+    search with it; the array grows as needed and is kept).
     """
     x = np.ascontiguousarray(x, dtype=np.float64)
     n_total = len(x)
@@ -88,8 +93,14 @@ def find_pairs(x: np.ndarray, n_owned: int, radius: float,
         # a whole number of cells below the lowest particle; one cell more so
         # that round-off in the floor cannot put it below the grid
         origin = anchor + (np.floor((low - anchor) / cell) - 1.0) * cell
-    row_start, j = _compiled.find_pairs(x, n_owned, float(radius), CELLS_PER_RADIUS,
-                                        np.ascontiguousarray(origin, dtype=np.float64))
+    buffer = np.zeros(0, dtype=np.int32) if scratch is None else scratch.held(SCRATCH_J, np.int32)
+    row_start, j, buffer = _compiled.find_pairs(x, n_owned, float(radius), CELLS_PER_RADIUS,
+                                                np.ascontiguousarray(origin, dtype=np.float64),
+                                                buffer)
+    if scratch is None:
+        j = j.copy()     # its own array, not a view of a larger one
+    else:
+        scratch.keep(SCRATCH_J, buffer)
     return PairList(j, row_start, n_owned, n_total, radius)
 
 

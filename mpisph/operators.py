@@ -115,12 +115,8 @@ class CompactGeometry:
         x = np.ascontiguousarray(x, dtype=np.float64)
         cutoff = support_cutoff(h)
         a = kernel.normalisation(x.shape[1], h)
-        n, m = pairs.n_owned, len(pairs.j)
-        return cls(x, *compiled.pair_geometry(
-            x, pairs.row_start, pairs.j, cutoff, h, a,
-            scratch_array(scratch, "geometry.row_start", n + 1, np.int64),
-            scratch_array(scratch, "geometry.j", m, np.int32),
-            scratch_array(scratch, "geometry.factor", m)), h)
+        return cls(x, *compiled.pair_geometry(x, pairs.row_start, pairs.j, cutoff, h, a,
+                                              *geometry_buffers(pairs, scratch)), h)
 
     def __len__(self) -> int:
         return len(self.j)
@@ -157,6 +153,16 @@ class CompactGeometry:
 
     sum_over_j = PairGeometry.sum_over_j
     x_dot_grad_w = PairGeometry.x_dot_grad_w
+
+
+def geometry_buffers(pairs: PairList, scratch: Scratch | None) -> tuple[np.ndarray, ...]:
+    """The arrays a compiled pass writes a ``CompactGeometry`` of ``pairs`` into (row
+    pointer, j, F), long enough for every pair: ``scratch``'s (the same for every
+    geometry built with it) or new ones."""
+    n, m = pairs.n_owned, len(pairs.j)
+    return (scratch_array(scratch, "geometry.row_start", n + 1, np.int64),
+            scratch_array(scratch, "geometry.j", m, np.int32),
+            scratch_array(scratch, "geometry.factor", m))
 
 
 def pair_geometry(pairs: PairList, x: np.ndarray, h: float,
@@ -234,7 +240,7 @@ def viscous_acceleration(g: PairGeometry, mass: np.ndarray, rho: np.ndarray,
     if isinstance(g, CompactGeometry):
         return compiled.viscous_acceleration(g.x, g.row_start, g.j, g.factor, g.eta2,
                                              _f64(mass), _f64(rho), _f64(mu), _f64(v),
-                                             0.0, g.h, g.a)
+                                             0.0, g.h, g.a, False, _NO_IDENTITY)[0]
     i, j = g.i, g.j
     coeff = (mass[j] * (mu[i] + mu[j]) * g.x_dot_grad_w()
              / (rho[i] * rho[j] * (g.r * g.r + g.eta2)))
@@ -257,26 +263,38 @@ def laplacian_normalisation(g: PairGeometry, volume: np.ndarray) -> np.ndarray:
     return np.divide(g.dim, moment, out=np.ones(g.n_owned), where=moment > 0)
 
 
-def closest_pair_on_pairs(pairs: PairList, x: np.ndarray,
-                          identity: np.ndarray | None = None) -> tuple[float, int]:
-    """``closest_pair`` straight on the search pairs at positions ``x`` (no geometry)."""
-    ids = (np.zeros(0, dtype=np.int64) if identity is None
-           else np.ascontiguousarray(identity, dtype=np.int64))
-    r_min, where = compiled.closest_pair(_f64(x), pairs.row_start, pairs.j, ids)
+_NO_IDENTITY = np.zeros(0, dtype=np.int64)
+
+
+def _identity(identity: np.ndarray | None) -> np.ndarray:
+    return _NO_IDENTITY if identity is None else np.ascontiguousarray(identity, dtype=np.int64)
+
+
+def _closest(r_min: float, where: int) -> tuple[float, int]:
     return (float(r_min), int(where)) if where >= 0 else (float("inf"), -1)
 
 
+def closest_pair_on_pairs(pairs: PairList, x: np.ndarray,
+                          identity: np.ndarray | None = None) -> tuple[float, int]:
+    """``closest_pair`` straight on the search pairs at positions ``x`` (no geometry)."""
+    return _closest(*compiled.closest_pair(_f64(x), pairs.row_start, pairs.j, _identity(identity)))
+
+
 def viscous_acceleration_on_pairs(pairs: PairList, x: np.ndarray, h: float, mass: np.ndarray,
-                                  rho: np.ndarray, mu: np.ndarray, v: np.ndarray) -> np.ndarray:
+                                  rho: np.ndarray, mu: np.ndarray, v: np.ndarray,
+                                  identity: np.ndarray | None = None, closest: bool = False):
     """Eq. (7) straight on the search pairs at positions ``x``, those beyond the support
     skipped on the fly: ``viscous_acceleration(pair_geometry(pairs, x, h), ...)``
-    without building (or storing) the geometry, for a stage that needs (7) alone."""
+    without building (or storing) the geometry, for a stage that needs (7) alone.
+    With ``closest``, returns (eq. 7, (r_min, i)): also ``closest_pair_on_pairs(pairs,
+    x, identity)``, found in the same pass."""
     x = _f64(x)
     dim = x.shape[1]
     cutoff = support_cutoff(h)
-    return compiled.viscous_acceleration(x, pairs.row_start, pairs.j, np.zeros(0),
-                                         ETA2_FACTOR * h * h, _f64(mass), _f64(rho), _f64(mu),
-                                         _f64(v), cutoff, h, kernel.normalisation(dim, h))
+    viscous, r_min, where = compiled.viscous_acceleration(
+        x, pairs.row_start, pairs.j, np.zeros(0), ETA2_FACTOR * h * h, _f64(mass), _f64(rho),
+        _f64(mu), _f64(v), cutoff, h, kernel.normalisation(dim, h), closest, _identity(identity))
+    return (viscous, _closest(r_min, where)) if closest else viscous
 
 
 def pressure_laplacian_coefficients(g: PairGeometry, volume: np.ndarray,

@@ -23,8 +23,9 @@ import numpy as np
 
 from .errors import CaseError, SolverError
 from . import _compiled
-from .kernel import SUPPORT
-from .operators import CompactGeometry, PairGeometry
+from .kernel import SUPPORT, normalisation as kernel_normalisation
+from .operators import (ETA2_FACTOR, CompactGeometry, PairGeometry, geometry_buffers,
+                        support_cutoff)
 from .scratch import Scratch, array as scratch_array
 from .timing import Timers
 
@@ -145,6 +146,73 @@ def preconditioner_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.nda
         indptr, _, values = csr.diagonal if isinstance(csr, SplitCSR) else csr
         values[indptr[lonely]] = g.sum_over_j(coefficients)[lonely]
     return csr
+
+
+class PressureSystem(NamedTuple):
+    """What ``assemble_system`` builds in its one pass."""
+
+    geometry: CompactGeometry       # the pair geometry at the positions given
+    coefficients: np.ndarray | None # eq. (8)'s c_ij of its pairs (None: not kept)
+    matrix: object                  # A's rows: (indptr, indices, values) or SplitCSR
+    preconditioner: object          # the preconditioner's rows, the same way, or None
+    divergence: np.ndarray | None   # div v on the geometry (None: no velocity given)
+
+
+def assemble_system(pairs, x: np.ndarray, h: float, volume: np.ndarray, rho: np.ndarray,
+                    row_of: np.ndarray, first_row: int, n_owned_columns: int | None = None,
+                    pc_cutoff: float | None = None, scratch: Scratch | None = None,
+                    rows_in_scratch: bool = True, keep_coefficients: bool = True,
+                    velocity: np.ndarray | None = None) -> PressureSystem:
+    """Eq. (12)'s system at positions ``x`` from the search ``pairs``, in one compiled
+    pass (``_compiled.ppe_rows``): the geometry, coefficients, A's rows and the
+    preconditioner's rows that ``pair_geometry``, ``pressure_laplacian_coefficients``,
+    ``assemble_csr`` and ``preconditioner_csr`` give, bit for bit, without their three
+    further passes over the pairs, and with ``velocity`` (owned + halo) its divergence
+    (``operators.divergence`` on that geometry, uncorrected).
+
+    Rows split (``SplitCSR``) with ``n_owned_columns``; preconditioner rows with
+    ``pc_cutoff`` (a distance).  With ``scratch`` the geometry is written into its
+    arrays (those of ``pair_geometry``), and with ``rows_in_scratch`` the rows too
+    (those of ``assemble_csr``: the matrices made of the last ones must be gone).
+    Without ``keep_coefficients`` they are not stored (the step's peak memory is at
+    the AMG set-up, after the assembly)."""
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    n, m = pairs.n_owned, len(pairs.j)
+    capacity = m + n
+    split = n_owned_columns is not None
+    with_pc = pc_cutoff is not None
+    rows = scratch if rows_in_scratch else None
+
+    def out(owner, name, length, dtype=np.float64, used=True):
+        return scratch_array(owner, name, length if used else 0, dtype)
+
+    matrix = [out(rows, "matrix.d_ptr", n + 1, np.int32), out(rows, "matrix.d_col", capacity, np.int32),
+              out(rows, "matrix.d_val", capacity), out(rows, "matrix.o_ptr", n + 1, np.int32),
+              out(rows, "matrix.o_col", capacity, np.int32, split),
+              out(rows, "matrix.o_val", capacity, used=split)]
+    pc = [out(rows, "preconditioner.d_ptr", n + 1, np.int32, with_pc),
+          out(rows, "preconditioner.d_col", capacity, np.int32, with_pc),
+          out(rows, "preconditioner.d_val", capacity, used=with_pc),
+          out(rows, "preconditioner.o_ptr", n + 1, np.int32, with_pc),
+          out(rows, "preconditioner.o_col", capacity, np.int32, with_pc and split),
+          out(rows, "preconditioner.o_val", capacity, used=with_pc and split)]
+    v = (np.zeros((0, x.shape[1])) if velocity is None
+         else np.ascontiguousarray(velocity, dtype=np.float64))
+    result = _compiled.ppe_rows(
+        x, pairs.row_start, pairs.j, support_cutoff(h), float(h), kernel_normalisation(x.shape[1], h),
+        ETA2_FACTOR * h * h, np.ascontiguousarray(volume, dtype=np.float64),
+        np.ascontiguousarray(rho, dtype=np.float64),
+        np.ascontiguousarray(row_of, dtype=np.int64), int(first_row),
+        -1 if not split else int(n_owned_columns), float(pc_cutoff) if with_pc else 0.0, v,
+        *geometry_buffers(pairs, scratch), np.empty(m if keep_coefficients else 0), *matrix, *pc)
+
+    def rows_of(blocks):
+        return SplitCSR(blocks[:3], blocks[3:]) if split else blocks[:3]
+
+    return PressureSystem(CompactGeometry(x, *result[:3], h),
+                          result[3] if keep_coefficients else None,
+                          rows_of(result[4:10]), rows_of(result[10:16]) if with_pc else None,
+                          result[16] if velocity is not None else None)
 
 
 PC_SUPPORT = 1.8

@@ -32,6 +32,18 @@ class Scratch:
             self._arrays[name] = array
         return array
 
+    def held(self, name: str, dtype=np.float64) -> np.ndarray:
+        """The array under ``name`` as it is (empty if none, or of another dtype): for
+        a kernel that grows its own output and hands the grown array back to ``keep``."""
+        array = self._arrays.get(name)
+        if array is None or array.dtype != np.dtype(dtype):
+            return np.zeros(0, dtype=dtype)
+        return array
+
+    def keep(self, name: str, array: np.ndarray) -> None:
+        """Hold ``array`` under ``name`` (replacing the one held)."""
+        self._arrays[name] = array
+
     @property
     def nbytes(self) -> int:
         return sum(a.nbytes for a in self._arrays.values())

@@ -13,8 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernel
-from ._compiled import xu_shift_sum
-from .operators import CompactGeometry, PairGeometry
+from . import _compiled
+from .operators import CompactGeometry, PairGeometry, geometry_buffers, support_cutoff
+from .scratch import Scratch
 
 XU = "xu"
 FICKIAN = "fickian"
@@ -35,12 +36,33 @@ def xu_displacement(g: PairGeometry, coefficient: float, max_speed: float, dt: f
     from its neighbours.  Coincident pairs (r = 0) are skipped.
     """
     if isinstance(g, CompactGeometry):   # compiled, one pass without per-pair arrays
-        return coefficient * max_speed * dt * xu_shift_sum(g.x, g.row_start, g.j)
+        return xu_scaled(coefficient, max_speed, dt, _compiled.xu_shift_sum(g.x, g.row_start, g.j))
     rbar = mean_neighbour_distance(g)
     with np.errstate(divide="ignore", invalid="ignore"):
         weight = np.where(g.r > 0.0, rbar[g.i] ** 2 / g.r ** 3, 0.0)   # (rbar^2/r^2) / r
     x_sum = g.sum_over_j(weight[:, None] * g.dx)
+    return xu_scaled(coefficient, max_speed, dt, x_sum)
+
+
+def xu_scaled(coefficient: float, max_speed: float, dt: float, x_sum: np.ndarray) -> np.ndarray:
+    """delta x_i = C alpha X_i, alpha = v_max dt (15), from Xu's sum X_i (16)."""
     return coefficient * max_speed * dt * x_sum
+
+
+def xu_pass(pairs, x: np.ndarray, h: float, volume: np.ndarray, f: np.ndarray,
+            scratch: Scratch | None = None) -> tuple[CompactGeometry, np.ndarray, np.ndarray]:
+    """The pair geometry at ``x`` from the search ``pairs``, Xu's sum X_i (16) and the
+    Jacobian of ``f`` (owned + halo, (n_total, k)) in form (6), for the shift and
+    its Taylor correction (17), in one compiled pass (``_compiled.xu_shift_pass``):
+    ``pair_geometry``, ``xu_shift_sum`` and ``operators.gradient`` on it, bit for bit.
+    The geometry in ``scratch``'s arrays if given (as ``pair_geometry``)."""
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    row_start, j, factor, x_sum, jacobian = _compiled.xu_shift_pass(
+        x, pairs.row_start, pairs.j, support_cutoff(h), float(h),
+        kernel.normalisation(x.shape[1], h), np.ascontiguousarray(volume, dtype=np.float64),
+        np.ascontiguousarray(f.reshape(len(f), -1), dtype=np.float64),
+        *geometry_buffers(pairs, scratch))
+    return CompactGeometry(x, row_start, j, factor, h), x_sum, jacobian
 
 
 def concentration(g: PairGeometry, volume: np.ndarray) -> np.ndarray:
@@ -90,11 +112,15 @@ class ShiftRule:
             raise ValueError(f"unknown shifting kind {self.kind!r} (one of {', '.join(KINDS)})")
 
 
+def as_rule(rule: ShiftRule | float) -> ShiftRule:
+    """``rule`` as a ``ShiftRule`` (a bare float: Xu's C)."""
+    return rule if isinstance(rule, ShiftRule) else ShiftRule(XU, float(rule))
+
+
 def displacement(rule: ShiftRule | float, g: PairGeometry, volume: np.ndarray,
                  max_speed: float, dt: float) -> np.ndarray:
     """The shift delta x_i of every owned particle by ``rule`` (a bare float: Xu's C)."""
-    if not isinstance(rule, ShiftRule):
-        rule = ShiftRule(XU, float(rule))
+    rule = as_rule(rule)
     if rule.kind == FICKIAN:
         return fickian_displacement(g, volume, rule.coefficient)
     return xu_displacement(g, rule.coefficient, max_speed, dt)

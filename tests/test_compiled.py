@@ -181,3 +181,115 @@ def test_assembly_split_in_its_own_pass_equals_the_split_of_the_rows():
         for a, b in zip(fused.diagonal + fused.off_diagonal,
                         reference.diagonal + reference.off_diagonal):
             assert a.dtype == b.dtype and np.array_equal(a, b)
+
+
+def isolated_particle_cloud(dim):
+    """``cloud`` plus an owned particle 2.5 h from its nearest neighbour: inside the
+    support, beyond the preconditioner's 1.8 h (a row without near pairs)."""
+    g_np, g, pairs_np, pairs, f = cloud(dim, seed=3)
+    x = g.x
+    far = x[np.argmin(x[:, 0])] - np.eye(dim)[0] * 2.5   # every other particle further
+    x = np.vstack((far, x))
+    n_owned = g.n_owned + 1
+    fields = {k: np.concatenate((v[:1], v)) for k, v in f.items()}
+    fields["rows"] = np.arange(len(x), dtype=np.int64)[::-1].copy()
+    pairs = find_pairs(x, n_owned, SUPPORT + 0.5)
+    return pairs, x, fields
+
+
+def flat(rows):
+    from mpisph.ppe import SplitCSR
+    return list(rows.diagonal + rows.off_diagonal) if isinstance(rows, SplitCSR) else list(rows)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("repeated_rows", [False, True])
+@pytest.mark.parametrize("split_rows", [False, True])
+def test_one_pass_pressure_system_equals_the_separate_passes(dim, repeated_rows, split_rows):
+    """ppe.assemble_system (the step's one pass at x*) gives what pair_geometry,
+    pressure_laplacian_coefficients, assemble_csr, preconditioner_csr and divergence
+    give, bit for bit: with rows shared by images (repeated columns, i's own image),
+    split into MPIAIJ blocks, a row without a pair closer than 1.8 h (3D: rows longer
+    than the insertion sort's limit)."""
+    from mpisph.ppe import assemble_system, preconditioner_csr
+    pairs, x, f = isolated_particle_cloud(dim)
+    h, first_row = 1.0, 5
+    rows = f["rows"] % (len(f["rows"]) // 3) if repeated_rows else f["rows"]
+    rows = rows + first_row
+    volume = f["mass"] / f["rho"]
+    n_columns = pairs.n_owned if split_rows else None
+    g = ops.pair_geometry(pairs, x, h)
+    c = ops.pressure_laplacian_coefficients(g, volume, f["rho"])
+    a_rows = assemble_csr(g, c, rows, first_row, n_columns)
+    p_rows = preconditioner_csr(g, c, rows, first_row, 1.8 * h, n_columns)
+    assert g.row_start[1] > 0   # the isolated particle has pairs, none closer than 1.8 h
+    system = assemble_system(pairs, x, h, volume, f["rho"], rows, first_row, n_columns,
+                             1.8 * h, velocity=f["vector"])
+    for a, b in ((system.geometry.row_start, g.row_start), (system.geometry.j, g.j),
+                 (system.geometry.factor, g.factor), (system.coefficients, c),
+                 (system.divergence, ops.divergence(g, volume, f["vector"])),
+                 *zip(flat(system.matrix), flat(a_rows)),
+                 *zip(flat(system.preconditioner), flat(p_rows))):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    # the isolated particle's preconditioner row: its diagonal alone, all its c_ij
+    p_indptr, _, p_values = flat(system.preconditioner)[:3]
+    assert p_indptr[1] - p_indptr[0] == 1 and p_values[0] == pytest.approx(c[:g.row_start[1]].sum())
+    # without the preconditioner, the coefficients or the velocity
+    bare = assemble_system(pairs, x, h, volume, f["rho"], rows, first_row, n_columns,
+                           keep_coefficients=False)
+    assert bare.preconditioner is None and bare.coefficients is None and bare.divergence is None
+    for a, b in zip(flat(bare.matrix), flat(a_rows)):
+        assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("components", [1, "velocity and pressure"])
+def test_one_pass_shift_equals_the_separate_passes(dim, components):
+    """shifting.xu_pass (the step's one pass at x^{n+1}): pair_geometry, xu_shift_sum
+    and the Jacobian (6) of the same fields, bit for bit."""
+    from mpisph._compiled import xu_shift_sum
+    _, _, _, pairs, f = cloud(dim, seed=8)
+    x = cloud(dim, seed=8)[1].x
+    volume = f["mass"] / f["rho"]
+    fields = (f["scalar"][:, None] if components == 1
+              else np.column_stack((f["vector"], f["scalar"])))
+    g = ops.pair_geometry(pairs, x, 1.0)
+    g1, x_sum, jacobian = shifting.xu_pass(pairs, x, 1.0, volume, fields)
+    assert np.array_equal(g1.row_start, g.row_start) and np.array_equal(g1.j, g.j)
+    assert np.array_equal(g1.factor, g.factor)
+    assert np.array_equal(x_sum, xu_shift_sum(g.x, g.row_start, g.j))
+    assert np.array_equal(jacobian, ops.gradient(g, volume, fields))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_viscous_pass_finds_the_closest_pair(dim):
+    """viscous_acceleration_on_pairs(..., closest=True): eq. (7) as without, and the
+    closest pair as closest_pair_on_pairs finds it, images of a particle skipped."""
+    _, g, _, pairs, f = cloud(dim, seed=2)
+    args = (f["mass"], f["rho"], f["mu"], f["vector"])
+    plain = ops.viscous_acceleration_on_pairs(pairs, g.x, g.h, *args)
+    for identity in (None, f["rows"] % 50):
+        viscous, closest = ops.viscous_acceleration_on_pairs(pairs, g.x, g.h, *args,
+                                                             identity, closest=True)
+        assert np.array_equal(viscous, plain)
+        assert closest == ops.closest_pair_on_pairs(pairs, g.x, identity)
+    with_images = ops.closest_pair_on_pairs(pairs, g.x, f["rows"] % 50)
+    assert with_images[0] >= ops.closest_pair_on_pairs(pairs, g.x)[0]
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_search_into_a_scratch_array(dim):
+    """find_pairs(..., scratch=): the same pairs, j a view of the scratch's array, which
+    grows (3D: more than its first guess of pairs) and is kept for the next search."""
+    from mpisph.neighbours import SCRATCH_J
+    from mpisph.scratch import Scratch
+    _, g, _, first, _ = cloud(dim, seed=4)
+    pairs = find_pairs(g.x, first.n_owned, first.radius)   # the reference: no scratch
+    scratch = Scratch()
+    scratch.keep(SCRATCH_J, np.zeros(1024, dtype=np.int32))   # short: it has to grow
+    again = find_pairs(g.x, pairs.n_owned, pairs.radius, scratch=scratch)
+    assert np.array_equal(again.row_start, pairs.row_start) and np.array_equal(again.j, pairs.j)
+    held = scratch.held(SCRATCH_J, np.int32)
+    assert np.shares_memory(again.j, held) and len(held) >= len(pairs.j)
+    third = find_pairs(g.x, pairs.n_owned, pairs.radius, scratch=scratch)
+    assert scratch.held(SCRATCH_J, np.int32) is held and np.array_equal(third.j, pairs.j)
