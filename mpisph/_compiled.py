@@ -161,6 +161,29 @@ def _row_xu_weights(r2, r, rbar2, m, out):
         out[k] = w if r2[k] > 0.0 else 0.0
 
 
+@njit(cache=True, inline="always")
+def _measured_row(x, i, j, begin, end, three, inv_h, a, cutoff, below, above,
+                  d0, d1, d2, r2, r, f, inside, out_j, out_factor, count):
+    """Row i's search pairs begin..end measured (``_stage_row``, ``_row_factors``) and
+    those inside the support kept, as ``pair_geometry`` keeps them: j and F into
+    ``out_j``/``out_factor`` from ``count`` on, the row buffers (x_ij, r^2, r)
+    compacted alike from 0 (written always, kept by the count); returns the new count."""
+    _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
+    _row_factors(r2, end - begin, inv_h, a, cutoff, below, above, r, f, inside)
+    first = count
+    for k in range(end - begin):
+        out_j[count] = j[begin + k]
+        out_factor[count] = f[k]
+        e = count - first
+        r2[e] = r2[k]
+        r[e] = r[k]
+        d0[e] = d0[k]
+        d1[e] = d1[k]
+        d2[e] = d2[k]
+        count += inside[k]
+    return count
+
+
 # -- neighbour search --------------------------------------------------------------
 
 @njit(cache=True)
@@ -818,19 +841,10 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
     count = na = nb = npc = nq = 0
     for i in range(n_owned):
         begin, end = row_start[i], row_start[i + 1]
-        _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
-        _row_factors(r2, end - begin, inv_h, a, cutoff, below, above, r, f, inside)
-        # the row's pairs inside the support, compacted (written always, kept by
-        # the count), then their coefficients
+        # the row's pairs inside the support, then their coefficients
         first = count
-        for k in range(end - begin):
-            g_j[count] = j[begin + k]
-            g_factor[count] = f[k]
-            r2[count - first] = r2[k]
-            d0[count - first] = d0[k]
-            d1[count - first] = d1[k]
-            d2[count - first] = d2[k]
-            count += inside[k]
+        count = _measured_row(x, i, j, begin, end, three, inv_h, a, cutoff, below, above,
+                              d0, d1, d2, r2, r, f, inside, g_j, g_factor, count)
         g_start[i + 1] = count
         m = count - first
         n_near_pairs = 0
@@ -924,6 +938,25 @@ def split_csr(indptr, indices, values, first_row, n_columns_owned):
 
 # -- Xu shifting, eqs. (15)-(16) -----------------------------------------------------
 
+@njit(cache=True, inline="always")
+def _xu_row(r2, r, d0, d1, d2, m, w, out, i, three):
+    """Xu's sum X_i (16) of a row's m > 0 staged pairs (r taken) into ``out[i]``."""
+    total = 0.0
+    for k in range(m):
+        total += r[k]
+    rbar2 = (total / m) ** 2
+    _row_xu_weights(r2, r, rbar2, m, w)
+    s0 = s1 = s2 = 0.0
+    for k in range(m):
+        s0 += w[k] * d0[k]
+        s1 += w[k] * d1[k]
+        s2 += w[k] * d2[k]
+    out[i, 0] = s0
+    out[i, 1] = s1
+    if three:
+        out[i, 2] = s2
+
+
 @njit(cache=True)
 def xu_shift_sum(x, row_start, j):
     """X_i = sum_j (rbar_i^2 / r_ij^2) x_ij / r_ij, rbar_i the mean neighbour distance."""
@@ -941,20 +974,7 @@ def xu_shift_sum(x, row_start, j):
             continue
         _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
         _row_sqrt(r2, m, r)
-        total = 0.0
-        for k in range(m):
-            total += r[k]
-        rbar2 = (total / m) ** 2
-        _row_xu_weights(r2, r, rbar2, m, w)
-        s0 = s1 = s2 = 0.0
-        for k in range(m):
-            s0 += w[k] * d0[k]
-            s1 += w[k] * d1[k]
-            s2 += w[k] * d2[k]
-        out[i, 0] = s0
-        out[i, 1] = s1
-        if three:
-            out[i, 2] = s2
+        _xu_row(r2, r, d0, d1, d2, m, w, out, i, three)
     return out
 
 
@@ -984,20 +1004,9 @@ def xu_shift_pass(x, row_start, j, cutoff, h, a, volume, f, out_start, out_j, fa
     count = 0
     for i in range(n_owned):
         begin, end = row_start[i], row_start[i + 1]
-        _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
-        _row_factors(r2, end - begin, inv_h, a, cutoff, below, above, r, fac, inside)
         first = count
-        for k in range(end - begin):
-            # written always, kept by the count; the row's buffers compacted alike
-            out_j[count] = j[begin + k]
-            factor[count] = fac[k]
-            e = count - first
-            r2[e] = r2[k]
-            r[e] = r[k]
-            d0[e] = d0[k]
-            d1[e] = d1[k]
-            d2[e] = d2[k]
-            count += inside[k]
+        count = _measured_row(x, i, j, begin, end, three, inv_h, a, cutoff, below, above,
+                              d0, d1, d2, r2, r, fac, inside, out_j, factor, count)
         out_start[i + 1] = count
         m = count - first
         for c in range(nf):
@@ -1005,21 +1014,7 @@ def xu_shift_pass(x, row_start, j, cutoff, h, a, volume, f, out_start, out_j, fa
                 jac[i, c, b] = 0.0
         if m == 0:
             continue
-        # Xu (15)-(16), as xu_shift_sum
-        total = 0.0
-        for k in range(m):
-            total += r[k]
-        rbar2 = (total / m) ** 2
-        _row_xu_weights(r2, r, rbar2, m, w)
-        s0 = s1 = s2 = 0.0
-        for k in range(m):
-            s0 += w[k] * d0[k]
-            s1 += w[k] * d1[k]
-            s2 += w[k] * d2[k]
-        x_sum[i, 0] = s0
-        x_sum[i, 1] = s1
-        if three:
-            x_sum[i, 2] = s2
+        _xu_row(r2, r, d0, d1, d2, m, w, x_sum, i, three)   # as xu_shift_sum
         # the Jacobian (6), as jacobian_sums
         for k in range(m):
             vw[k] = volume[_at(out_j, first + k)] * factor[first + k]
