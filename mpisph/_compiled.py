@@ -25,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._deps import numba
+from .kernel import SUPPORT
 
 _numba_njit = numba().njit
 
@@ -1054,3 +1055,80 @@ def xu_shift_pass(x, row_start, j, cutoff, h, a, volume, f, out_start, out_j, fa
             if three:
                 jac[i, c, 2] = s2
     return out_start[:n_owned + 1], out_j[:count], factor[:count], x_sum, jac
+
+
+# -- the phase-area diagnostic (interface.colour_areas) ------------------------------
+
+@njit(cache=True, inline="always")
+def _stencil_axis(xp, origin, cell, first, shape, reach, d):
+    """Along one axis: the signed offsets from the particle at ``xp`` to the centres of
+    the 2 reach + 1 cells around it (as ``interface.shepard_colours_numpy`` computes
+    them) into ``d``; returns the local index of the first of those cells and the
+    range lo..hi of them that are this rank's."""
+    base = np.int64(np.floor((xp - origin) / cell - 0.5))
+    for k in range(2 * reach + 1):
+        d[k] = origin + ((base + k - reach) + 0.5) * cell - xp
+    start = base - reach - first
+    return start, max(0, -start), min(2 * reach + 1, shape - start)
+
+
+@njit(cache=True, inline="never")
+def _cell_row_weights(r2, m, inv_h, a, radius2, volume, out):
+    """V W(r) of m cells along the grid's last axis, 0 beyond the support."""
+    for k in range(m):
+        w = volume * _w(np.sqrt(r2[k]), inv_h, a)
+        out[k] = w if r2[k] < radius2 else 0.0
+
+
+@njit(cache=True)
+def shepard_sums(x, volume, phase, n_phases, origin, cell, first, shape, reach, h, a):
+    """sum_j V_j c_Pj W(x_c - x_j) per phase P and sum_j V_j W(x_c - x_j) at the cell
+    centres x_c of a grid (``interface.AreaGrid``: ``origin``, ``cell``, this rank's
+    ``first`` cell and ``shape`` per axis, C order), each particle scattering into the
+    cells within 3h of it (``reach`` cells per axis around its own): (numerator
+    (n_phases, cells), denominator (cells)).  One pass, no temporaries (the numpy
+    reference builds (particles x stencil) arrays); the weights of a row of cells
+    along the last axis computed together (vectorised) and added to consecutive
+    cells."""
+    n, dim = x.shape
+    inv_h = 1.0 / h
+    radius2 = (SUPPORT * h) ** 2
+    size = 1
+    for k in range(dim):
+        size *= shape[k]
+    numerator = np.zeros((n_phases, size))
+    denominator = np.zeros(size)
+    longest = 2 * reach.max() + 1
+    d = np.empty((3, longest))
+    r2 = np.empty(longest)
+    w = np.empty(longest)
+    start = np.zeros(3, dtype=np.int64)
+    lo = np.zeros(3, dtype=np.int64)
+    hi = np.ones(3, dtype=np.int64)
+    last = dim - 1
+    stride0 = shape[1] if dim == 2 else shape[1] * shape[2]
+    stride1 = 1 if dim == 2 else shape[2]
+    for p in range(n):
+        for k in range(dim):
+            start[k], lo[k], hi[k] = _stencil_axis(x[p, k], origin[k], cell[k], first[k],
+                                                   shape[k], reach[k], d[k])
+        vp = volume[p]
+        ph = phase[p]
+        m = hi[last] - lo[last]
+        if m <= 0:
+            continue
+        for k0 in range(lo[0], hi[0]):
+            r2_0 = d[0, k0] * d[0, k0]
+            k1_range = range(lo[1], hi[1]) if dim == 3 else range(0, 1)
+            for k1 in k1_range:
+                r2_01 = r2_0 + d[1, k1] * d[1, k1] if dim == 3 else r2_0
+                for k in range(m):
+                    r2[k] = r2_01 + d[last, lo[last] + k] * d[last, lo[last] + k]
+                _cell_row_weights(r2, m, inv_h, a, radius2, vp, w)
+                c = (start[0] + k0) * stride0 + start[last] + lo[last]
+                if dim == 3:
+                    c += (start[1] + k1) * stride1
+                for k in range(m):
+                    denominator[c + k] += w[k]
+                    numerator[ph, c + k] += w[k]
+    return numerator, denominator

@@ -293,3 +293,28 @@ def test_search_into_a_scratch_array(dim):
     assert np.shares_memory(again.j, held) and len(held) >= len(pairs.j)
     third = find_pairs(g.x, pairs.n_owned, pairs.radius, scratch=scratch)
     assert scratch.held(SCRATCH_J, np.int32) is held and np.array_equal(third.j, pairs.j)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("part", ["whole box", "a rank's sub-box"])
+def test_shepard_colours_match_numpy(dim, part):
+    """The phase-area diagnostic's compiled scatter (interface.shepard_colours) against
+    its numpy reference, on a whole grid and on the cells of one sub-box."""
+    from mpisph import interface
+    from mpisph.domain import Box
+    rng = np.random.default_rng(dim)
+    side = 14 if dim == 2 else 8
+    dx = 1.0 / side
+    grid_points = np.stack(np.meshgrid(*([np.arange(side)] * dim), indexing="ij"), -1)
+    x = (grid_points.reshape(-1, dim) + 0.5 + rng.uniform(-0.25, 0.25, (side ** dim, dim))) * dx
+    volume = dx ** dim * rng.uniform(0.9, 1.1, len(x))
+    phase = (x[:, 1] > 0.5 + 0.1 * np.sin(6.0 * x[:, 0])).astype(np.int32)
+    box = Box(np.zeros(dim), np.ones(dim), (False,) * dim)
+    lower, upper = ((np.zeros(dim), np.ones(dim)) if part == "whole box"
+                    else (np.full(dim, 0.3), np.full(dim, 0.8)))
+    grid = interface.AreaGrid.covering(box, dx, 4 if dim == 2 else 3, lower, upper)
+    compiled = interface.shepard_colours(grid, x, volume, phase, dx)
+    reference = interface.shepard_colours_numpy(grid, x, volume, phase, dx)
+    assert compiled.shape == reference.shape == (2, grid.size)
+    assert np.all(reference.sum(axis=0)[reference.sum(axis=0) > 0] == pytest.approx(1.0))
+    assert close(compiled, reference)
