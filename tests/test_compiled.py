@@ -318,3 +318,28 @@ def test_shepard_colours_match_numpy(dim, part):
     assert compiled.shape == reference.shape == (2, grid.size)
     assert np.all(reference.sum(axis=0)[reference.sum(axis=0) > 0] == pytest.approx(1.0))
     assert close(compiled, reference)
+
+
+def test_one_pass_kernels_with_empty_rows_and_no_particles():
+    """A particle without neighbours, and a rank without particles (n_owned = 0): the
+    one-pass kernels return empty rows (the diagonal alone in the matrices) or nothing."""
+    from mpisph.ppe import assemble_system
+    x = np.array([[0.0, 0.0], [10.0, 0.0], [10.5, 0.0]])
+    volume, v = np.ones(3), np.zeros((3, 2))
+    for n_owned in (3, 0):
+        pairs = find_pairs(x, n_owned, 3.5)
+        system = assemble_system(pairs, x, 1.0, volume, volume, np.arange(3), 0, None, 1.8,
+                                 velocity=v)
+        indptr, _, values = system.matrix
+        assert len(indptr) == n_owned + 1 and len(system.divergence) == n_owned
+        g, x_sum, jacobian = shifting.xu_pass(pairs, x, 1.0, volume, np.column_stack((v, volume)))
+        assert x_sum.shape == (n_owned, 2) and jacobian.shape == (n_owned, 3, 2)
+        viscous, closest = ops.viscous_acceleration_on_pairs(pairs, x, 1.0, volume, volume,
+                                                             volume, v, None, closest=True)
+        assert viscous.shape == (n_owned, 2)
+        if n_owned:
+            assert list(indptr) == [0, 1, 3, 5] and values[0] == 0.0
+            assert np.all(x_sum[0] == 0.0) and np.all(jacobian[0] == 0.0)
+            assert closest == (0.5, 1)
+        else:
+            assert closest == (float("inf"), -1) and len(g.j) == 0
