@@ -905,7 +905,8 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
         q_ptr[i + 1] = nq
     n1 = n_owned + 1
     return (g_start[:n1], g_j[:count], g_factor[:count],
-            coefficients[:count] if keep_coefficients else coefficients, a_ptr[:n1], a_col[:na], a_val[:na], b_ptr[:n1], b_col[:nb], b_val[:nb],
+            coefficients[:count] if keep_coefficients else coefficients,
+            a_ptr[:n1], a_col[:na], a_val[:na], b_ptr[:n1], b_col[:nb], b_val[:nb],
             p_ptr[:n1], p_col[:npc], p_val[:npc], q_ptr[:n1], q_col[:nq], q_val[:nq], div)
 
 

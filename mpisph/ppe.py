@@ -186,7 +186,8 @@ def assemble_system(pairs, x: np.ndarray, h: float, volume: np.ndarray, rho: np.
     def out(owner, name, length, dtype=np.float64, used=True):
         return scratch_array(owner, name, length if used else 0, dtype)
 
-    matrix = [out(rows, "matrix.d_ptr", n + 1, np.int32), out(rows, "matrix.d_col", capacity, np.int32),
+    matrix = [out(rows, "matrix.d_ptr", n + 1, np.int32),
+              out(rows, "matrix.d_col", capacity, np.int32),
               out(rows, "matrix.d_val", capacity), out(rows, "matrix.o_ptr", n + 1, np.int32),
               out(rows, "matrix.o_col", capacity, np.int32, split),
               out(rows, "matrix.o_val", capacity, used=split)]
@@ -199,8 +200,8 @@ def assemble_system(pairs, x: np.ndarray, h: float, volume: np.ndarray, rho: np.
     v = (np.zeros((0, x.shape[1])) if velocity is None
          else np.ascontiguousarray(velocity, dtype=np.float64))
     result = _compiled.ppe_rows(
-        x, pairs.row_start, pairs.j, support_cutoff(h), float(h), kernel_normalisation(x.shape[1], h),
-        ETA2_FACTOR * h * h, np.ascontiguousarray(volume, dtype=np.float64),
+        x, pairs.row_start, pairs.j, support_cutoff(h), float(h),
+        kernel_normalisation(x.shape[1], h), ETA2_FACTOR * h * h, np.ascontiguousarray(volume, dtype=np.float64),
         np.ascontiguousarray(rho, dtype=np.float64),
         np.ascontiguousarray(row_of, dtype=np.int64), int(first_row),
         -1 if not split else int(n_owned_columns), float(pc_cutoff) if with_pc else 0.0, v,
