@@ -3,13 +3,12 @@ from __future__ import annotations
 
 import gc
 import os
-import shutil
 import sys
-import tempfile
 
 import pytest
 
 from mpisph._deps import init_petsc, mpi
+from mpisph.parallel import temporary_directory
 
 PETSc = init_petsc([])
 MPI = mpi()
@@ -38,12 +37,8 @@ def comm():
 @pytest.fixture
 def mpi_tmp_path():
     """A temporary directory shared by every rank (made on rank 0, broadcast)."""
-    path = tempfile.mkdtemp(prefix="mpisph-") if COMM.rank == 0 else None
-    path = COMM.bcast(path, root=0)
-    yield path
-    COMM.barrier()
-    if COMM.rank == 0:
-        shutil.rmtree(path, ignore_errors=True)
+    with temporary_directory(COMM) as path:
+        yield path
 
 
 @pytest.fixture(autouse=True)
