@@ -40,8 +40,7 @@ class SplitCSR(NamedTuple):
 
 
 def assemble_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
-                 first_row: int, n_owned_columns: int | None = None,
-                 scratch: Scratch | None = None, name: str = "matrix"):
+                 first_row: int, n_owned_columns: int | None = None):
     """CSR rows of A = -L (L the Laplacian of eq. 8) for the owned particles.
 
     (A p)_i = sum_j c_ij (p_i - p_j): diagonal sum_j c_ij, off-diagonal -c_ij at
@@ -50,27 +49,20 @@ def assemble_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
     sorted within each row, as PETSc's sequential AIJ requires.  Compiled for a
     ``CompactGeometry`` (one pass, an insertion sort per row).  With
     ``n_owned_columns`` (this rank's row count, on several ranks) the rows come
-    split (``SplitCSR``), in the same pass for a ``CompactGeometry``.  With
-    ``scratch`` the rows are written into its arrays under ``name`` (valid until the
-    next assembly under that name: the matrix made of them must be gone by then).
+    split (``SplitCSR``), in the same pass for a ``CompactGeometry``.  (The step
+    builds its rows with ``assemble_system``, in one pass with the geometry.)
     """
     if isinstance(g, CompactGeometry):
         args = (g.row_start, g.j, np.ascontiguousarray(coefficients),
                 np.ascontiguousarray(row_of, dtype=np.int64), int(first_row))
         n, capacity = g.n_owned, len(g.j) + g.n_owned
-
-        def out(block, length, dtype):
-            return scratch_array(scratch, f"{name}.{block}", length, dtype)
-
         if n_owned_columns is None:
-            return _compiled.assemble_csr(*args, out("indptr", n + 1, np.int32),
-                                          out("indices", capacity, np.int32),
-                                          out("values", capacity, np.float64))
+            return _compiled.assemble_csr(*args, np.empty(n + 1, np.int32),
+                                          np.empty(capacity, np.int32), np.empty(capacity))
         d_ptr, d_col, d_val, o_ptr, o_col, o_val = _compiled.assemble_split_csr(
-            *args, int(n_owned_columns),
-            out("d_ptr", n + 1, np.int32), out("d_col", capacity, np.int32),
-            out("d_val", capacity, np.float64), out("o_ptr", n + 1, np.int32),
-            out("o_col", capacity, np.int32), out("o_val", capacity, np.float64))
+            *args, int(n_owned_columns), np.empty(n + 1, np.int32),
+            np.empty(capacity, np.int32), np.empty(capacity), np.empty(n + 1, np.int32),
+            np.empty(capacity, np.int32), np.empty(capacity))
         return SplitCSR((d_ptr, d_col, d_val), (o_ptr, o_col, o_val))
     csr = _numpy_csr(g, coefficients, row_of, first_row)
     return csr if n_owned_columns is None else split(csr, first_row, n_owned_columns)
@@ -115,24 +107,20 @@ def _numpy_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
 
 
 def preconditioner_csr(g: PairGeometry, coefficients: np.ndarray, row_of: np.ndarray,
-                       first_row: int, cutoff: float, n_owned_columns: int | None = None,
-                       scratch: Scratch | None = None):
+                       first_row: int, cutoff: float, n_owned_columns: int | None = None):
     """CSR rows of the matrix BoomerAMG is set up on: ``assemble_csr`` of the pairs
     closer than ``cutoff`` alone, the Laplacian (8) of a shorter-range stencil
     (rows still sum to zero; symmetric, as r_ij < cutoff is).  A particle with no
     pair that close keeps a diagonal row, of the sum over all its pairs, so the
     matrix stays nonsingular and symmetric.  Split like ``assemble_csr`` with
-    ``n_owned_columns``, written into ``scratch`` like ``assemble_csr`` (under
-    "preconditioner").  See ``PC_SUPPORT``."""
+    ``n_owned_columns``.  See ``PC_SUPPORT``."""
     if isinstance(g, CompactGeometry):
         n, m = g.n_owned, len(g.j)
         row_start, j, c = _compiled.pairs_within(
             g.x, g.row_start, g.j, np.ascontiguousarray(coefficients), float(cutoff),
-            scratch_array(scratch, "preconditioner.row_start", n + 1, np.int64),
-            scratch_array(scratch, "preconditioner.j", m, np.int32),
-            scratch_array(scratch, "preconditioner.c", m))
+            np.empty(n + 1, np.int64), np.empty(m, np.int32), np.empty(m))
         near = CompactGeometry(g.x, row_start, j, np.zeros(0), g.h)
-        csr = assemble_csr(near, c, row_of, first_row, n_owned_columns, scratch, "preconditioner")
+        csr = assemble_csr(near, c, row_of, first_row, n_owned_columns)
         lonely = np.flatnonzero(np.diff(row_start) == 0)
     else:
         near = g.r < cutoff

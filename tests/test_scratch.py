@@ -4,7 +4,7 @@ import numpy as np
 from mpisph import operators as ops
 from mpisph.kernel import SUPPORT
 from mpisph.neighbours import find_pairs
-from mpisph.ppe import SplitCSR, assemble_csr, preconditioner_csr
+from mpisph.ppe import SplitCSR, assemble_system
 from mpisph.scratch import Scratch
 
 
@@ -30,7 +30,8 @@ def _lattice_cloud(n=20, perturb=0.2, seed=0):
 
 def test_geometry_and_matrices_in_scratch_equal_fresh_ones_step_after_step():
     """Built twice into the same scratch (the second over the first, as the steps do),
-    the geometry and the CSR rows, unsplit and split, equal freshly allocated ones."""
+    the geometry and the CSR rows of the step's pass (``assemble_system``), unsplit
+    and split, equal freshly allocated ones."""
     scratch = Scratch()
     for seed in (0, 1):       # the second round writes over the first's arrays
         x, h = _lattice_cloud(seed=seed)
@@ -41,14 +42,18 @@ def test_geometry_and_matrices_in_scratch_equal_fresh_ones_step_after_step():
         for name in ("row_start", "j", "factor"):
             assert np.array_equal(getattr(fresh, name), getattr(reused, name))
         volume, rho = np.full(len(x), h * h), np.ones(len(x))
-        c = ops.pressure_laplacian_coefficients(reused, volume, rho)
         rows = np.arange(len(x), dtype=np.int64)
         for split in (None, n):
-            for build in (lambda *a: assemble_csr(reused, c, rows, 0, split, *a),
-                          lambda *a: preconditioner_csr(reused, c, rows, 0, 1.8 * h, split, *a)):
-                new, old = build(scratch), build()
+            def build(*a):
+                return assemble_system(pairs, x, h, volume, rho, rows, 0, split, 1.8 * h, *a)
+            new, old = build(scratch), build()
+            for name in ("row_start", "j", "factor"):
+                assert np.array_equal(getattr(new.geometry, name), getattr(old.geometry, name))
+            for new_rows, old_rows in ((new.matrix, old.matrix),
+                                       (new.preconditioner, old.preconditioner)):
                 if split is not None:
-                    assert isinstance(new, SplitCSR)
-                    new, old = new.diagonal + new.off_diagonal, old.diagonal + old.off_diagonal
-                for a, b in zip(new, old):
+                    assert isinstance(new_rows, SplitCSR)
+                    new_rows = new_rows.diagonal + new_rows.off_diagonal
+                    old_rows = old_rows.diagonal + old_rows.off_diagonal
+                for a, b in zip(new_rows, old_rows):
                     assert a.dtype == b.dtype and np.array_equal(a, b)
