@@ -102,6 +102,20 @@ def _longest_row(row_start):
 
 
 @njit(cache=True, inline="always")
+def _support_edges(cutoff):
+    """The r^2 below which a pair is inside ``cutoff`` and above which it is outside,
+    whatever its r: ``_inside`` decides on r between them."""
+    return cutoff * cutoff * (1.0 - 1e-12), cutoff * cutoff * (1.0 + 1e-12)
+
+
+@njit(cache=True, inline="always")
+def _row_buffers(longest):
+    """A row's staging buffers: x_ij's three components, r^2, r, F and inside."""
+    return (np.empty(longest), np.empty(longest), np.empty(longest), np.empty(longest),
+            np.empty(longest), np.empty(longest), np.empty(longest, dtype=np.int8))
+
+
+@njit(cache=True, inline="always")
 def _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2):
     """x_i - x_j (three components, the third 0 in 2D) and r^2 of the pairs begin..end
     of row i into the buffers, from their first entry on."""
@@ -301,13 +315,9 @@ def pair_geometry(x, row_start, j, cutoff, h, a, out_start, out_j, factor):
     n_owned = len(row_start) - 1
     three = x.shape[1] == 3
     inv_h = 1.0 / h
-    below = cutoff * cutoff * (1.0 - 1e-12)
-    above = cutoff * cutoff * (1.0 + 1e-12)
+    below, above = _support_edges(cutoff)
     longest = _longest_row(row_start)
-    d0, d1, d2, r2, f = (np.empty(longest), np.empty(longest), np.empty(longest),
-                         np.empty(longest), np.empty(longest))
-    r = np.empty(longest)
-    inside = np.empty(longest, dtype=np.int8)
+    d0, d1, d2, r2, r, f, inside = _row_buffers(longest)
     out_start[0] = 0
     count = 0
     for i in range(n_owned):
@@ -507,14 +517,12 @@ def viscous_acceleration(x, row_start, j, factor, eta2, mass, rho, mu, v, cutoff
     nv = v.shape[1]
     searching = factor.shape[0] == 0
     inv_h = 1.0 / h
-    below = cutoff * cutoff * (1.0 - 1e-12)
-    above = cutoff * cutoff * (1.0 + 1e-12)
+    below, above = _support_edges(cutoff)
     longest = _longest_row(row_start)
-    d0, d1, d2, r2, f, coeff = (np.empty(longest), np.empty(longest), np.empty(longest),
-                                np.empty(longest), np.empty(longest), np.empty(longest))
-    r = np.empty(longest)
-    mass_j, mu_j, rho_j = np.empty(longest), np.empty(longest), np.empty(longest)
-    inside = np.ones(longest, dtype=np.int8)
+    d0, d1, d2, r2, r, f, inside = _row_buffers(longest)
+    inside[:] = 1   # every pair of a geometry; the search's are tested per row
+    coeff, mass_j, mu_j, rho_j = (np.empty(longest), np.empty(longest), np.empty(longest),
+                                  np.empty(longest))
     out = np.zeros((n_owned, nv))
     check = identity.shape[0] > 0
     best = np.inf
@@ -809,8 +817,7 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
     n_owned = len(row_start) - 1
     three = x.shape[1] == 3
     inv_h = 1.0 / h
-    below = cutoff * cutoff * (1.0 - 1e-12)
-    above = cutoff * cutoff * (1.0 + 1e-12)
+    below, above = _support_edges(cutoff)
     near2 = pc_cutoff * pc_cutoff
     with_pc = pc_cutoff > 0.0
     keep_coefficients = coefficients.shape[0] > 0
@@ -821,10 +828,7 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
     else:
         low, high = np.int64(first_row), np.int64(first_row + n_columns_owned)
     longest = _longest_row(row_start)
-    d0, d1, d2, r2, f = (np.empty(longest), np.empty(longest), np.empty(longest),
-                         np.empty(longest), np.empty(longest))
-    r = np.empty(longest)
-    inside = np.empty(longest, dtype=np.int8)
+    d0, d1, d2, r2, r, f, inside = _row_buffers(longest)
     near = np.empty(longest, dtype=np.int8)
     volume_j, rho_j, c_row = np.empty(longest), np.empty(longest), np.empty(longest)
     row_cols = np.empty(longest, dtype=np.int64)
@@ -993,13 +997,10 @@ def xu_shift_pass(x, row_start, j, cutoff, h, a, volume, f, out_start, out_j, fa
     three = dim == 3
     nf = f.shape[1]
     inv_h = 1.0 / h
-    below = cutoff * cutoff * (1.0 - 1e-12)
-    above = cutoff * cutoff * (1.0 + 1e-12)
+    below, above = _support_edges(cutoff)
     longest = _longest_row(row_start)
-    d0, d1, d2, r2, fac = (np.empty(longest), np.empty(longest), np.empty(longest),
-                           np.empty(longest), np.empty(longest))
-    r, w, vw = np.empty(longest), np.empty(longest), np.empty(longest)
-    inside = np.empty(longest, dtype=np.int8)
+    d0, d1, d2, r2, r, fac, inside = _row_buffers(longest)
+    w, vw = np.empty(longest), np.empty(longest)
     x_sum = np.zeros((n_owned, dim))
     jac = np.empty((n_owned, nf, dim))
     out_start[0] = 0
