@@ -448,12 +448,22 @@ class Decomposition:
             # would return, the held order, without sending every field to itself
             received = fields
         else:
-            order = np.argsort(dest, kind="stable")
-            send_counts = np.bincount(dest, minlength=self.comm.size).astype(np.int64)
+            # only the leavers travel; the stayers keep their place between what comes
+            # from lower and from higher ranks: the order a send of every particle
+            # (to itself too) would give, without copying the whole set through
+            # MPI (2 ranks, 2.5e5 particles: 46 ms a step when all were sent)
+            leaving = dest != self.comm.rank
+            out = np.flatnonzero(leaving)
+            out = out[np.argsort(dest[out], kind="stable")]
+            send_counts = np.bincount(dest[out], minlength=self.comm.size).astype(np.int64)
             recv_counts = _alltoall_counts(self.comm, send_counts)
             names = sorted(fields)
-            received = dict(zip(names, _alltoallv_rows(self.comm, [fields[k][order] for k in names],
-                                                       send_counts, recv_counts)))
+            arrived = dict(zip(names, _alltoallv_rows(self.comm, [fields[k][out] for k in names],
+                                                      send_counts, recv_counts)))
+            below = int(recv_counts[:self.comm.rank].sum())
+            staying = ~leaving
+            received = {k: np.concatenate((arrived[k][:below], fields[k][staying],
+                                           arrived[k][below:])) for k in names}
         if self.order_cell is not None and not reorder:
             return ParticleSet({k: received[k] for k in fields})
         order = self.owned_order(received["x"], received["id"])

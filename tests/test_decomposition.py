@@ -215,6 +215,34 @@ def test_migrate_carries_every_field(comm):
     np.testing.assert_array_equal(s["id"], q["id"])
 
 
+@pytest.mark.mpi3
+def test_migrate_without_reorder_keeps_the_senders_orders(comm):
+    """Some particles leave: the received set is every rank's particles for this one,
+    source rank by source rank, each in its sender's held order (the stayers in this
+    rank's slot), as if every particle had been sent; only the leavers travel."""
+    box = Box([0.0, 0.0], [1.0, 1.0], (True, True))
+    x, spacing = lattice(box, (16, 16))
+    d = Decomposition(comm, box, halo_width=0.1, min_width=spacing.min())
+    d.order_cell = 0.1
+    p = distribute(comm, x)
+    d.partition(p["x"])
+    p = d.migrate(p)
+    # a held order that is not the cell order, and a move that sends some away
+    p = p.take(np.random.default_rng(comm.rank).permutation(len(p)))
+    p["x"] = box.wrap(p["x"] + np.array([0.13, 0.07]))
+    p["w"] = p["id"] * 0.5
+    dest = d.owner_of(p["x"])
+    sent = comm.allgather((p["id"], dest))
+    q = d.migrate(p, reorder=False)
+    left = comm.allreduce(int(np.sum(dest != comm.rank)))
+
+    assert left > 0 or comm.size == 1
+    expected = np.concatenate([ids[to == comm.rank] for ids, to in sent])
+    np.testing.assert_array_equal(q["id"], expected)
+    np.testing.assert_array_equal(q["w"], q["id"] * 0.5)
+    assert np.all(d.owner_of(q["x"]) == comm.rank)
+
+
 # -------------------------------------------------------------------- halo
 @pytest.mark.mpi3
 @pytest.mark.parametrize("case", sorted(HALO_CASES))
