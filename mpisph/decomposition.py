@@ -485,8 +485,8 @@ class Decomposition:
         if dim == 1:
             return np.lexsort((ids, x[:, 0]))
         cells = np.floor((x[:, 1:] - self.box.lower[1:]) / self.order_cell).astype(np.int64)
-        low = cells.min(axis=0)
-        span = cells.max(axis=0) - low + 1
+        low = np.array([cells[:, a].min() for a in range(dim - 1)])
+        span = np.array([cells[:, a].max() for a in range(dim - 1)]) - low + 1
         strip = np.zeros(len(ids), dtype=np.int64)
         for axis in range(dim - 2, -1, -1):      # z, then y
             strip = strip * span[axis] + (cells[:, axis] - low[axis])
@@ -524,7 +524,9 @@ class Decomposition:
             wall_lo, wall_hi = self.walls.limits(box)
             near_lo = np.where(np.isfinite(near_lo), near_lo, wall_lo)
             near_hi = np.where(np.isfinite(near_hi), near_hi, wall_hi)
-        near = np.any((x <= near_lo + h) | (x >= near_hi - h), axis=1)
+        near = np.zeros(len(x), dtype=bool)
+        for a in range(box.dim):   # axis by axis: no (n, dim) temporaries to reduce
+            near |= (x[:, a] <= near_lo[a] + h) | (x[:, a] >= near_hi[a] - h)
         candidates = np.flatnonzero(near)
         xc = x[candidates]
         reach_lo = self._region_lower - h

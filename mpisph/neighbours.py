@@ -86,7 +86,8 @@ def find_pairs(x: np.ndarray, n_owned: int, radius: float,
     if n_owned == 0 or n_total < 2:
         return _empty(n_owned, n_total, radius)
     cell = float(radius) / CELLS_PER_RADIUS
-    low = x.min(axis=0)
+    # column by column: numpy's min over axis 0 of an (n, 2) array is 10x slower
+    low = np.array([x[:, k].min() for k in range(x.shape[1])])
     if anchor is None:
         origin = low - 1e-12
     else:

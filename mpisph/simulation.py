@@ -492,6 +492,8 @@ class Simulation:
         message = None
         for name in ("x", "v", "p"):
             a = self.particles[name]
+            if np.isfinite(np.sum(a)):
+                continue   # no nan or inf in it (an overflowing sum only looks closer)
             bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1)
             if bad.any():
                 k = int(np.flatnonzero(bad)[0])
