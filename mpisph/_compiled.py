@@ -1324,9 +1324,10 @@ def largest_separation(x, y):
 
 
 @njit(cache=True)
-def taylor_corrected(values, gradient, displacement):
-    """values_ic + sum_b gradient_icb displacement_ib, eq. (17), for (n, k) values and
-    their (n, k, dim) Jacobian."""
+def taylor_corrected(values, gradient, displacement, first=0):
+    """values_ic + sum_b gradient_i(first+c)b displacement_ib, eq. (17), for (n, k)
+    values and a Jacobian (n, >= first + k, dim) whose columns first.. are theirs (the
+    step's Jacobian of (v, p, ...) is read in place, not sliced into a copy)."""
     n, k = values.shape
     dim = displacement.shape[1]
     out = np.empty((n, k))
@@ -1334,7 +1335,7 @@ def taylor_corrected(values, gradient, displacement):
         for c in range(k):
             s = 0.0
             for b in range(dim):
-                s += gradient[i, c, b] * displacement[i, b]
+                s += gradient[i, first + c, b] * displacement[i, b]
             out[i, c] = values[i, c] + s
     return out
 

@@ -165,8 +165,8 @@ def warm_up_kernels(dim: int) -> None:
     ops.gradient(g, ones, np.column_stack((v, ones)))
     for columns in ((v, ones), (v, ones, ones)):   # (v, p) and (v, p, phi)
         jacobian = shifting.xu_sums(pairs, x, h, ones, np.column_stack(columns))[1]
-    shifting.taylor_correct(v, jacobian[:, :dim, :], v)
-    shifting.taylor_correct(ones, jacobian[:, dim, :], v)
+    shifting.taylor_correct(v, jacobian, v, column=0)
+    shifting.taylor_correct(ones, jacobian, v, column=dim)
     ops.largest_displacement(x, x)
     shifting.xu_displacement(g, 0.1, 1.0, 1.0)
 
@@ -346,8 +346,8 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
             delta = shifting.limited(delta, rule.limit)
             if wall_limits is not None:
                 delta = clip_shift(x_new, delta, *wall_limits)
-            v_new = shifting.taylor_correct(v_new, jacobian[:, :dim, :], delta)
-            p_new = shifting.taylor_correct(p_new, jacobian[:, dim, :], delta)
+            v_new = shifting.taylor_correct(v_new, jacobian, delta, column=0)
+            p_new = shifting.taylor_correct(p_new, jacobian, delta, column=dim)
             x_new = x_new + delta
             max_shift = global_max_norm(nb.comm, delta)
             if with_phi:

@@ -144,13 +144,21 @@ def limited(delta: np.ndarray, limit: float | None) -> np.ndarray:
     return delta
 
 
-def taylor_correct(values: np.ndarray, gradient: np.ndarray, displacement: np.ndarray) -> np.ndarray:
+def taylor_correct(values: np.ndarray, gradient: np.ndarray, displacement: np.ndarray,
+                   column: int | None = None) -> np.ndarray:
     """phi_i' = phi_i + delta x_i . (grad phi)_i, eq. (17).
 
     ``values`` (n,) with ``gradient`` (n, dim), or (n, k) with the Jacobian (n, k, dim).
+    With ``column``, ``gradient`` is a Jacobian (n, K, dim) of which ``values``' own
+    columns start there (read in place: no copy of a slice).
     Compiled (``_compiled.taylor_corrected``: numpy's einsum took 2 ms for v at 10^5).
     """
-    if values.ndim == 1:
-        return _compiled.taylor_corrected(_f64(values)[:, None], _f64(gradient)[:, None, :],
-                                          _f64(displacement))[:, 0]
-    return _compiled.taylor_corrected(_f64(values), _f64(gradient), _f64(displacement))
+    one = values.ndim == 1
+    table = _f64(values)[:, None] if one else _f64(values)
+    if column is None:
+        jacobian = _f64(gradient)[:, None, :] if one else _f64(gradient)
+        column = 0
+    else:
+        jacobian = _f64(gradient)
+    out = _compiled.taylor_corrected(table, jacobian, _f64(displacement), column)
+    return out[:, 0] if one else out

@@ -246,4 +246,11 @@ def test_taylor_correction_matches_numpy():
         np.testing.assert_allclose(shifting.taylor_correct(values[:, 0], jacobian[:, 0], delta),
                                    values[:, 0] + np.einsum("ij,ij->i", jacobian[:, 0], delta),
                                    rtol=1e-14)
+        # columns of a larger Jacobian, read in place: the slice's result, bit for bit
+        np.testing.assert_array_equal(
+            shifting.taylor_correct(values[:, :dim], jacobian, delta, column=0),
+            shifting.taylor_correct(values[:, :dim], jacobian[:, :dim, :], delta))
+        np.testing.assert_array_equal(
+            shifting.taylor_correct(values[:, 1], jacobian, delta, column=dim),
+            shifting.taylor_correct(values[:, 1], jacobian[:, dim, :], delta))
     assert shifting.taylor_correct(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros((0, 2))).shape == (0, 2)
