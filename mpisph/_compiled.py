@@ -944,7 +944,8 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
     keep_coefficients = coefficients.shape[0] > 0
     with_divergence = v.shape[0] > 0
     div = np.empty(n_owned if with_divergence else 0)
-    if n_columns_owned < 0:
+    whole = n_columns_owned < 0
+    if whole:
         low, high = np.int64(0), ALL_COLUMNS
     else:
         low, high = np.int64(first_row), np.int64(first_row + n_columns_owned)
@@ -993,6 +994,29 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
         if keep_coefficients:
             coefficients[first:count] = c_row[:m]
         row_j = g_j[first:count]
+        if whole and m + 1 <= INSERTION_SORT_LIMIT:
+            # whole rows: A's row sorted straight into its place in a_*, and the
+            # preconditioner's entries picked from it (what dealing a sorted copy of
+            # the row out to both gives, without the copy)
+            a_row_cols = a_col[na:]
+            n_row, diagonal, _ = _assembled_row_pair(0, m, row_j, c_row, near, row_of,
+                                                     first_row + i, a_row_cols, a_val[na:],
+                                                     sorted_near, sorted_flags)
+            na += n_row
+            a_ptr[i + 1] = na
+            b_ptr[i + 1] = nb
+            if not with_pc:
+                continue
+            start = npc
+            for e in range(n_row):
+                p_col[npc] = a_row_cols[e]
+                p_val[npc] = sorted_near[e]
+                npc += sorted_flags[e]
+            if n_near_pairs == 0:
+                p_val[start] = diagonal   # as below
+            p_ptr[i + 1] = npc
+            q_ptr[i + 1] = nq
+            continue
         if m + 1 <= INSERTION_SORT_LIMIT:
             n_row, diagonal, _ = _assembled_row_pair(0, m, row_j, c_row, near, row_of,
                                                      first_row + i, sorted_cols, sorted_vals,
