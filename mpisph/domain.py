@@ -36,7 +36,13 @@ class Box:
         x = np.array(x, dtype=np.float64, copy=True)
         for a in range(self.dim):
             if self.periodic[a]:
-                x[:, a] = self.lower[a] + np.mod(x[:, a] - self.lower[a], self.length[a])
+                offset = x[:, a] - self.lower[a]
+                # mod only where it changes something (it leaves [0, L) as it is, and
+                # is the slow part: 3 ms a step at 10^5); the same bits everywhere
+                out = (offset < 0.0) | (offset >= self.length[a])
+                if out.any():
+                    offset[out] = np.mod(offset[out], self.length[a])
+                x[:, a] = self.lower[a] + offset
                 # mod can return exactly L for tiny negative inputs
                 x[x[:, a] >= self.upper[a], a] = self.lower[a]
         return x

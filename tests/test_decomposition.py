@@ -102,6 +102,23 @@ def halo_case(comm, name):
     return box, x, h, d, p
 
 
+@pytest.mark.parametrize("lower", [(0.0, 0.0), (-0.3, 0.1)])
+def test_wrap_maps_into_the_box_as_the_modulo_does(lower):
+    """Box.wrap: every coordinate along a periodic axis is lower + mod(x - lower, L),
+    bit for bit (it only takes the modulo where x is outside), in [lower, upper); the
+    other axes untouched."""
+    box = Box(list(lower), [lower[0] + 1.0, lower[1] + 2.5], (True, False))
+    rng = np.random.default_rng(5)
+    x = np.asarray(lower) + rng.uniform(-1.2, 2.2, size=(4000, 2)) * box.length
+    x[:4, 0] = [lower[0], box.upper[0], -0.0, np.nextafter(lower[0], -np.inf)]
+    wrapped = box.wrap(x)
+    expected = lower[0] + np.mod(x[:, 0] - lower[0], box.length[0])
+    expected[expected >= box.upper[0]] = lower[0]
+    np.testing.assert_array_equal(wrapped[:, 0], expected)
+    assert np.all((wrapped[:, 0] >= box.lower[0]) & (wrapped[:, 0] < box.upper[0]))
+    np.testing.assert_array_equal(wrapped[:, 1], x[:, 1])
+
+
 # ------------------------------------------------------------- cell order
 @pytest.mark.mpi3
 @pytest.mark.parametrize("dim", [2, 3])
