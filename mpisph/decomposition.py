@@ -430,7 +430,8 @@ class Decomposition:
 
     # ------------------------------------------------------------- migration
     def migrate(self, particles: ParticleSet, reorder: bool = True) -> ParticleSet:
-        """Send every particle, with all its fields, to its owner (collective).
+        """Send every particle that changed owner, with all its fields, to its owner
+        (collective; the others stay).
 
         Positions are first wrapped into the periodic box.  The returned set
         is sorted by ``id``, or by cell and ``id`` with ``order_cell`` set.  With
