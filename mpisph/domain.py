@@ -38,7 +38,7 @@ class Box:
             if self.periodic[a]:
                 offset = x[:, a] - self.lower[a]
                 # mod only where it changes something (it leaves [0, L) as it is, and
-                # is the slow part: 3 ms a step at 10^5); the same bits everywhere
+                # is the slow part: 2 ms a call at 10^5); the same bits everywhere
                 out = (offset < 0.0) | (offset >= self.length[a])
                 if out.any():
                     offset[out] = np.mod(offset[out], self.length[a])
