@@ -709,9 +709,13 @@ def pressure_laplacian_coefficients(x, row_start, j, factor, eta2, volume, rho):
     return out
 
 
-INSERTION_SORT_LIMIT = 48
-"""Rows up to this long are insertion-sorted (2D: ~27 entries), longer ones (3D:
-~120) go through argsort, O(k log k) instead of O(k^2)."""
+INSERTION_SORT_LIMIT = 256
+"""Rows up to this long are insertion-sorted (2D: ~29 entries, 3D: ~107), longer ones
+(h/dx = 2 in 3D: ~900) go through argsort, O(k log k) instead of O(k^2).  The search
+lists a row's neighbours in cell order and the owned particles are kept in that order
+(``Decomposition.owned_order``), so rows arrive nearly sorted (3D Taylor-Green, 97,336
+particles: 7 descents in a row of 107) and the insertion costs little more than a
+copy: the 3D x* pass 445 -> 379 ms against argsort (limit 48, seventh round of #8)."""
 
 
 @njit(cache=True, inline="always")

@@ -185,17 +185,18 @@ def test_assembly_split_in_its_own_pass_equals_the_split_of_the_rows():
             assert a.dtype == b.dtype and np.array_equal(a, b)
 
 
-def isolated_particle_cloud(dim):
+def isolated_particle_cloud(dim, h=1.0):
     """``cloud`` plus an owned particle 2.5 h from its nearest neighbour: inside the
-    support, beyond the preconditioner's 1.8 h (a row without near pairs)."""
+    support, beyond the preconditioner's 1.8 h (a row without near pairs); pairs for
+    smoothing length ``h`` (the cloud's spacing is 1)."""
     g_np, g, pairs_np, pairs, f = cloud(dim, seed=3)
     x = g.x
-    far = x[np.argmin(x[:, 0])] - np.eye(dim)[0] * 2.5   # every other particle further
+    far = x[np.argmin(x[:, 0])] - np.eye(dim)[0] * 2.5 * h   # every other particle further
     x = np.vstack((far, x))
     n_owned = g.n_owned + 1
     fields = {k: np.concatenate((v[:1], v)) for k, v in f.items()}
     fields["rows"] = np.arange(len(x), dtype=np.int64)[::-1].copy()
-    pairs = find_pairs(x, n_owned, SUPPORT + 0.5)
+    pairs = find_pairs(x, n_owned, (SUPPORT + 0.5) * h)
     return pairs, x, fields
 
 
@@ -204,18 +205,19 @@ def flat(rows):
     return list(rows.diagonal + rows.off_diagonal) if isinstance(rows, SplitCSR) else list(rows)
 
 
-@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dim, h", [(2, 1.0), (3, 1.0), (3, 1.7)])
 @pytest.mark.parametrize("repeated_rows", [False, True])
 @pytest.mark.parametrize("split_rows", [False, True])
-def test_one_pass_pressure_system_equals_the_separate_passes(dim, repeated_rows, split_rows):
+def test_one_pass_pressure_system_equals_the_separate_passes(dim, h, repeated_rows, split_rows):
     """ppe.assemble_system (the step's one pass at x*) gives what pair_geometry,
     pressure_laplacian_coefficients, assemble_csr, preconditioner_csr and divergence
     give, bit for bit: with rows shared by images (repeated columns, i's own image),
-    split into MPIAIJ blocks, a row without a pair closer than 1.8 h (3D: rows longer
-    than the insertion sort's limit)."""
+    split into MPIAIJ blocks, a row without a pair closer than 1.8 h, rows in random
+    column order, and (3D, h = 1.7) rows longer than the insertion sort's limit."""
+    from mpisph._compiled import INSERTION_SORT_LIMIT
     from mpisph.ppe import assemble_system, preconditioner_csr
-    pairs, x, f = isolated_particle_cloud(dim)
-    h, first_row = 1.0, 5
+    pairs, x, f = isolated_particle_cloud(dim, h)
+    first_row = 5
     rows = f["rows"] % (len(f["rows"]) // 3) if repeated_rows else f["rows"]
     rows = rows + first_row
     volume = f["mass"] / f["rho"]
@@ -225,6 +227,8 @@ def test_one_pass_pressure_system_equals_the_separate_passes(dim, repeated_rows,
     a_rows = assemble_csr(g, c, rows, first_row, n_columns)
     p_rows = preconditioner_csr(g, c, rows, first_row, 1.8 * h, n_columns)
     assert g.row_start[1] > 0   # the isolated particle has pairs, none closer than 1.8 h
+    longest = np.diff(g.row_start).max()
+    assert (longest + 1 > INSERTION_SORT_LIMIT) == (h > 1.0)   # both sorts, where meant
     system = assemble_system(pairs, x, h, volume, f["rho"], rows, first_row, n_columns,
                              1.8 * h, velocity=f["vector"])
     for a, b in ((system.geometry.row_start, g.row_start), (system.geometry.j, g.j),
