@@ -115,6 +115,18 @@ def _alltoallv_rows(comm, arrays: list[np.ndarray], send_counts: np.ndarray,
     return out
 
 
+def _ranks_meeting(y: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """The ranks (ascending) whose box [lower_r, upper_r] (closed, (ranks, dim)) meets the
+    bounding box of the positions ``y`` (n, dim): no other rank's box holds any of them.
+    NaN coordinates are left out of the bounding box (no box holds them either)."""
+    if len(y) == 0:
+        return np.zeros(0, dtype=np.int64)
+    low = np.array([np.fmin.reduce(y[:, a]) for a in range(y.shape[1])])
+    high = np.array([np.fmax.reduce(y[:, a]) for a in range(y.shape[1])])
+    meets = np.all((lower <= high) & (upper >= low), axis=1)
+    return np.flatnonzero(meets)
+
+
 def _alltoall_counts(comm, send_counts: np.ndarray) -> np.ndarray:
     send_counts = np.ascontiguousarray(send_counts, dtype=np.int64)
     recv_counts = np.empty_like(send_counts)
@@ -540,11 +552,16 @@ class Decomposition:
             inside = np.all(~moved | ((y >= box.lower - h) & (y <= box.upper + h)), axis=1)
             sel = np.flatnonzero(inside)
             y = y[sel]
-            hit = np.all((y[:, None, :] >= reach_lo[None]) & (y[:, None, :] <= reach_hi[None]),
-                         axis=2)
+            # only ranks whose reach meets these copies' bounding box can get one: testing
+            # every copy against every rank made the build O(copies x ranks) (3D, 64
+            # ranks: 1.5 s a step); the hits, and their order, are the same
+            ranks = _ranks_meeting(y, reach_lo, reach_hi)
+            hit = np.all((y[:, None, :] >= reach_lo[ranks][None])
+                         & (y[:, None, :] <= reach_hi[ranks][None]), axis=2)
             if not moved.any():
-                hit[:, me] = False
-            rows, dest = np.nonzero(hit)
+                hit[:, ranks == me] = False
+            rows, column = np.nonzero(hit)
+            dest = ranks[column]
             dest_parts.append(dest)
             index_parts.append(candidates[sel[rows]])
             shift_parts.append(np.full(len(rows), s_id))
