@@ -998,47 +998,33 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
         if keep_coefficients:
             coefficients[first:count] = c_row[:m]
         row_j = g_j[first:count]
-        if whole and m + 1 <= INSERTION_SORT_LIMIT:
-            # whole rows: A's row sorted straight into its place in a_*, and the
-            # preconditioner's entries picked from it (what dealing a sorted copy of
-            # the row out to both gives, without the copy)
-            a_row_cols = a_col[na:]
+        short = m + 1 <= INSERTION_SORT_LIMIT
+        # whole rows, insertion-sorted: A's row sorted straight into its place in a_*
+        # (what dealing a sorted copy of it out gives, without the copy)
+        direct = whole and short
+        cols = a_col[na:] if direct else sorted_cols
+        vals = a_val[na:] if direct else sorted_vals
+        if short:
             n_row, diagonal, _ = _assembled_row_pair(0, m, row_j, c_row, near, row_of,
-                                                     first_row + i, a_row_cols, a_val[na:],
-                                                     sorted_near, sorted_flags)
-            na += n_row
-            a_ptr[i + 1] = na
-            b_ptr[i + 1] = nb
-            if not with_pc:
-                continue
-            start = npc
-            for e in range(n_row):
-                p_col[npc] = a_row_cols[e]
-                p_val[npc] = sorted_near[e]
-                npc += sorted_flags[e]
-            if n_near_pairs == 0:
-                p_val[start] = diagonal   # as below
-            p_ptr[i + 1] = npc
-            q_ptr[i + 1] = nq
-            continue
-        if m + 1 <= INSERTION_SORT_LIMIT:
-            n_row, diagonal, _ = _assembled_row_pair(0, m, row_j, c_row, near, row_of,
-                                                     first_row + i, sorted_cols, sorted_vals,
+                                                     first_row + i, cols, vals,
                                                      sorted_near, sorted_flags)
         else:
             n_row, diagonal = _assembled_row(0, m, row_j, c_row, row_of, first_row + i,
-                                             row_cols, row_vals, sorted_cols, sorted_vals, 0)
-        na, nb = _dealt_row(sorted_cols, sorted_vals, 0, n_row, low, high,
-                            a_col, a_val, na, b_col, b_val, nb)
+                                             row_cols, row_vals, cols, vals, 0)
+        if direct:
+            na += n_row
+        else:
+            na, nb = _dealt_row(cols, vals, 0, n_row, low, high,
+                                a_col, a_val, na, b_col, b_val, nb)
         a_ptr[i + 1] = na
         b_ptr[i + 1] = nb
         if not with_pc:
             continue
-        if m + 1 <= INSERTION_SORT_LIMIT:
-            # the near entries of the sorted row, in place
+        if short:
+            # the near entries of the sorted row (in place unless it went to a_*)
             n_near = 0
             for e in range(n_row):
-                sorted_cols[n_near] = sorted_cols[e]
+                sorted_cols[n_near] = cols[e]
                 sorted_vals[n_near] = sorted_near[e]
                 n_near += sorted_flags[e]
         else:
