@@ -455,8 +455,9 @@ class Decomposition:
         fields = dict(particles.fields)
         fields["x"] = self.box.wrap(fields["x"])
         dest = self.owner_of(fields["x"])
+        leaving = dest != self.comm.rank
         MPI = mpi()
-        if not self.comm.allreduce(bool(np.any(dest != self.comm.rank)), op=MPI.LOR):
+        if not self.comm.allreduce(bool(leaving.any()), op=MPI.LOR):
             # nobody leaves (one rank; most steps of a slow flow): what the exchange
             # would return, the held order, without sending every field to itself
             received = fields
@@ -465,7 +466,6 @@ class Decomposition:
             # from lower and from higher ranks: the order a send of every particle
             # (to itself too) would give, without copying the whole set through
             # MPI (2 ranks, 2.5e5 particles: 46 ms a step when all were sent)
-            leaving = dest != self.comm.rank
             out = np.flatnonzero(leaving)
             out = out[np.argsort(dest[out], kind="stable")]
             send_counts = np.bincount(dest[out], minlength=self.comm.size).astype(np.int64)
