@@ -1050,6 +1050,107 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
 
 
 @njit(cache=True)
+def viscous_rows(x, row_start, j, cutoff, h, a, eta2, mass, rho, mu, scale, row_of,
+                 first_row, n_columns_owned, sign, offset, dt, v, identity, rhs,
+                 a_ptr, a_col, a_val, b_ptr, b_col, b_val):
+    """The implicit viscous step's system (``viscous.py``) in one pass over the search
+    pairs at positions ``x``: eq. (7)'s c_ij = -s_i m_j (mu_i + mu_j) (x_ij . grad W) /
+    (rho_i rho_j (r^2 + eta^2)) >= 0 of the pairs inside ``cutoff`` (s_i = ``scale``),
+    the rows of M = I + dt (diag(sum_j c_ij) - [c_ij sign_j at column row_of[j]]) and
+    rhs_i = v_i + dt sum_j c_ij offset_j (every column of ``v``, into ``rhs``).
+    ``sign`` (owned + halo) is the halo rule's sign of one velocity component, 1 on
+    owned rows; ``offset`` (owned + halo, as ``v``) its offsets, or empty: none.
+    Rows sorted, repeats summed, whole into ``a_*`` (``n_columns_owned`` < 0) or split
+    into PETSc's MPIAIJ blocks ``a_*`` / ``b_*`` (as ``ppe_rows``).  The closest pair
+    comes too, as ``closest_pair`` finds it.  Returns views of the filled parts, the
+    closest pair's r and i."""
+    n_owned = len(row_start) - 1
+    three = x.shape[1] == 3
+    nv = v.shape[1]
+    inv_h = 1.0 / h
+    below, above = _support_edges(cutoff)
+    whole = n_columns_owned < 0
+    if whole:
+        low, high = np.int64(0), ALL_COLUMNS
+    else:
+        low, high = np.int64(first_row), np.int64(first_row + n_columns_owned)
+    with_offset = offset.shape[0] > 0
+    check = identity.shape[0] > 0
+    best = np.inf
+    where = -1
+    longest = _longest_row(row_start)
+    d0, d1, d2, r2, r, f, inside = _row_buffers(longest)
+    row_j = np.empty(longest, dtype=np.int32)
+    row_f, c_row, row_vals = np.empty(longest), np.empty(longest), np.empty(longest)
+    mass_j, mu_j, rho_j = np.empty(longest), np.empty(longest), np.empty(longest)
+    c_pair = np.empty(longest)
+    row_cols = np.empty(longest, dtype=np.int64)
+    sorted_cols = np.empty(longest, dtype=np.int32)
+    sorted_vals = np.empty(longest)
+    a_ptr[0] = b_ptr[0] = 0
+    na = nb = 0
+    for i in range(n_owned):
+        begin, end = row_start[i], row_start[i + 1]
+        _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
+        for k in range(end - begin):
+            if r2[k] < best and not (check and identity[_at(j, begin + k)] == identity[i]):
+                best = r2[k]
+                where = i
+        _row_factors(r2, end - begin, inv_h, a, cutoff, below, above, r, f, inside)
+        m = 0
+        for k in range(end - begin):   # the pairs inside the support, compacted
+            row_j[m] = j[begin + k]
+            row_f[m] = f[k]
+            r2[m] = r2[k]
+            m += inside[k]
+        for k in range(m):
+            q = _at(row_j, k)
+            mass_j[k] = mass[q]
+            mu_j[k] = mu[q]
+            rho_j[k] = rho[q]
+        # eq. (7)'s coefficient, -c_ij / s_i (vectorised apart)
+        _row_viscous(r2, row_f, mass_j, mu_j, rho_j, mu[i], rho[i], eta2, m, c_pair)
+        total = 0.0
+        s_i = -scale[i]
+        for k in range(m):
+            c = s_i * c_pair[k]
+            c_pair[k] = c
+            total += c
+            c_row[k] = dt * c * sign[_at(row_j, k)]
+        for comp in range(nv):
+            rhs[i, comp] = v[i, comp]
+        if with_offset:   # wall ghosts' offsets (a moving wall): dt sum_j c_ij offset_j
+            for comp in range(nv):
+                extra = 0.0
+                for k in range(m):
+                    extra += c_pair[k] * offset[_at(row_j, k), comp]
+                rhs[i, comp] += dt * extra
+        diagonal_column = first_row + i
+        # whole rows straight into a_*, split ones sorted apart and dealt out
+        cols = a_col if whole else sorted_cols
+        vals = a_val if whole else sorted_vals
+        start = na if whole else 0
+        stop, assembled = _assembled_row(0, m, row_j, c_row, row_of, diagonal_column,
+                                         row_cols, row_vals, cols, vals, start)
+        # the assembly put sum_j dt c_ij sign_j on the diagonal (a particle's own wall
+        # ghost adds its -dt c sign there too): M's diagonal is 1 + dt sum_j c_ij
+        for e in range(start, stop):
+            if cols[e] == diagonal_column:
+                vals[e] += 1.0 + dt * total - assembled
+                break
+        if whole:
+            na = stop
+        else:
+            na, nb = _dealt_row(sorted_cols, sorted_vals, 0, stop, low, high,
+                                a_col, a_val, na, b_col, b_val, nb)
+        a_ptr[i + 1] = na
+        b_ptr[i + 1] = nb
+    n1 = n_owned + 1
+    return (a_ptr[:n1], a_col[:na], a_val[:na], b_ptr[:n1], b_col[:nb], b_val[:nb],
+            np.sqrt(best), where)
+
+
+@njit(cache=True)
 def split_csr(indptr, indices, values, first_row, n_columns_owned):
     """Split sorted CSR rows into PETSc's MPIAIJ blocks: the "diagonal" block
     (columns ``first_row .. first_row + n_columns_owned - 1``, stored relative to

@@ -59,7 +59,7 @@ CASE_FILES = {2: RUNS / "taylor_green.toml", 3: RUNS / "taylor_green_3d.toml",
 DEFAULT_SIZES = {2: (1e4, 1e5), 3: (3e4,), TWO_PHASE: (1e4, 1e5)}
 WARMUP_STEPS = 1
 PHASE_COLUMNS = {"neighbour_search": "nbr", "halo_exchange": "halo", "operators": "ops",
-                 "matrix_assembly": "asm", "amg_setup": "amg", "ksp_solve": "ksp",
+                 "viscous_solve": "visc", "matrix_assembly": "asm", "amg_setup": "amg", "ksp_solve": "ksp",
                  "shifting": "shift", "output": "out", OTHER: "other"}
 
 

@@ -788,6 +788,23 @@ register_section("consistency", Section(
     }))
 
 
+register_section("viscosity", Section(
+    "How the viscous term (7) is stepped.",
+    {
+        "scheme": Key("str", "\"explicit\": eq. (11), the paper's (the step obeys "
+                      "time.viscous_factor h^2 / nu); \"implicit\": backward Euler of the term "
+                      "(not in the paper; no viscous limit on the step: one linear solve per "
+                      "velocity component a step, README, implicit viscosity)",
+                      default="explicit", choices=("explicit", "implicit")),
+        "ksp_type": Key("str", "PETSc Krylov method of the implicit step (options prefix "
+                        "viscous_: -viscous_ksp_type on the command line)", default="bcgs"),
+        "pc_type": Key("str", "PETSc preconditioner of the implicit step", default="jacobi"),
+        "rtol": Key("float", "relative residual tolerance of the implicit step", default=1e-8,
+                    range=Range(0.0, 1.0, low_inclusive=False, high_inclusive=False)),
+        "max_it": Key("int", "iteration limit of the implicit step", default=1000,
+                      range=Range(0, None, low_inclusive=False)),
+    }))
+
 # ---------------------------------------------------------------------------
 # Messages
 # ---------------------------------------------------------------------------

@@ -198,6 +198,17 @@ class Halo:
             return self._send([v[self.send_index] * self.velocity_sign + self.velocity_offset])[0]
         return self._send([v[self.send_index]])[0]
 
+    def velocity_rule(self) -> tuple[np.ndarray, np.ndarray]:
+        """(sign, offset), each ``(n, dim)``: a halo copy's velocity is its owner's times
+        sign plus offset (``exchange_velocity``), the affine map an implicit viscous
+        step writes into its matrix.  Collective when there are wall ghosts (the same
+        on every rank), else ones and zeros without a message."""
+        dim = self.send_shift.shape[1]
+        if not self.has_wall_images:
+            return np.ones((self.n, dim)), np.zeros((self.n, dim))
+        sign, offset = self._send([self.velocity_sign, self.velocity_offset])
+        return sign.reshape(self.n, dim), offset.reshape(self.n, dim)
+
     def exchange_pressure_offset(self, x_owned: np.ndarray, rho_owned: np.ndarray,
                                  force: np.ndarray) -> np.ndarray:
         """Per halo copy, rho F . (x_ghost - x) summed over the axes it is mirrored across:

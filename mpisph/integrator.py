@@ -20,6 +20,7 @@ from .parallel import global_count, global_max, global_max_norm
 from .ppe import PC_SUPPORT, PressureSolver, assemble_system
 from .scratch import Scratch
 from .timing import Timers
+from .viscous import system_rows
 from .walls import clip_shift
 
 
@@ -98,6 +99,15 @@ class Neighbourhood:
         with self.timers.phase("halo_exchange"):
             return np.concatenate((v_owned, self.halo.exchange_velocity(v_owned)))
 
+    def velocity_rule(self, n_owned: int) -> tuple[np.ndarray, np.ndarray]:
+        """(sign, offset) on owned + halo rows: a copy's velocity is its owner's times
+        sign plus offset (owned rows: 1, 0), ``Halo.velocity_rule`` (collective)."""
+        with self.timers.phase("halo_exchange"):
+            sign, offset = self.halo.velocity_rule()
+        dim = sign.shape[1]
+        return (np.concatenate((np.ones((n_owned, dim)), sign)),
+                np.concatenate((np.zeros((n_owned, dim)), offset)))
+
     def ghost_pressure_offset(self, x_owned: np.ndarray, force: np.ndarray) -> np.ndarray | float:
         """Owned + halo: 0 for owned and plain halo copies, rho F . (x_ghost - x) for a
         wall ghost, so that p_ghost = p + offset makes dp/dn = rho F . n at a wall, the
@@ -143,12 +153,13 @@ class Neighbourhood:
         return x_all
 
 
-def warm_up_kernels(dim: int) -> None:
+def warm_up_kernels(dim: int, implicit_viscosity: bool = False) -> None:
     """Load (or, the first time, compile) the compiled kernels of a step on a tiny
     lattice, local and without PETSc, so that the first step takes as long as the
     others: the wall-limit margin (twice the longest step) and the progress ETA rest
     on step times, and loading the kernels made the first step 0.45 s against 0.02 s
-    for the next ones (Taylor-Green, 100 particles, 3 ranks)."""
+    for the next ones (Taylor-Green, 100 particles, 3 ranks).  ``implicit_viscosity``:
+    the implicit viscous step's kernel too."""
     side = 4
     axes = [np.arange(side, dtype=np.float64)] * dim
     x = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dim)
@@ -160,6 +171,8 @@ def warm_up_kernels(dim: int) -> None:
     g = ops.pair_geometry(pairs, x, h)
     ops.viscous_acceleration(g, ones, ones, ones, v)
     assemble_system(pairs, x, h, ones, ones, rows, 0, None, PC_SUPPORT * h, velocity=v)
+    for split in (None, n) if implicit_viscosity else ():   # whole and split rows
+        system_rows(pairs, x, h, ones, ones, ones, ones, ones, v, 0.1, v, rows, 0, split)
     ops.divergence(g, ones, v)
     ops.pressure_acceleration(g, ones, ones, ones)
     ops.gradient(g, ones, np.column_stack((v, ones)))
@@ -186,6 +199,14 @@ def _with_halo_predicted(nb: Neighbourhood, v_star: np.ndarray, body_force: np.n
     return v_all
 
 
+def _split_force(nb: Neighbourhood, body_force: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The body force's components along the periodic axes (driving) and along the
+    wall-bounded ones (the pressure's to balance), for the implicit viscous step."""
+    force = np.asarray(body_force, dtype=np.float64)
+    periodic = np.asarray(nb.decomposition.box.periodic, dtype=bool)
+    return np.where(periodic, force, 0.0), np.where(periodic, 0.0, force)
+
+
 @dataclass
 class StepReport:
     """What one step measured, for diagnostics."""
@@ -197,6 +218,7 @@ class StepReport:
     min_distance: float = float("inf")
     closest_index: int = -1
     closest_position: np.ndarray | None = None
+    viscous_iterations: int = 0   # the implicit viscous step's, all components
 
 
 def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
@@ -204,7 +226,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
                     shift_coefficient: shifting.ShiftRule | float | None, interface=None,
                     wall_limits=None, gradient_correction: bool = False,
                     laplacian_correction: bool = False,
-                    own_density_gradient: bool = False) -> StepReport:
+                    own_density_gradient: bool = False, viscosity=None) -> StepReport:
     """Advance ``state`` (a ParticleSet of owned particles) by one step of size dt.
 
     (10) x* = x^n + dt v^n
@@ -225,10 +247,13 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     (13) takes (1/rho) grad p in the density-averaged form (``ops.pressure_acceleration``),
     or with ``own_density_gradient`` as (6) divided by rho_i.  A wall ghost's pressure is
     its partner's plus rho F . (x_ghost - x) (``Neighbourhood.ghost_pressure_offset``).
+    With ``viscosity`` (a ``viscous.ImplicitViscosity``) (11) is taken implicitly:
+    w - dt L(w) = v^n, v* = w + dt F (``viscous.py``).
     """
     x_n = state["x"]
     v_n = state["v"]
     n = len(state)
+    unmirrored_force = body_force   # the part of F whose kick wall ghosts do not mirror
     nb.step = step
     timers = nb.timers
     # the last step's matrix and preconditioner go now, unless reused: they would
@@ -240,11 +265,40 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     # (11): viscous term at x^n, the only operator there: on the search pairs, without a
     # geometry unless the Laplacian correction needs one
     x_all = nb.positions(x_n)
+    viscous_iterations = 0
     with timers.phase("operators"):
         mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
         v_all = nb.with_halo_velocity(v_n)
         # the clustering measure: the closest pair, not counting a particle's own ghost
-        if laplacian_correction:
+        if viscosity is not None:
+            sign, offset = nb.velocity_rule(n)
+            with timers.phase("viscous_solve"):   # all of the implicit step's own work
+                if laplacian_correction:
+                    g = ops.pair_geometry(nb.pairs, x_all, nb.h)
+                    scale = ops.laplacian_normalisation(g, mass / rho)
+                    del g
+                else:
+                    scale = np.ones(n)
+                row = nb.constants["row"]
+                # the matrix's rows in the scratch arrays of the PPE's: it is gone (and
+                # the last PPE's, unless reused: then those are not in scratch) before
+                # the PPE is assembled
+                # the body force along a periodic axis drives a flow the walls' friction
+                # balances: it enters the solve (a steady Poiseuille flow is then the
+                # explicit step's); along a wall-bounded axis the pressure balances it:
+                # its kick comes after, unmirrored, as in the explicit step (a fluid at
+                # rest stays at rest).  Both exactly, not to O(dt F).
+                driving, kick = _split_force(nb, body_force)
+                w = viscosity.predict(nb.pairs, x_all, nb.h, mass, rho, mu, scale,
+                                      v_n + dt * driving, sign, offset, dt, row,
+                                      int(row[0]) if n else 0, nb.n_global, step, nb.scratch,
+                                      guess=v_n)
+                min_distance, closest = viscosity.closest   # found in the same pass
+                del sign, offset
+            viscous_iterations = viscosity.iterations
+            v_star = w + dt * kick
+            unmirrored_force = kick
+        elif laplacian_correction:
             min_distance, closest = ops.closest_pair_on_pairs(nb.pairs, x_all, nb.constants["row"])
             g = ops.pair_geometry(nb.pairs, x_all, nb.h)   # x_all is current: no second refresh
             viscous = ops.viscous_acceleration(g, mass, rho, mu, v_all)
@@ -253,7 +307,8 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
         else:   # found in the viscous term's pass
             viscous, (min_distance, closest) = ops.viscous_acceleration_on_pairs(
                 nb.pairs, x_all, nb.h, mass, rho, mu, v_all, nb.constants["row"], closest=True)
-        v_star = v_n + dt * (viscous + body_force)
+        if viscosity is None:
+            v_star = v_n + dt * (viscous + body_force)
     closest_position = x_n[closest].copy() if closest >= 0 else None
     del x_all, v_all
 
@@ -269,7 +324,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     split = n if nb.comm.size > 1 else None
     pc_cutoff = None if solver.pc_support is None else solver.pc_support * nb.h
     # div v* in the assembly's pass, unless on corrected gradients (after the geometry)
-    v_star_all = _with_halo_predicted(nb, v_star, body_force, dt)
+    v_star_all = _with_halo_predicted(nb, v_star, unmirrored_force, dt)
     with timers.phase("matrix_assembly"):
         # one pass: the x* pair geometry (in the scratch arrays: dropped before the x^{n+1}
         # one is built), eq. (8)'s coefficients, the rows of A and of the preconditioner's
@@ -360,7 +415,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     state["v"] = v_new
     state["p"] = p_new
     return StepReport(iterations, max_shift, phase_changes, min_distance, closest,
-                      closest_position)
+                      closest_position, viscous_iterations)
 
 
 # -- two-phase interface and prescribed flow (issue #4) ---------------------------

@@ -265,23 +265,34 @@ class PressureSolver:
     (``ksp_type``, ``pc_hypre_boomeramg_strong_threshold``, ...). They enter
     PETSc's options database only where the command line did not set the same
     option: the command line wins, as is the PETSc convention.
+
+    The same class solves the implicit viscous step (``viscous.ImplicitViscosity``):
+    ``prefix`` is its PETSc options prefix (``viscous_``: ``-viscous_ksp_type``),
+    ``name`` names the solve in messages, ``section`` the case section of its
+    options, and ``phases`` the timer phases of its matrix, set-up and solve.
     """
 
     def __init__(self, comm, PETSc, options: dict[str, object], null_space: bool,
-                 timers: Timers | None = None):
+                 timers: Timers | None = None, prefix: str = "", name: str = "pressure",
+                 section: str = "solver",
+                 phases: tuple[str, str, str] = ("matrix_assembly", "amg_setup", "ksp_solve")):
         self.comm = comm
         self.PETSc = PETSc
         self.timers = timers if timers is not None else Timers(comm, PETSc)
+        self.name = name
+        self.assembly_phase, self.setup_phase, self.solve_phase = phases
         db = PETSc.Options()
         inserted = []
-        for name, value in options.items():
-            if not db.hasName(name):
-                db.setValue(name, _option_string(value))
-                inserted.append(name)
+        for option, value in options.items():
+            if not db.hasName(prefix + option):
+                db.setValue(prefix + option, _option_string(value))
+                inserted.append(prefix + option)
         try:
-            self.reuse_steps = _reuse_steps(PETSc, db)
-            pc_support = _pc_support(PETSc, db)
+            self.reuse_steps = _reuse_steps(PETSc, db, prefix)
+            pc_support = _pc_support(PETSc, db, prefix)
             self.ksp = PETSc.KSP().create(comm=comm)
+            if prefix:
+                self.ksp.setOptionsPrefix(prefix)
             self.ksp.setInitialGuessNonzero(True)   # previous pressure as the guess
             try:
                 self.ksp.setFromOptions()
@@ -289,8 +300,8 @@ class PressureSolver:
                 # every rank has the same options, so every rank fails here alike
                 self.ksp.destroy()
                 names = ", ".join(f"{k}={v}" for k, v in options.items() if k.startswith(("ksp_type", "pc_type")))
-                raise CaseError(f"the pressure solver's options are not accepted by PETSc "
-                                f"(error {exc.ierr}; {names}): check [solver] and the PETSc options") from None
+                raise CaseError(f"the {name} solver's options are not accepted by PETSc "
+                                f"(error {exc.ierr}; {names}): check [{section}] and the PETSc options") from None
         finally:
             # the options database is global: take the case's options out again so
             # that they neither outlive this solver nor pose as command-line options
@@ -331,7 +342,7 @@ class PressureSolver:
         reused only while every rank's rows name the same unknowns in the same
         order as at its set-up (a hierarchy built for other rows, after a
         migration, preconditions badly); without it, never."""
-        with self.timers.phase("matrix_assembly"):
+        with self.timers.phase(self.assembly_phase):
             if not self._prepared:
                 self.prepare(row_ids)
             self._prepared = False
@@ -357,6 +368,10 @@ class PressureSolver:
             self._setup_ids = None if row_ids is None else np.array(row_ids, copy=True)
             self._release()
         self._prepared = True
+
+    def release(self) -> None:
+        """Drop the operator and its set-up now (collective; see ``_release``)."""
+        self._release()
 
     def _release(self) -> None:
         """Drop the operator, hypre's copy of it and the AMG hierarchy (collective)."""
@@ -448,11 +463,13 @@ class PressureSolver:
         uninterrupted run, which keeps restarts bitwise identical with set-up reuse."""
         self._fresh_next = True
 
-    def solve(self, rhs_local: np.ndarray, guess_local: np.ndarray, step: int) -> tuple[np.ndarray, int]:
+    def solve(self, rhs_local: np.ndarray, guess_local: np.ndarray, step: int,
+              keep: bool = False) -> tuple[np.ndarray, int]:
         """Solve A p = b; returns (owned p, iterations). Raises SolverError on failure.
 
         A solve that fails with a reused preconditioner is repeated once after a
-        fresh set-up (the iterations of both are reported)."""
+        fresh set-up (the iterations of both are reported).  ``keep``: the matrix and
+        its set-up stay for another right-hand side (``release`` drops them)."""
         reason, iterations = self._solve(rhs_local, guess_local, step)
         if reason < 0 and self._reusing:
             self._reusing = False
@@ -468,10 +485,10 @@ class PressureSolver:
         self._last_iterations = iterations
         if reason < 0:
             raise SolverError(
-                f"pressure solve failed at step {step}: KSP {self.ksp.getType()} "
+                f"{self.name} solve failed at step {step}: KSP {self.ksp.getType()} "
                 f"{_reason_name(self.PETSc, reason)} after {iterations} iterations "
                 f"(residual {self.ksp.getResidualNorm():.3e})")
-        if self.reuse_steps == 0:
+        if self.reuse_steps == 0 and not keep:
             # nothing of this solve serves the next: the matrix and hierarchy go
             # now, not while the rest of the step and the next one's search run
             # (2D, 10^6 particles: 0.7 kB a particle)
@@ -481,12 +498,12 @@ class PressureSolver:
     def _solve(self, rhs_local: np.ndarray, guess_local: np.ndarray, step: int) -> tuple[int, int]:
         stage = "preconditioner set-up"
         try:
-            with self.timers.phase("amg_setup"):
+            with self.timers.phase(self.setup_phase):
                 # the PC set-up (AMG hierarchy), timed apart from the solve; a no-op
                 # when the preconditioner is reused
                 self.ksp.setUp()
             stage = "solve"
-            with self.timers.phase("ksp_solve"):
+            with self.timers.phase(self.solve_phase):
                 self.rhs.array[:] = rhs_local
                 if self.null_space is not None:
                     self.null_space.remove(self.rhs)   # make b consistent with the null space
@@ -496,7 +513,7 @@ class PressureSolver:
             # an error inside PETSc or hypre (a blown-up run's matrix made hypre fail:
             # error 76, two-phase own-density case); the KSP is unusable from here on
             self._broken = True
-            message = (f"pressure solve failed at step {step}: PETSc error {exc.ierr} in the "
+            message = (f"{self.name} solve failed at step {step}: PETSc error {exc.ierr} in the "
                        f"{stage} (KSP {self.ksp.getType()}, PC {self.pc_type}); the particle "
                        f"field has most likely blown up (a smaller time step?)")
             # on several ranks the others may be waiting inside hypre for this one
@@ -532,15 +549,15 @@ class PressureSolver:
         self.close()
 
 
-def _reuse_steps(PETSc, db) -> int:
+def _reuse_steps(PETSc, db, prefix: str = "") -> int:
     """The ``mpisph_pc_reuse`` option (default ``PC_REUSE_STEPS``); CaseError if not >= 0."""
-    return int(_mpisph_option(PETSc, db, PC_REUSE_OPTION, PC_REUSE_STEPS, db.getInt,
+    return int(_mpisph_option(PETSc, db, prefix + PC_REUSE_OPTION, PC_REUSE_STEPS, db.getInt,
                               lambda steps: steps >= 0, "an integer >= 0"))
 
 
-def _pc_support(PETSc, db) -> float:
+def _pc_support(PETSc, db, prefix: str = "") -> float:
     """The ``mpisph_pc_support`` option (default ``PC_SUPPORT``); CaseError if not > 0."""
-    return float(_mpisph_option(PETSc, db, PC_SUPPORT_OPTION, PC_SUPPORT, db.getReal,
+    return float(_mpisph_option(PETSc, db, prefix + PC_SUPPORT_OPTION, PC_SUPPORT, db.getReal,
                                 lambda support: support > 0.0, "a number > 0 (in units of h)"))
 
 

@@ -28,6 +28,7 @@ from .kernel import SUPPORT
 from .parallel import first_failure, global_count, global_max_norm, global_min, global_sum
 from .particles import ParticleSet
 from .ppe import BOOMERAMG_DEFAULTS, PressureSolver
+from .viscous import ImplicitViscosity
 from .resources import check_memory
 from .shifting import FICKIAN, XU, ShiftRule
 from .timing import Timers, max_over_ranks
@@ -247,18 +248,27 @@ class Simulation:
                 solver_options.setdefault(name, value)
         self.solver = PressureSolver(comm, PETSc, solver_options, null_space=self._null_space(),
                                      timers=self.timers)
+        self.viscosity = None   # the implicit viscous step's solver ([viscosity])
         try:
+            if self.implicit_viscosity:
+                v = case.viscosity
+                self.viscosity = ImplicitViscosity(comm, PETSc, {
+                    "ksp_type": v.ksp_type, "pc_type": v.pc_type, "ksp_rtol": v.rtol,
+                    "ksp_max_it": v.max_it}, timers=self.timers)
             io.prepare_output_dir(comm, outdir, overwrite, restart=restart is not None)
             if restart is not None:
                 checkpoint.trim_run(comm, outdir, restart.step)   # drop what came after it
             self.diagnostics = io.DiagnosticsWriter(comm, f"{outdir}/diagnostics.csv",
-                                                    DIAGNOSTIC_COLUMNS + self._interface_columns()
+                                                    DIAGNOSTIC_COLUMNS + self._viscous_columns()
+                                                    + self._interface_columns()
                                                     + self._probe_columns(),
                                                     append=restart is not None)
         except BaseException:
             # a refused or unwritable output directory fails on every rank alike: the
             # solver's PETSc objects are collective, destroy them together before leaving
             self.solver.close()
+            if self.viscosity is not None:
+                self.viscosity.close()
             raise
         self.xdmf = (XdmfIndex(comm, outdir) if restart is None
                      else XdmfIndex.resume(comm, outdir, restart.step))
@@ -267,7 +277,7 @@ class Simulation:
         # every migration from here on keeps the owned particles in the search's
         # cell order (memory locality; PPE rows come out nearly sorted)
         self.decomposition.order_cell = self.neighbourhood.cell_size
-        warm_up_kernels(self.dim)   # the first step is timed like the others
+        warm_up_kernels(self.dim, self.implicit_viscosity)   # the first step timed like the others
         if restart is not None:
             restart.restore(self)   # step, time, histories, counters
 
@@ -290,6 +300,11 @@ class Simulation:
         if self.wall_limits is None:
             return None
         return (*self.wall_limits, self.walls.clearance)
+
+    @property
+    def implicit_viscosity(self) -> bool:
+        """The viscous term is stepped implicitly (``viscous.py``): no viscous dt limit."""
+        return self.case.viscosity.scheme == "implicit" and not self.case.flow.prescribed
 
     def _max_skin(self) -> float:
         # the halo is as wide as the pair search: support + the largest skin used
@@ -316,7 +331,7 @@ class Simulation:
         limits = {}
         if max_speed > 0:
             limits["CFL"] = t.cfl * self.h / max_speed
-        if nu_max > 0:
+        if nu_max > 0 and not self.implicit_viscosity:
             limits["viscous"] = t.viscous_factor * self.h ** 2 / nu_max
         force = float(np.linalg.norm(self.body_force))
         if force > 0:
@@ -608,7 +623,8 @@ class Simulation:
                                              wall_limits=self._shift_limits(),
                                              gradient_correction=self.case.consistency.gradient_correction,
                                              own_density_gradient=self.case.consistency.pressure_gradient == "own_density",
-                                             laplacian_correction=self.case.consistency.laplacian_correction)
+                                             laplacian_correction=self.case.consistency.laplacian_correction,
+                                             viscosity=self.viscosity)
                 self.step += 1
                 self.time = self.step * dt if n_fixed is not None else self.time + dt
                 self.check_finite()
@@ -634,6 +650,8 @@ class Simulation:
                     "ksp_iterations": report.ksp_iterations, "max_speed": speed,
                     "kinetic_energy": ke, "max_shift": report.max_shift,
                     "neighbour_rebuilds": self.neighbourhood.rebuilds,
+                    **({"viscous_iterations": report.viscous_iterations}
+                       if self.viscosity is not None else {}),
                     **interface_row, **probe_row,
                 })
             self.timers.mark_step()   # the step's work is done; its snapshot follows
@@ -764,6 +782,10 @@ class Simulation:
             return []
         return list(instability.PROBE_COLUMNS[1:])
 
+    def _viscous_columns(self) -> list[str]:
+        """diagnostics.csv's column of the implicit viscous step (after the fixed ones)."""
+        return ["viscous_iterations"] if self.implicit_viscosity else []
+
     def _interface_columns(self) -> list[str]:
         if not two_phase.has_interface(self.case):
             return []
@@ -869,6 +891,8 @@ class Simulation:
     def close(self) -> None:
         """Destroy PETSc objects and close writers (collective)."""
         self.solver.close()
+        if self.viscosity is not None:
+            self.viscosity.close()
         self.diagnostics.close()
 
     def __enter__(self):

@@ -25,6 +25,7 @@ PHASES: dict[str, str] = {
     "neighbour_search": "mpisph: neighbour search",
     "halo_exchange": "mpisph: halo exchange + migration",
     "operators": "mpisph: operators",
+    "viscous_solve": "mpisph: viscous solve",
     "matrix_assembly": "mpisph: matrix assembly",
     "amg_setup": "mpisph: AMG setup",
     "ksp_solve": "mpisph: KSP solve",

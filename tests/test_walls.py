@@ -220,13 +220,17 @@ def test_poiseuille_steady_profile_stays_within_the_ceiling(comm, mpi_tmp_path):
 
 
 @pytest.mark.serial
-def test_walls_give_the_same_run_on_1_2_and_3_ranks(tmp_path):
+@pytest.mark.parametrize("viscous_scheme", ["explicit", "implicit"])
+def test_walls_give_the_same_run_on_1_2_and_3_ranks(tmp_path, viscous_scheme):
     """A lid-driven box (no-slip, moving lid and free-slip walls, corners) for 10 steps:
-    final x, v, p by id agree to 1e-8 absolute + 1e-12 relative on 1, 2 and 3 ranks."""
+    final x, v, p by id agree to 1e-8 absolute + 1e-12 relative on 1, 2 and 3 ranks;
+    with the implicit viscous step too (its solve at rtol 1e-12: its matrix and the
+    wall rule in it are split over the ranks)."""
     from mpisph.io import read_snapshot
     env = dict(os.environ, **MPI_ENV)
     overrides = ["particles.spacing=0.05", "time.end=0.05", "time.dt=0.005",
-                 "time.steady_tolerance=1e-12", "output.every=0", "walls.lower=[\"freeslip\", \"noslip\"]"]
+                 "time.steady_tolerance=1e-12", "output.every=0", "walls.lower=[\"freeslip\", \"noslip\"]",
+                 f"viscosity.scheme={viscous_scheme}", "viscosity.rtol=1e-12"]
     results = {}
     for n in (1, 2, 3):
         out = tmp_path / f"run{n}"

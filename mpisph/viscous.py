@@ -1,0 +1,146 @@
+"""The viscous term (7) taken implicitly: backward Euler instead of eq. (11)'s forward step.
+
+Not in the paper (its eq. 11 is explicit, so the step obeys 0.125 h^2 / nu, METHOD.md §4);
+opt-in with ``[viscosity] scheme = "implicit"``.  The explicit limit shrinks with the
+square of the spacing: at fine resolution and low Reynolds number it, not the flow, sets
+the step (2D Taylor-Green, Re = 100, dx = 1/316: 0.040 dx against the CFL step's 0.125
+dx, README, performance).  Taken implicitly the term lifts that limit:
+
+    w - dt L(w) = v^n + dt F_driving,    v* = w + dt F_balanced
+
+L the Morris Laplacian (7) at x^n, (L v)_i = sum_j c_ij (v_j - v_i), c_ij >= 0
+(``_compiled.viscous_coefficients``).  A halo copy's velocity is its owner's times a
+sign plus an offset (periodic and inter-rank copies: 1, 0; wall ghosts: the no-slip or
+free-slip rule, ``Halo.velocity_rule``), so L(w) is affine in the owned unknowns: per
+component k, the rows of
+
+    M_k = I + dt (diag(sum_j c_ij) - [c_ij s_jk at column row(j)]),   b_k = v^n_k + dt sum_j c_ij o_jk
+
+one PETSc MPIAIJ matrix per distinct sign pattern (one unless free-slip walls make the
+normal component's sign differ), solved by KSP (BiCGStab + Jacobi by default: M is
+diagonally dominant, and not symmetric where masses differ).
+
+The body force: its components along periodic axes drive a flow that the walls'
+friction balances and enter the solve (b_k += dt F_k: a steady Poiseuille flow is then
+the explicit step's, L(v) = -F with the wall rule); those along wall-bounded axes are the
+pressure's to balance and enter after the solve, their kick not mirrored at walls, as in
+the explicit step's ``_with_halo_predicted``, so a fluid at rest under gravity gets the
+uniform v* = dt F that the projection removes.  With the whole force in the solve a
+fluid at rest would not stay at rest (the no-slip ghosts of dt F make a boundary layer
+the projection cannot remove: measured 9.2e-3 after 10 steps at dt = 0.0078, g = 1,
+against 2.7e-5); with the whole force after it, a Poiseuille flow would slip by dt F at
+the walls (measured: 4.9% off the parabola at dt = 0.005).  First
+order in time, as eq. (11); as dt -> 0 it tends to the explicit step
+(tests/test_viscous.py).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import _compiled, kernel
+from .neighbours import PairList
+from .operators import ETA2_FACTOR, support_cutoff
+from .ppe import PressureSolver, SplitCSR
+from .scratch import Scratch, array as scratch_array
+from .timing import Timers
+
+PREFIX = "viscous_"
+"""PETSc options prefix of the viscous solve (``-viscous_ksp_type bcgs``)."""
+
+
+def system_rows(pairs: PairList, x: np.ndarray, h: float, mass: np.ndarray, rho: np.ndarray,
+                mu: np.ndarray, scale: np.ndarray, sign: np.ndarray, offset: np.ndarray,
+                dt: float, v: np.ndarray, row_of: np.ndarray, first_row: int,
+                n_owned_columns: int | None = None, scratch: Scratch | None = None):
+    """(rows of M for one component, rhs, (r_min, i)) at positions ``x`` (owned + halo)
+    from the search ``pairs``, in one compiled pass (``_compiled.viscous_rows``): M = I +
+    dt (diag(sum_j c_ij) - [c_ij sign_j]) with ``sign`` (owned + halo) that component's
+    halo rule, rhs = v + dt sum_j c_ij offset_j for every column of ``v`` (owned) and
+    ``offset`` (owned + halo), and the closest pair (``ops.closest_pair_on_pairs`` with
+    ``row_of`` as the identity: a particle's own ghost does not count).  ``scale``: per
+    owned row, the Laplacian correction's s_i (``ops.laplacian_normalisation``) or ones.
+    Rows (indptr, indices, values), or ``SplitCSR`` with ``n_owned_columns`` (this rank's
+    row count, on several ranks); with ``scratch``, in the arrays of the pressure
+    matrix's rows (``ppe.assemble_system``): the matrix made of them must be gone
+    before that is assembled."""
+    x = _f64(x)
+    n, m = pairs.n_owned, len(pairs.j)
+    capacity = m + n
+    v = _f64(v)
+    rhs = np.empty_like(v)
+    split = n_owned_columns is not None
+    row_of = np.ascontiguousarray(row_of, dtype=np.int64)
+    blocks = _compiled.viscous_rows(
+        x, pairs.row_start, pairs.j, support_cutoff(h), float(h),
+        kernel.normalisation(x.shape[1], h), ETA2_FACTOR * h * h, _f64(mass), _f64(rho),
+        _f64(mu), _f64(scale), row_of, int(first_row),
+        int(n_owned_columns) if split else -1, _f64(sign),
+        _f64(offset) if np.any(offset) else np.zeros((0, v.shape[1])), float(dt), v, row_of,
+        rhs, scratch_array(scratch, "matrix.d_ptr", n + 1, np.int32),
+        scratch_array(scratch, "matrix.d_col", capacity, np.int32),
+        scratch_array(scratch, "matrix.d_val", capacity),
+        scratch_array(scratch, "matrix.o_ptr", n + 1, np.int32),
+        scratch_array(scratch, "matrix.o_col", capacity if split else 0, np.int32),
+        scratch_array(scratch, "matrix.o_val", capacity if split else 0))
+    rows = SplitCSR(blocks[:3], blocks[3:6]) if split else blocks[:3]
+    r_min, where = blocks[6:]
+    return rows, rhs, ((float(r_min), int(where)) if where >= 0 else (float("inf"), -1))
+
+
+class ImplicitViscosity:
+    """The backward-Euler viscous step's KSP, created once per run (``PressureSolver``
+    with the options prefix ``viscous_``); ``predict`` gives v* each step."""
+
+    def __init__(self, comm, PETSc, options: dict[str, object], timers: Timers | None = None):
+        self.comm = comm
+        self.solver = PressureSolver(comm, PETSc, options, null_space=False, timers=timers,
+                                     prefix=PREFIX, name="viscous", section="viscosity",
+                                     phases=("viscous_solve",) * 3)
+        self.iterations = 0   # of the last step, all components
+        self.closest = (float("inf"), -1)   # the last step's closest pair (r, i)
+
+    def predict(self, pairs: PairList, x: np.ndarray, h: float, mass: np.ndarray,
+                rho: np.ndarray, mu: np.ndarray, scale: np.ndarray, v_n: np.ndarray,
+                sign: np.ndarray, offset: np.ndarray, dt: float, row_of: np.ndarray,
+                first_row: int, n_global: int, step: int,
+                scratch: Scratch | None = None, guess: np.ndarray | None = None) -> np.ndarray:
+        """w solving (I - dt L) w = v^n at positions ``x`` (owned + halo), L with the
+        halo's affine rule ``sign``, ``offset`` ((owned + halo, dim), 1 and 0 on owned
+        rows); returns w (collective) and keeps the closest pair at ``x`` in
+        ``closest`` ((r_min, i), ``system_rows``).  The caller adds the body force's
+        kick.  ``scratch``: see ``system_rows``; ``guess`` (owned): the initial guess
+        (default v^n)."""
+        guess = v_n if guess is None else guess
+        n, dim = v_n.shape
+        split = n if self.comm.size > 1 else None
+        # components whose signs agree on every rank share one matrix
+        same = [k > 0 and bool(self.comm.allreduce(
+            bool(np.array_equal(sign[:, k], sign[:, 0])), op=_land())) for k in range(dim)]
+        w = np.empty_like(v_n)
+        self.iterations = 0
+        for k in range(dim):
+            if not same[k]:
+                self.solver.release()   # its rows may be in the scratch arrays rewritten now
+                rows, rhs, closest = system_rows(pairs, x, h, mass, rho, mu, scale, sign[:, k],
+                                                 offset, dt, v_n, row_of, first_row, split,
+                                                 scratch)
+                if k == 0:
+                    self.closest = closest
+                self.solver.set_matrix(rows, n_global=n_global, first_row=first_row)
+            # the matrix stays for the components that share it
+            w[:, k], its = self.solver.solve(rhs[:, k], guess[:, k], step, keep=True)
+            self.iterations += its
+        self.solver.release()
+        return w
+
+    def close(self) -> None:
+        self.solver.close()
+
+
+def _f64(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _land():
+    from mpi4py import MPI
+    return MPI.LAND
