@@ -220,3 +220,18 @@ def test_fluid_at_rest_under_gravity_stays_at_rest(comm, mpi_tmp_path, density_r
     assert implicit < 1.1 * explicit
     if density_ratio == 1.0:
         assert _at_rest(comm, mpi_tmp_path, "implicit", 5 * dt, 10, density_ratio) < 1e-3
+
+
+def test_a_failing_viscous_solve_is_named(comm, mpi_tmp_path):
+    """Bad KSP options are a case error naming [viscosity]; a solve that runs out of
+    iterations stops the run naming the viscous solve and the step."""
+    from mpisph.errors import CaseError
+    case = load_case(TAYLOR_GREEN, ["viscosity.scheme=implicit", "viscosity.ksp_type=nonsense",
+                                    "output.every=0"])
+    with pytest.raises(CaseError, match=r"viscous solver's options .*\[viscosity\]"):
+        Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO())
+    case = load_case(TAYLOR_GREEN, ["viscosity.scheme=implicit", "viscosity.max_it=1",
+                                    "viscosity.rtol=1e-14", "output.every=0"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        with pytest.raises(SolverError, match=r"viscous solve failed at step \d+: KSP bcgs DIVERGED_MAX_IT"):
+            sim.run()
