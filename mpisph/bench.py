@@ -131,8 +131,10 @@ def _peak_rss_bytes() -> int:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * scale
 
 
-def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: bool = True) -> dict:
-    """Run one size (collective) and return its measurements (the same on every rank)."""
+def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: bool = True,
+            overrides: tuple[str, ...] = ()) -> dict:
+    """Run one size (collective) and return its measurements (the same on every rank).
+    ``overrides``: the user's ``--set`` items, after the benchmark's own."""
     from mpi4py import MPI
 
     from .case import load_case
@@ -140,7 +142,7 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: boo
 
     base = load_case(str(case_path))
     lattice, layout = (tiled_lattice if tile else refined_lattice)(base, n_target)
-    case = load_case(str(case_path), lattice + run_overrides(base, steps))
+    case = load_case(str(case_path), lattice + run_overrides(base, steps) + list(overrides))
     with temporary_directory(comm, prefix="mpisph-bench-") as outdir:
         gc.collect()
         _release_free_memory()
@@ -196,12 +198,13 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: boo
 
 
 def run_benchmark(comm, PETSc, sizes: dict[int, list[float]], steps: int, repeat: int = 1,
-                  out=sys.stdout) -> dict:
+                  out=sys.stdout, overrides: tuple[str, ...] = ()) -> dict:
     """Every (dim, size), the fastest of ``repeat`` runs each (collective)."""
     results = []
     for dim, dim_sizes in sizes.items():
         for n_target in dim_sizes:
-            runs = [measure(comm, PETSc, CASE_FILES[dim], n_target, steps, tile=dim != TWO_PHASE)
+            runs = [measure(comm, PETSc, CASE_FILES[dim], n_target, steps,
+                            tile=dim != TWO_PHASE, overrides=overrides)
                     for _ in range(repeat)]
             best = dict(min(runs, key=lambda r: r["seconds_per_step"]))
             best["repeats_seconds_per_step"] = [r["seconds_per_step"] for r in runs]
@@ -317,6 +320,9 @@ def parse_arguments(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     parser.add_argument("--steps", type=int, default=5, help="measured steps (default 5)")
     parser.add_argument("--repeat", type=int, default=1,
                         help="runs per size, the fastest is kept (default 1)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a case-file override for every run, as for python -m mpisph "
+                             "(repeatable; e.g. viscosity.scheme=implicit)")
     parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
     parser.add_argument("--markdown", action="store_true", help="also print a markdown table")
     parser.add_argument("--scaling-report", nargs="+", metavar="JSON",
@@ -349,7 +355,8 @@ def main(argv: list[str] | None = None) -> int:
     if comm.rank == 0:
         print(table_header(), flush=True)
     try:
-        report = run_benchmark(comm, PETSc, sizes, args.steps, args.repeat)
+        report = run_benchmark(comm, PETSc, sizes, args.steps, args.repeat,
+                               overrides=tuple(args.set))
     except Exception as err:
         # a failure on some ranks only would leave the others waiting in a collective
         print(f"mpisph.bench: rank {comm.rank}: {type(err).__name__}: {err}", file=sys.stderr,

@@ -41,6 +41,19 @@ def test_benchmark_reports_every_key_and_phase_shares_sum_to_one(dim, n_target, 
     json.dumps(report)          # the report is what --json writes
 
 
+def test_overrides_reach_every_run_and_time_the_viscous_solve():
+    """``--set`` items go to each run's case: the implicit viscous step's solve then has a
+    time of its own (phase viscous_solve), which the explicit run's is not."""
+    shares = {}
+    for scheme in ("explicit", "implicit"):
+        report = bench.run_benchmark(COMM, PETSc, {2: [400]}, steps=1, out=None,
+                                     overrides=(f"viscosity.scheme={scheme}",))
+        shares[scheme] = report["results"][0]["phase_fractions"]["viscous_solve"]
+    assert shares["explicit"] == 0.0 < shares["implicit"]
+    args, _ = bench.parse_arguments(["--set", "viscosity.scheme=implicit", "--set", "a.b=1"])
+    assert args.set == ["viscosity.scheme=implicit", "a.b=1"]
+
+
 def test_tiled_lattice_keeps_the_spacing_and_tiles_the_box():
     base = load_case(str(bench.CASE_FILES[2]))
     overrides, layout = bench.tiled_lattice(base, 1e5)
