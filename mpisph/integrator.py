@@ -248,7 +248,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     or with ``own_density_gradient`` as (6) divided by rho_i.  A wall ghost's pressure is
     its partner's plus rho F . (x_ghost - x) (``Neighbourhood.ghost_pressure_offset``).
     With ``viscosity`` (a ``viscous.ImplicitViscosity``) (11) is taken implicitly:
-    w - dt L(w) = v^n, v* = w + dt F (``viscous.py``).
+    w - dt L(w) = v^n + dt F_periodic, v* = w + dt F_walls (``viscous.py``).
     """
     x_n = state["x"]
     v_n = state["v"]
@@ -280,15 +280,15 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
                 else:
                     scale = np.ones(n)
                 row = nb.constants["row"]
-                # the matrix's rows in the scratch arrays of the PPE's: it is gone (and
-                # the last PPE's, unless reused: then those are not in scratch) before
-                # the PPE is assembled
                 # the body force along a periodic axis drives a flow the walls' friction
                 # balances: it enters the solve (a steady Poiseuille flow is then the
                 # explicit step's); along a wall-bounded axis the pressure balances it:
                 # its kick comes after, unmirrored, as in the explicit step (a fluid at
                 # rest stays at rest).  Both exactly, not to O(dt F).
                 driving, kick = _split_force(nb, body_force)
+                # the matrix's rows go in the scratch arrays of the PPE's: the matrix is
+                # gone before the PPE is assembled (and the last PPE's rows are not in
+                # scratch when its matrix is kept for reuse)
                 w = viscosity.predict(nb.pairs, x_all, nb.h, mass, rho, mu, scale,
                                       v_n + dt * driving, sign, offset, dt, row,
                                       int(row[0]) if n else 0, nb.n_global, step, nb.scratch,

@@ -9,7 +9,7 @@ dx, README, performance).  Taken implicitly the term lifts that limit:
     w - dt L(w) = v^n + dt F_driving,    v* = w + dt F_balanced
 
 L the Morris Laplacian (7) at x^n, (L v)_i = sum_j c_ij (v_j - v_i), c_ij >= 0
-(``_compiled.viscous_coefficients``).  A halo copy's velocity is its owner's times a
+(its coefficients in ``_compiled.viscous_rows``).  A halo copy's velocity is its owner's times a
 sign plus an offset (periodic and inter-rank copies: 1, 0; wall ghosts: the no-slip or
 free-slip rule, ``Halo.velocity_rule``), so L(w) is affine in the owned unknowns: per
 component k, the rows of
@@ -100,29 +100,29 @@ class ImplicitViscosity:
         self.closest = (float("inf"), -1)   # the last step's closest pair (r, i)
 
     def predict(self, pairs: PairList, x: np.ndarray, h: float, mass: np.ndarray,
-                rho: np.ndarray, mu: np.ndarray, scale: np.ndarray, v_n: np.ndarray,
+                rho: np.ndarray, mu: np.ndarray, scale: np.ndarray, v_base: np.ndarray,
                 sign: np.ndarray, offset: np.ndarray, dt: float, row_of: np.ndarray,
                 first_row: int, n_global: int, step: int,
                 scratch: Scratch | None = None, guess: np.ndarray | None = None) -> np.ndarray:
-        """w solving (I - dt L) w = v^n at positions ``x`` (owned + halo), L with the
-        halo's affine rule ``sign``, ``offset`` ((owned + halo, dim), 1 and 0 on owned
-        rows); returns w (collective) and keeps the closest pair at ``x`` in
-        ``closest`` ((r_min, i), ``system_rows``).  The caller adds the body force's
-        kick.  ``scratch``: see ``system_rows``; ``guess`` (owned): the initial guess
-        (default v^n)."""
-        guess = v_n if guess is None else guess
-        n, dim = v_n.shape
+        """w solving (I - dt L) w = ``v_base`` (owned: v^n plus the driving force's kick)
+        at positions ``x`` (owned + halo), L with the halo's affine rule ``sign``,
+        ``offset`` ((owned + halo, dim), 1 and 0 on owned rows); returns w (collective)
+        and keeps the closest pair at ``x`` in ``closest`` ((r_min, i), ``system_rows``).
+        ``scratch``: see ``system_rows``; ``guess`` (owned): the initial guess (default
+        ``v_base``)."""
+        guess = v_base if guess is None else guess
+        n, dim = v_base.shape
         split = n if self.comm.size > 1 else None
-        # components whose signs agree on every rank share one matrix
+        # a component whose signs agree with the last one's on every rank shares its matrix
         same = [k > 0 and bool(self.comm.allreduce(
-            bool(np.array_equal(sign[:, k], sign[:, 0])), op=_land())) for k in range(dim)]
-        w = np.empty_like(v_n)
+            bool(np.array_equal(sign[:, k], sign[:, k - 1])), op=_land())) for k in range(dim)]
+        w = np.empty_like(v_base)
         self.iterations = 0
         for k in range(dim):
             if not same[k]:
                 self.solver.release()   # its rows may be in the scratch arrays rewritten now
                 rows, rhs, closest = system_rows(pairs, x, h, mass, rho, mu, scale, sign[:, k],
-                                                 offset, dt, v_n, row_of, first_row, split,
+                                                 offset, dt, v_base, row_of, first_row, split,
                                                  scratch)
                 if k == 0:
                     self.closest = closest
