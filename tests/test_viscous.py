@@ -113,13 +113,18 @@ def test_split_rows_are_the_whole_rows_split(comm, mpi_tmp_path):
         np.testing.assert_array_equal(rhs, rhs_split)
 
 
-def _taylor_green(comm, path, scheme, dt, steps, nu):
-    case = load_case(TAYLOR_GREEN, [f"viscosity.scheme={scheme}", f"time.dt={dt!r}",
-                                    f"time.end={dt * steps!r}", "output.every=0",
-                                    f"parameters.nu={nu!r}", f"phases.fluid.viscosity={nu!r}",
-                                    "solver.rtol=1e-10", "viscosity.rtol=1e-10"])
+def _run(comm, path, case_file, overrides):
+    """The run's summary (collective)."""
+    case = load_case(case_file, overrides)
     with Simulation(comm, case, path, PETSc, overwrite=True, out=io.StringIO()) as sim:
         return sim.run()
+
+
+def _taylor_green(comm, path, scheme, dt, steps, nu):
+    return _run(comm, path, TAYLOR_GREEN, [
+        f"viscosity.scheme={scheme}", f"time.dt={dt!r}", f"time.end={dt * steps!r}",
+        "output.every=0", f"parameters.nu={nu!r}", f"phases.fluid.viscosity={nu!r}",
+        "solver.rtol=1e-10", "viscosity.rtol=1e-10"])
 
 
 def test_taylor_green_at_five_times_the_explicit_limit(comm, mpi_tmp_path):
@@ -155,11 +160,9 @@ def test_poiseuille_steady_at_thirty_six_times_the_explicit_limit(comm, mpi_tmp_
     explicit run takes 1440) keeps the profile within 0.3% of it, the explicit step's
     bound in test_walls (measured 0.19, 0.15, 0.23, 0.17% at t = 0.05, 0.1, 0.15, 0.2;
     explicit 0.18, 0.14, 0.21, 0.16%)."""
-    case = load_case(POISEUILLE, ["time.end=0.2", "time.dt=0.005", "viscosity.scheme=implicit",
-                                  'initial.velocity=["4*y*(1 - y)", "0"]',
-                                  "analytic.history_interval=0.05"])
-    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
-        summary = sim.run()
+    summary = _run(comm, mpi_tmp_path, POISEUILLE, [
+        "time.end=0.2", "time.dt=0.005", "viscosity.scheme=implicit",
+        'initial.velocity=["4*y*(1 - y)", "0"]', "analytic.history_interval=0.05"])
     m = summary["metrics"]
     history = [e["poiseuille_steady_l2_error"] for e in m["error_history"]]
     assert summary["steps"] == 40 and len(history) == 4
@@ -172,11 +175,8 @@ def test_poiseuille_transient_at_ten_times_the_explicit_limit(comm, mpi_tmp_path
     """From rest to t = 0.05 at dt = 1.39e-3 (10x the explicit limit, 36 steps): the
     profile within 1% of the series (measured 0.49%, backward Euler's lag; the explicit
     step, 360 steps: 0.25%)."""
-    dt = 0.05 / 36
-    case = load_case(POISEUILLE, ["time.end=0.05", f"time.dt={dt!r}",
-                                  "viscosity.scheme=implicit"])
-    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
-        summary = sim.run()
+    summary = _run(comm, mpi_tmp_path, POISEUILLE, [
+        "time.end=0.05", f"time.dt={0.05 / 36!r}", "viscosity.scheme=implicit"])
     m = summary["metrics"]
     assert summary["steps"] == 36
     assert m["poiseuille_l2_error"] < 0.01
