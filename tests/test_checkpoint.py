@@ -173,6 +173,9 @@ def _run_in_process(comm, outdir, case, restart=None, stop=None):
     ("reversed_vortex", REVERSED_VORTEX, [f"particles.spacing={1 / 30!r}", "time.end=0.03",
                                           "time.dt=0.0025", "flow.reverse_at=6",
                                           "interface.area_every=3"]),
+    # the implicit viscous step (its matrix, the walls' rule, the split body force)
+    ("poiseuille_implicit", os.path.join(REPO, "runs", "poiseuille.toml"),
+     ["viscosity.scheme=implicit", "time.dt=0.002", "time.end=1.0"]),
 ])
 def test_restart_on_the_same_ranks_is_bitwise(comm, mpi_tmp_path, label, path, settings):
     """12 steps against 6 + restart + 6: particles, histories, metrics, diagnostics."""
