@@ -29,6 +29,21 @@ def pytest_collection_modifyitems(config, items):
                 item.add_marker(skip)
 
 
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Under mpirun, a test that fails on some ranks leaves the others waiting in its
+    next collective for ever (a local assert before an allreduce: the 3-rank suite hung
+    until killed).  A failure therefore prints its report and aborts every rank: the
+    run fails at once, naming the test, instead of hanging until CI's time limit."""
+    outcome = yield
+    report = outcome.get_result()
+    if COMM.size > 1 and report.failed:
+        sys.stderr.write(f"\nrank {COMM.rank}: {item.nodeid} failed ({report.when}); "
+                         f"aborting every rank:\n{report.longreprtext}\n")
+        sys.stderr.flush()
+        COMM.Abort(1)
+
+
 @pytest.fixture
 def comm():
     return COMM
