@@ -448,7 +448,9 @@ SCHEMA: dict[str, Section] = {
                       default_doc="unset"),
             "cfl": Key("float", "CFL factor of the adaptive step", default=0.25,
                        range=UNIT_INTERVAL),
-            "viscous_factor": Key("float", "viscous factor of the adaptive step", default=0.125,
+            "viscous_factor": Key("float", "viscous factor of the adaptive step (the explicit "
+                                  "viscous scheme's limit; none with viscosity.scheme = "
+                                  "\"implicit\")", default=0.125,
                                   range=UNIT_INTERVAL),
             "force_factor": Key("float", "body-force factor of the adaptive step", default=0.25,
                                 range=UNIT_INTERVAL),
