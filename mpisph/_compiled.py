@@ -211,6 +211,15 @@ def _measured_row(x, i, j, begin, end, three, inv_h, a, cutoff, below, above,
     ``out_j``/``out_factor`` from ``count`` on, the row buffers (x_ij, r^2, r)
     compacted alike from 0 (written always, kept by the count); returns the new count."""
     _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
+    return _kept_row(j, begin, end, inv_h, a, cutoff, below, above,
+                     d0, d1, d2, r2, r, f, inside, out_j, out_factor, count)
+
+
+@njit(cache=True, inline="always")
+def _kept_row(j, begin, end, inv_h, a, cutoff, below, above,
+              d0, d1, d2, r2, r, f, inside, out_j, out_factor, count):
+    """``_measured_row`` after the staging: the staged row's factors and its pairs
+    inside the support kept (for a pass that reads the staged r^2 first)."""
     _row_factors(r2, end - begin, inv_h, a, cutoff, below, above, r, f, inside)
     first = count
     for k in range(end - begin):
@@ -1096,13 +1105,8 @@ def viscous_rows(x, row_start, j, cutoff, h, a, eta2, mass, rho, mu, scale, row_
             if r2[k] < best and not (check and identity[_at(j, begin + k)] == identity[i]):
                 best = r2[k]
                 where = i
-        _row_factors(r2, end - begin, inv_h, a, cutoff, below, above, r, f, inside)
-        m = 0
-        for k in range(end - begin):   # the pairs inside the support, compacted
-            row_j[m] = j[begin + k]
-            row_f[m] = f[k]
-            r2[m] = r2[k]
-            m += inside[k]
+        m = _kept_row(j, begin, end, inv_h, a, cutoff, below, above,
+                      d0, d1, d2, r2, r, f, inside, row_j, row_f, 0)
         for k in range(m):
             q = _at(row_j, k)
             mass_j[k] = mass[q]

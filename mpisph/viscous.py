@@ -39,8 +39,8 @@ import numpy as np
 
 from . import _compiled, kernel
 from .neighbours import PairList
-from .operators import ETA2_FACTOR, support_cutoff
-from .ppe import PressureSolver, SplitCSR
+from .operators import ETA2_FACTOR, _f64, support_cutoff
+from .ppe import PressureSolver, SplitCSR, _mpi_land
 from .scratch import Scratch, array as scratch_array
 from .timing import Timers
 
@@ -115,7 +115,7 @@ class ImplicitViscosity:
         split = n if self.comm.size > 1 else None
         # a component whose signs agree with the last one's on every rank shares its matrix
         same = [k > 0 and bool(self.comm.allreduce(
-            bool(np.array_equal(sign[:, k], sign[:, k - 1])), op=_land())) for k in range(dim)]
+            bool(np.array_equal(sign[:, k], sign[:, k - 1])), op=_mpi_land())) for k in range(dim)]
         w = np.empty_like(v_base)
         self.iterations = 0
         for k in range(dim):
@@ -136,11 +136,3 @@ class ImplicitViscosity:
     def close(self) -> None:
         self.solver.close()
 
-
-def _f64(a: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.float64)
-
-
-def _land():
-    from mpi4py import MPI
-    return MPI.LAND
