@@ -62,7 +62,7 @@ MMAP_THRESHOLD = 1 << 20
 """Bytes from which glibc's malloc maps a block on its own, returned to the OS when freed."""
 
 RELEASE_MEMORY_VARIABLE = "MPISPH_RELEASE_MEMORY"
-"""Set to 0 to keep SuperLU_DIST's malloc settings: faster, more memory (README, performance)."""
+"""Set to 0 to keep SuperLU_DIST's malloc settings: faster, more memory (docs/performance-history.md)."""
 
 
 def release_freed_memory() -> bool:
@@ -73,7 +73,7 @@ def release_freed_memory() -> bool:
     goes back to the OS and every step's temporaries (pair geometries, matrix
     rows) pile up in a heap that only grows.  Restoring mapped blocks from
     ``MMAP_THRESHOLD`` on and trimming the heap's top cut the 2D benchmark's peak
-    memory at 10^6 particles (README, performance), at a price: every step's
+    memory at 10^6 particles (docs/performance-history.md), at a price: every step's
     large temporaries are fresh pages again (2D, 10^6: 16% slower).
     ``MPISPH_RELEASE_MEMORY=0`` keeps SuperLU_DIST's settings.  Called by ``init_petsc``.
     """

@@ -354,7 +354,7 @@ class PressureSolver:
         and, when it does not, drop the current operator and preconditioner
         (``KSPReset``) now.  Otherwise the old matrix, hypre's copy of it and the
         new rows live at once, the peak memory of the step (2D, 10^6 particles:
-        2.3 kB a particle with the old matrix held, README, performance)."""
+        2.3 kB a particle with the old matrix held, docs/performance-history.md)."""
         same_rows = (row_ids is not None and self._setup_ids is not None
                      and np.array_equal(row_ids, self._setup_ids))
         # the iteration counts are global, the rows are compared on every rank

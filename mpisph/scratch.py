@@ -4,7 +4,7 @@ Every step builds arrays of about the same sizes: two pair geometries (at x* and
 x^{n+1}), the PPE matrix and the preconditioner's.  Allocated afresh each step,
 each is new memory that the kernel maps and zeroes page by page on first touch
 (freed memory goes back to the OS, ``_deps.release_freed_memory``): at 10^6
-particles that cost ~1 s of a 7 s step on this machine (README, performance).
+particles that cost ~1 s of a 7 s step on this machine (docs/performance-history.md).
 Kept here they are mapped once.  An array handed out under a name is valid
 until the same name is taken again: the caller keeps the lifetimes apart.
 """
