@@ -20,7 +20,7 @@ import traceback
 
 from .errors import CaseError, MpisphError
 
-USAGE = """usage: python -m mpisph CASE.toml [-o OUTDIR] [--set KEY=VALUE ...] [--overwrite] [PETSc options]
+USAGE = """usage: python -m mpisph CASE.toml [-o OUTDIR] [--set KEY=VALUE ...] [--overwrite] [--check] [PETSc options]
        python -m mpisph [CASE.toml] --restart FILE|latest [-o OUTDIR] [--set KEY=VALUE ...]
        mpirun -n N python -m mpisph CASE.toml ...
 
@@ -34,6 +34,11 @@ options:
   --set KEY=VALUE       override a case key, VALUE parsed as TOML (repeatable),
                         e.g. --set time.end=0.1 --set shifting.enabled=false
   --overwrite           replace the run files of an existing output directory
+  --check               do all a run does before its first step (validate the
+                        case, build and decompose the particles on these ranks,
+                        check memory, solver options and OUTDIR), print what the
+                        run would be (particles a rank, dt and its limits, steps,
+                        snapshots, memory) and exit; writes nothing
   --restart FILE|latest continue a run from a checkpoint (OUTDIR/checkpoints/
                         step_NNNNNNN.h5, or the newest one of OUTDIR), on any
                         number of ranks, appending to OUTDIR (for FILE: the
@@ -61,7 +66,8 @@ count, 130 interrupted twice; under mpirun a rank killed by signal N: 128 + N.
 INTERRUPTED = 130
 """Exit code of a second Ctrl-C (128 + SIGINT), after which no checkpoint is written."""
 
-MPISPH_OPTIONS = ["--output", "--set", "--overwrite", "--restart", "--help", "--version"]
+MPISPH_OPTIONS = ["--output", "--set", "--overwrite", "--restart", "--check", "--help",
+                  "--version"]
 
 
 class Arguments:
@@ -71,6 +77,7 @@ class Arguments:
         self.overrides: list[str] = []
         self.overwrite = False
         self.restart: str | None = None
+        self.check = False
         self.help = False
         self.version = False
         self.petsc: list[str] = []
@@ -103,6 +110,8 @@ def parse_arguments(argv: list[str]) -> Arguments:
             args.version = True
         elif word == "--overwrite":
             args.overwrite = True
+        elif word == "--check":
+            args.check = True
         elif name in ("-o", "--output") or word == "-o":
             value = inline or nxt
             if not value or (not inline and value.startswith("-")):
@@ -137,6 +146,8 @@ def parse_arguments(argv: list[str]) -> Arguments:
         k += 1
     if args.case is None and not (args.help or args.version or args.restart):
         raise CaseError("no case file given (usage: python -m mpisph CASE.toml; --help for more)")
+    if args.check and args.restart:
+        raise CaseError("--check checks a new run of a case file; it does not take --restart")
     if args.restart and args.overwrite:
         raise CaseError("--restart continues a run, --overwrite replaces it: give one of them")
     if args.restart == "latest" and args.case is None and args.output is None:
@@ -254,6 +265,9 @@ def _run(comm, PETSc, args: Arguments, argv: list[str]) -> int:
         restart, case, outdir = _open_restart(comm, args, case)
     else:
         outdir = args.output or os.path.join("out", case.name)
+    if args.check:
+        from .check import run_check
+        return run_check(comm, PETSc, case, outdir, args.overwrite, sys.stdout)
     command_line = " ".join(shlex.quote(a) for a in ["python", "-m", "mpisph", *argv])
     stop = checkpoint.StopRequest()    # SIGTERM, SIGINT, SIGUSR1: checkpoint and stop
     with stop.catching(), Simulation(comm, case, outdir, PETSc, overwrite=args.overwrite,

@@ -75,7 +75,8 @@ def _agree(comm, message: str | None) -> None:
 
 # -- output directory --------------------------------------------------------
 
-def _holds_run(outdir: str) -> bool:
+def holds_run(outdir: str) -> bool:
+    """Whether ``outdir`` holds a run's files (a new run there needs --overwrite)."""
     if any(os.path.exists(os.path.join(outdir, name))
            for name in ("diagnostics.csv", "summary.json")):
         return True
@@ -113,7 +114,7 @@ def prepare_output_dir(comm, outdir: str, overwrite: bool, restart: bool = False
         raise ValueError("prepare_output_dir: overwrite and restart exclude each other")
 
     def prepare() -> None:
-        if os.path.isdir(outdir) and _holds_run(outdir) and not restart:
+        if os.path.isdir(outdir) and holds_run(outdir) and not restart:
             if not overwrite:
                 raise OutputError(
                     f"{outdir}: already holds a run; pass --overwrite to replace it "

@@ -69,6 +69,7 @@ BROKEN_COMMAND_LINES = [
     (["CASE", "--set", "noequals"], "expected KEY=VALUE"),
     (["CASE", "-o"], "needs a directory"),
     (["CASE", "other.toml"], "one case file only"),
+    (["CASE", "--check", "--restart", "latest"], "does not take --restart"),
 ]
 
 
@@ -85,7 +86,7 @@ def test_broken_command_line(tmp_path, args, fragment):
 def test_help_documents_options():
     result = mpisph("--help")
     assert result.returncode == 0
-    for word in ("--set", "-o, --output", "--overwrite", "-ksp_monitor", "exit codes"):
+    for word in ("--set", "-o, --output", "--overwrite", "--check", "-ksp_monitor", "exit codes"):
         assert word in result.stdout
 
 
@@ -103,6 +104,48 @@ def test_existing_output_is_refused_without_overwrite(tmp_path):
     again = mpisph(CASE, "-o", out, "--set", "time.end=0.0025")
     assert again.returncode == 4
     assert "already holds a run" in again.stderr
+
+
+def test_check_reports_the_run_and_writes_nothing(tmp_path):
+    out = tmp_path / "run"
+    result = mpirun(2, CASE, "--check", "-o", str(out), "--set", "time.end=0.5")
+    assert result.returncode == 0, result.stderr
+    text = result.stdout
+    assert "the case is valid and starts on 2 rank(s); nothing was written" in text
+    assert "particles: 2,500 (1,250-1,250 a rank)" in text       # 50 x 50, split in two
+    assert "dt = 0.0025 (fixed): 200 steps" in text               # 0.5 / 0.0025
+    assert "5 snapshot(s)" in text                                 # steps 0, 50, ..., 200
+    assert not out.exists()
+    # the same case with a broken key fails as the run would, before anything else
+    bad = mpisph(CASE, "--check", "-o", str(out), "--set", "time.ned=1")
+    assert bad.returncode == 2 and "unknown key 'time.ned'" in bad.stderr
+    assert not out.exists()
+
+
+def test_check_refuses_an_output_directory_a_run_would_refuse(tmp_path):
+    out = str(tmp_path / "run")
+    assert mpisph(CASE, "-o", out, "--set", "time.end=0.0025").returncode == 0
+    before = sorted(os.listdir(out))
+    again = mpisph(CASE, "--check", "-o", out)
+    assert again.returncode == 4
+    assert again.stderr.strip().splitlines() == [
+        f"mpisph: error: {out}: already holds a run; pass --overwrite to replace it "
+        "or --restart to continue it"]
+    assert "the case is valid" in again.stdout            # the summary comes first
+    assert sorted(os.listdir(out)) == before               # the old run is untouched
+    assert mpisph(CASE, "--check", "-o", out, "--overwrite").returncode == 0
+    assert sorted(os.listdir(out)) == before               # --check removes nothing
+
+
+def test_check_finds_what_only_the_set_up_finds(tmp_path):
+    """A NaN initial field is found when the particles are built: --check builds them."""
+    case = tmp_path / "nan.toml"
+    case.write_text(VALID.replace('pressure = "-0.25*U**2*(cos(4*pi*x) + cos(4*pi*y))"',
+                                  'pressure = "log(x - 2)"'))
+    result = mpisph(str(case), "--check", "-o", str(tmp_path / "n"))
+    assert result.returncode in (2, 3), result.stderr
+    assert "NaN" in result.stderr or "non-finite" in result.stderr
+    assert not (tmp_path / "n").exists()
 
 
 def test_fault_on_one_rank_ends_the_job(tmp_path):

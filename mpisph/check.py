@@ -1,0 +1,163 @@
+"""``python -m mpisph CASE.toml --check``: everything a run would do before its first
+step, in a temporary directory, and a summary of what the run would be.
+
+The case is validated, the initial particles built and decomposed on the ranks given,
+the memory guard and the solver options checked, exactly as a run does (so a case that
+passes the check starts); the output directory is only inspected (a run there would
+be refused unless ``--overwrite``).  Nothing is written to it.  The summary gives the
+figures a user sizes a job with: particles a rank, the time step and its limits, the
+step count, the snapshots' number and size, the memory a rank.
+"""
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+from .errors import OutputError
+from .io import holds_run
+from .kernel import SUPPORT
+from .parallel import global_count, temporary_directory
+from .resources import available_memory_per_rank, ball_count, estimate_memory, format_bytes
+
+AXES = "xyz"
+
+SNAPSHOT_FLOATS_PER_AXIS = 2   # x and v
+SNAPSHOT_SCALARS = 6           # p, rho, mass, phi, id (int64), phase (stored as 8 bytes)
+
+
+def output_refusal(outdir: str, overwrite: bool) -> str | None:
+    """Why a new run could not write into ``outdir`` (io.prepare_output_dir's checks,
+    without creating anything), or None.  Serial: rank 0 calls it."""
+    if os.path.isdir(outdir):
+        if holds_run(outdir) and not overwrite:
+            return (f"{outdir}: already holds a run; pass --overwrite to replace it "
+                    "or --restart to continue it")
+        if not os.access(outdir, os.W_OK | os.X_OK):
+            return f"{outdir}: cannot use as output directory (not writable)"
+        return None
+    if os.path.exists(outdir):
+        return f"{outdir}: cannot use as output directory (not a directory)"
+    parent = os.path.dirname(os.path.abspath(outdir))
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent) or not os.access(parent, os.W_OK | os.X_OK):
+        return f"{outdir}: cannot use as output directory (cannot create it in {parent})"
+    return None
+
+
+def _faces(sim) -> str:
+    """'periodic in x, y' / 'walls: y noslip (ymax moving at (1, 0))'."""
+    periodic = [AXES[a] for a in range(sim.dim) if sim.box.periodic[a]]
+    walls = []
+    for axis, kinds in enumerate(sim.walls.kinds):
+        if sim.box.periodic[axis]:
+            continue
+        for side, kind in enumerate(kinds):
+            moving = np.any(sim.walls.velocity[axis, side])
+            speed = ", ".join(f"{c:g}" for c in sim.walls.velocity[axis, side])
+            walls.append(f"{AXES[axis]}{('min', 'max')[side]} {kind}"
+                         + (f" moving at ({speed})" if moving else ""))
+    parts = []
+    if periodic:
+        parts.append("periodic in " + ", ".join(periodic))
+    if walls:
+        parts.append("walls " + ", ".join(walls))
+    return "; ".join(parts) or "no periodic axis, no walls"
+
+
+def _steps(sim, dt: float) -> tuple[int, str]:
+    """(steps, how they were found) for the whole run."""
+    t = sim.case.time
+    fixed = sim.n_fixed_steps()
+    if fixed is not None:
+        steps, how = fixed, "fixed"
+    else:
+        steps, how = max(1, math.ceil(t.end / dt)), "adaptive; if the first step held"
+    if t.max_steps and t.max_steps < steps:
+        return t.max_steps, how + f", stopped by time.max_steps = {t.max_steps}"
+    return steps, how
+
+
+def summary(sim, outdir: str) -> list[str]:
+    """Collective: the lines of the check's report (meaningful on rank 0)."""
+    comm, case = sim.comm, sim.case
+    n_local = len(sim.particles)
+    n = global_count(comm, n_local)
+    low, high = comm.allreduce(n_local, op=_min()), comm.allreduce(n_local, op=_max())
+    speed = sim.max_speed()
+    # the CFL limit takes the fastest wall too (a lid drives a fluid at rest)
+    wall_speed = float(np.max(np.linalg.norm(sim.walls.velocity, axis=-1), initial=0.0))
+    limits = sim.dt_limits(speed)
+    dt = case.time.dt if case.time.dt is not None else min(limits.values())
+    steps, how = _steps(sim, dt)
+    estimate = estimate_memory(case, comm.size, sim._max_skin())
+    available = available_memory_per_rank(comm)
+    box = " x ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(sim.box.lower, sim.box.upper))
+    phases = ", ".join(p.name for p in case.phases)
+    every = case.output.every
+    snapshots = 1 + (steps // every if every else 0) + (0 if every and steps % every == 0 else 1)
+    snapshot_bytes = n * 8 * (SNAPSHOT_FLOATS_PER_AXIS * sim.dim + SNAPSHOT_SCALARS)
+    ckpt = case.checkpoint
+    checkpoints = (f"a checkpoint every {ckpt.every} steps" if ckpt.every
+                   else "no periodic checkpoints")
+    if ckpt.wall_minutes:
+        checkpoints += f", one every {ckpt.wall_minutes:g} wall minutes"
+    limit_text = ", ".join(f"{name} {value:.4g}" for name, value in limits.items()) or "none"
+    if case.flow.prescribed:
+        solvers = "none: the velocity is prescribed (flow.velocity), no pressure solve"
+    else:
+        viscous = ("implicit (backward Euler)" if sim.implicit_viscosity
+                   else "explicit, eq. (11)")
+        solvers = (f"pressure {case.solver.ksp_type} + {case.solver.pc_type} "
+                   f"(rtol {case.solver.rtol:g}); viscous term {viscous}")
+    lines = [
+        f"mpisph: {case.path}: the case is valid and starts on {comm.size} rank(s); "
+        f"nothing was written",
+        f"  {case.name}: {sim.dim}D, box {box}, {_faces(sim)}; phases {phases}",
+        f"  particles: {n:,} ({low:,}-{high:,} a rank), dx = {case.particles.spacing:g}, "
+        f"h = {case.h:g} (h/dx = {case.particles.h_over_dx:g}), "
+        f"~{ball_count(SUPPORT * case.h / case.particles.spacing, sim.dim) - 1:.0f} neighbours "
+        f"each in the kernel support 3h",
+        f"  time: 0 to {case.time.end:g}, dt = {dt:.4g} ({how}): {steps:,} steps; the limits at "
+        f"t = 0 (fastest particle {speed:.4g}"
+        + (f", fastest wall {wall_speed:.4g}" if wall_speed > 0 else "") + f"): {limit_text}",
+        f"  output: {outdir}, {snapshots} snapshot(s) of ~{format_bytes(snapshot_bytes)}"
+        f" ({'every ' + str(every) + ' steps and the last' if every else 'the first and the last'}),"
+        f" {checkpoints}",
+        f"  memory: ~{format_bytes(estimate.bytes_per_rank)} a rank for the run's arrays "
+        f"(the model of resources.py) beside ~200 MiB for Python, PETSc and MPI; "
+        + (f"{format_bytes(available)} available a rank" if available is not None
+           else "available memory unknown"),
+        f"  solvers: {solvers}",
+    ]
+    return lines
+
+
+def _min():
+    from mpi4py import MPI
+    return MPI.MIN
+
+
+def _max():
+    from mpi4py import MPI
+    return MPI.MAX
+
+
+def run_check(comm, PETSc, case, outdir: str, overwrite: bool, out) -> int:
+    """Collective: the check of ``case`` for a run into ``outdir``; prints the summary
+    on rank 0 and returns 0, or raises the error a run would meet (a refused
+    output directory as ``OutputError``, after the summary)."""
+    from .simulation import Simulation
+
+    refusal = comm.bcast(output_refusal(outdir, overwrite) if comm.rank == 0 else None, root=0)
+    with temporary_directory(comm, prefix="mpisph-check-") as scratch, \
+            open(os.devnull, "w") as quiet, \
+            Simulation(comm, case, scratch, PETSc, out=quiet) as sim:
+        lines = summary(sim, outdir)
+    if comm.rank == 0:
+        print("\n".join(lines), file=out, flush=True)
+    if refusal is not None:
+        raise OutputError(refusal)
+    return 0
