@@ -48,7 +48,7 @@ def output_refusal(outdir: str, overwrite: bool) -> str | None:
 
 
 def _faces(sim) -> str:
-    """'periodic in x, y' / 'walls: y noslip (ymax moving at (1, 0))'."""
+    """'periodic in x; walls ymin noslip, ymax noslip moving at (1, 0)'."""
     periodic = [AXES[a] for a in range(sim.dim) if sim.box.periodic[a]]
     walls = []
     for axis, kinds in enumerate(sim.walls.kinds):
@@ -85,14 +85,15 @@ def summary(sim, outdir: str) -> list[str]:
     comm, case = sim.comm, sim.case
     n_local = len(sim.particles)
     n = global_count(comm, n_local)
-    low, high = comm.allreduce(n_local, op=_min()), comm.allreduce(n_local, op=_max())
+    counts = comm.allgather(n_local)
     speed = sim.max_speed()
     # the CFL limit takes the fastest wall too (a lid drives a fluid at rest)
     wall_speed = float(np.max(np.linalg.norm(sim.walls.velocity, axis=-1), initial=0.0))
     limits = sim.dt_limits(speed)
-    dt = case.time.dt if case.time.dt is not None else min(limits.values())
+    # stable_dt raises the run's error when no limit applies (nothing sets the step)
+    dt = case.time.dt if case.time.dt is not None else sim.stable_dt(speed)
     steps, how = _steps(sim, dt)
-    estimate = estimate_memory(case, comm.size, sim._max_skin())
+    estimate = estimate_memory(case, comm.size, sim.neighbourhood.skin)
     available = available_memory_per_rank(comm)
     box = " x ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(sim.box.lower, sim.box.upper))
     phases = ", ".join(p.name for p in case.phases)
@@ -116,7 +117,7 @@ def summary(sim, outdir: str) -> list[str]:
         f"mpisph: {case.path}: the case is valid and starts on {comm.size} rank(s); "
         f"nothing was written",
         f"  {case.name}: {sim.dim}D, box {box}, {_faces(sim)}; phases {phases}",
-        f"  particles: {n:,} ({low:,}-{high:,} a rank), dx = {case.particles.spacing:g}, "
+        f"  particles: {n:,} ({min(counts):,}-{max(counts):,} a rank), dx = {case.particles.spacing:g}, "
         f"h = {case.h:g} (h/dx = {case.particles.h_over_dx:g}), "
         f"~{ball_count(SUPPORT * case.h / case.particles.spacing, sim.dim) - 1:.0f} neighbours "
         f"each in the kernel support 3h",
@@ -133,16 +134,6 @@ def summary(sim, outdir: str) -> list[str]:
         f"  solvers: {solvers}",
     ]
     return lines
-
-
-def _min():
-    from mpi4py import MPI
-    return MPI.MIN
-
-
-def _max():
-    from mpi4py import MPI
-    return MPI.MAX
 
 
 def run_check(comm, PETSc, case, outdir: str, overwrite: bool, out) -> int:
