@@ -122,6 +122,16 @@ def test_check_reports_the_run_and_writes_nothing(tmp_path):
     assert not out.exists()
 
 
+def test_check_takes_the_lid_into_the_cfl_limit(tmp_path):
+    """The cavity's fluid is at rest; the moving lid (speed 1) sets the CFL limit C h / 1."""
+    cavity = os.path.join(REPO, "runs", "lid_driven_cavity.toml")
+    result = mpisph(cavity, "--check", "-o", str(tmp_path / "c"))
+    assert result.returncode == 0, result.stderr
+    assert "ymax noslip moving at (1, 0)" in result.stdout
+    assert "(fastest particle 0, fastest wall 1): CFL 0.005," in result.stdout
+    assert not (tmp_path / "c").exists()
+
+
 def test_check_refuses_an_output_directory_a_run_would_refuse(tmp_path):
     out = str(tmp_path / "run")
     assert mpisph(CASE, "-o", out, "--set", "time.end=0.0025").returncode == 0
