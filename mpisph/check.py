@@ -138,8 +138,9 @@ def summary(sim, outdir: str) -> list[str]:
 
 def run_check(comm, PETSc, case, outdir: str, overwrite: bool, out) -> int:
     """Collective: the check of ``case`` for a run into ``outdir``; prints the summary
-    on rank 0 and returns 0, or raises the error a run would meet (a refused
-    output directory as ``OutputError``, after the summary)."""
+    on rank 0 (and the warnings a run would give before its first step) and returns 0,
+    or raises the error a run would meet (a refused output directory as
+    ``OutputError``, after the summary)."""
     from .simulation import Simulation
 
     refusal = comm.bcast(output_refusal(outdir, overwrite) if comm.rank == 0 else None, root=0)
@@ -147,8 +148,11 @@ def run_check(comm, PETSc, case, outdir: str, overwrite: bool, out) -> int:
             open(os.devnull, "w") as quiet, \
             Simulation(comm, case, scratch, PETSc, out=quiet) as sim:
         lines = summary(sim, outdir)
-    if comm.rank == 0:
-        print("\n".join(lines), file=out, flush=True)
+        if comm.rank == 0:
+            print("\n".join(lines), file=out, flush=True)
+        # the warnings a run gives before its first step (stderr, rank 0)
+        sim.warn_fixed_dt()
+        sim.warn_symmetric_solver()
     if refusal is not None:
         raise OutputError(refusal)
     return 0

@@ -115,7 +115,12 @@ def test_check_reports_the_run_and_writes_nothing(tmp_path):
     assert "particles: 2,500 (1,250-1,250 a rank)" in text       # 50 x 50, split in two
     assert "dt = 0.0025 (fixed): 200 steps" in text               # 0.5 / 0.0025
     assert "5 snapshot(s)" in text                                 # steps 0, 50, ..., 200
+    assert result.stderr == ""                                     # dt within its limits
     assert not out.exists()
+    # a fixed dt above the limits gets the run's warning
+    fast = mpisph(CASE, "--check", "-o", str(out), "--set", "time.dt=0.02")
+    assert fast.returncode == 0, fast.stderr
+    assert "warning: time.dt = 0.02 exceeds the CFL/viscous/force limit" in fast.stderr
     # the same case with a broken key fails as the run would, before anything else
     bad = mpisph(CASE, "--check", "-o", str(out), "--set", "time.ned=1")
     assert bad.returncode == 2 and "unknown key 'time.ned'" in bad.stderr
