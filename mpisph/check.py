@@ -16,7 +16,7 @@ import os
 import numpy as np
 
 from .errors import OutputError
-from .io import holds_run
+from .io import existing_run_message, holds_run
 from .kernel import SUPPORT
 from .parallel import global_count, temporary_directory
 from .resources import available_memory_per_rank, ball_count, estimate_memory, format_bytes
@@ -32,8 +32,7 @@ def output_refusal(outdir: str, overwrite: bool) -> str | None:
     without creating anything), or None.  Serial: rank 0 calls it."""
     if os.path.isdir(outdir):
         if holds_run(outdir) and not overwrite:
-            return (f"{outdir}: already holds a run; pass --overwrite to replace it "
-                    "or --restart to continue it")
+            return existing_run_message(outdir)
         if not os.access(outdir, os.W_OK | os.X_OK):
             return f"{outdir}: cannot use as output directory (not writable)"
         return None

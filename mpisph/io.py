@@ -75,6 +75,12 @@ def _agree(comm, message: str | None) -> None:
 
 # -- output directory --------------------------------------------------------
 
+def existing_run_message(outdir: str) -> str:
+    """The refusal of a new run in an ``outdir`` that holds one."""
+    return (f"{outdir}: already holds a run; pass --overwrite to replace it "
+            "or --restart to continue it")
+
+
 def holds_run(outdir: str) -> bool:
     """Whether ``outdir`` holds a run's files (a new run there needs --overwrite)."""
     if any(os.path.exists(os.path.join(outdir, name))
@@ -116,9 +122,7 @@ def prepare_output_dir(comm, outdir: str, overwrite: bool, restart: bool = False
     def prepare() -> None:
         if os.path.isdir(outdir) and holds_run(outdir) and not restart:
             if not overwrite:
-                raise OutputError(
-                    f"{outdir}: already holds a run; pass --overwrite to replace it "
-                    "or --restart to continue it")
+                raise OutputError(existing_run_message(outdir))
             _remove_run(outdir)
         os.makedirs(os.path.join(outdir, "snapshots"), exist_ok=True)
         # Permission bits say nothing for root or on read-only mounts: try it.
