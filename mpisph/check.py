@@ -87,7 +87,7 @@ def summary(sim, outdir: str) -> list[str]:
     counts = comm.allgather(n_local)
     speed = sim.max_speed()
     # the CFL limit takes the fastest wall too (a lid drives a fluid at rest)
-    wall_speed = float(np.max(np.linalg.norm(sim.walls.velocity, axis=-1), initial=0.0))
+    wall_speed = sim.fastest_wall_speed()
     limits = sim.dt_limits(speed)
     # stable_dt raises the run's error when no limit applies (nothing sets the step)
     dt = case.time.dt if case.time.dt is not None else sim.stable_dt(speed)

@@ -268,7 +268,6 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     viscous_iterations = 0
     with timers.phase("operators"):
         mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
-        v_all = nb.with_halo_velocity(v_n)
         # the clustering measure: the closest pair, not counting a particle's own ghost
         if viscosity is not None:
             sign, offset = nb.velocity_rule(n)
@@ -301,16 +300,17 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
         elif laplacian_correction:
             min_distance, closest = ops.closest_pair_on_pairs(nb.pairs, x_all, nb.constants["row"])
             g = ops.pair_geometry(nb.pairs, x_all, nb.h)   # x_all is current: no second refresh
-            viscous = ops.viscous_acceleration(g, mass, rho, mu, v_all)
+            viscous = ops.viscous_acceleration(g, mass, rho, mu, nb.with_halo_velocity(v_n))
             viscous *= ops.laplacian_normalisation(g, mass / rho)[:, None]
             del g
         else:   # found in the viscous term's pass
             viscous, (min_distance, closest) = ops.viscous_acceleration_on_pairs(
-                nb.pairs, x_all, nb.h, mass, rho, mu, v_all, nb.constants["row"], closest=True)
+                nb.pairs, x_all, nb.h, mass, rho, mu, nb.with_halo_velocity(v_n),
+                nb.constants["row"], closest=True)
         if viscosity is None:
             v_star = v_n + dt * (viscous + body_force)
     closest_position = x_n[closest].copy() if closest >= 0 else None
-    del x_all, v_all
+    del x_all
 
     # (10), (12): the pressure Poisson equation at x*
     x_star = x_n + dt * v_n

@@ -366,15 +366,11 @@ class PressureSolver:
         self._fresh_next = False
         if not self._reusing:
             self._setup_ids = None if row_ids is None else np.array(row_ids, copy=True)
-            self._release()
+            self.release()
         self._prepared = True
 
     def release(self) -> None:
-        """Drop the operator and its set-up now (collective; see ``_release``)."""
-        self._release()
-
-    def _release(self) -> None:
-        """Drop the operator, hypre's copy of it and the AMG hierarchy (collective)."""
+        """Drop the operator, hypre's copy of it and the AMG hierarchy now (collective)."""
         if self.matrix is not None:
             self.ksp.reset()        # type and options are kept
             self.matrix.destroy()
@@ -492,7 +488,7 @@ class PressureSolver:
             # nothing of this solve serves the next: the matrix and hierarchy go
             # now, not while the rest of the step and the next one's search run
             # (2D, 10^6 particles: 0.7 kB a particle)
-            self._release()
+            self.release()
         return self.solution.array.copy(), iterations
 
     def _solve(self, rhs_local: np.ndarray, guess_local: np.ndarray, step: int) -> tuple[int, int]:

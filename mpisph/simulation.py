@@ -316,6 +316,10 @@ class Simulation:
             return None
         return max(1, round(self.case.time.end / self.case.time.dt))
 
+    def fastest_wall_speed(self) -> float:
+        """The largest speed of a moving wall (0 without one)."""
+        return float(np.max(np.linalg.norm(self.walls.velocity, axis=-1), initial=0.0))
+
     def dt_limits(self, max_speed: float) -> dict[str, float]:
         """The adaptive step's limits by name: C_cfl h / v_max, 0.125 h^2 / nu_max,
         0.25 sqrt(h / |F|), METHOD.md §4 (those that apply).
@@ -323,8 +327,7 @@ class Simulation:
         v_max is at least the fastest wall's speed (a moving lid drives a fluid at rest).
         """
         t = self.case.time
-        max_speed = max(max_speed, float(np.max(np.linalg.norm(self.walls.velocity, axis=-1),
-                                                initial=0.0)))
+        max_speed = max(max_speed, self.fastest_wall_speed())
         # without an interface every particle is of the first phase
         phases = self.case.phases if two_phase.has_interface(self.case) else self.case.phases[:1]
         nu_max = effective_viscosity(phases)
