@@ -7,6 +7,10 @@ passes the check starts); the output directory is only inspected (a run there wo
 be refused unless ``--overwrite``).  Nothing is written to it.  The summary gives the
 figures a user sizes a job with: particles a rank, the time step and its limits, the
 step count, the snapshots' number and size, the memory a rank.
+
+With ``--restart`` the checkpoint is read and its particles dealt to the ranks given,
+as the restart does, and the summary is that of the rest of the run, with what the
+restart would remove from OUTDIR (the outputs written after the checkpoint).
 """
 from __future__ import annotations
 
@@ -15,6 +19,7 @@ import os
 
 import numpy as np
 
+from . import checkpoint
 from .errors import OutputError
 from .io import existing_run_message, holds_run
 from .kernel import SUPPORT
@@ -27,11 +32,12 @@ SNAPSHOT_FLOATS_PER_AXIS = 2   # x and v
 SNAPSHOT_SCALARS = 6           # p, rho, mass, phi, id (int64), phase (stored as 8 bytes)
 
 
-def output_refusal(outdir: str, overwrite: bool) -> str | None:
-    """Why a new run could not write into ``outdir`` (io.prepare_output_dir's checks,
-    without creating anything), or None.  Serial: rank 0 calls it."""
+def output_refusal(outdir: str, overwrite: bool, restart: bool = False) -> str | None:
+    """Why a run could not write into ``outdir`` (io.prepare_output_dir's checks,
+    without creating anything), or None; a ``restart`` continues the run there.
+    Serial: rank 0 calls it."""
     if os.path.isdir(outdir):
-        if holds_run(outdir) and not overwrite:
+        if holds_run(outdir) and not overwrite and not restart:
             return existing_run_message(outdir)
         if not os.access(outdir, os.W_OK | os.X_OK):
             return f"{outdir}: cannot use as output directory (not writable)"
@@ -67,16 +73,30 @@ def _faces(sim) -> str:
 
 
 def _steps(sim, dt: float) -> tuple[int, str]:
-    """(steps, how they were found) for the whole run."""
+    """(steps, how they were found) from the run's step (0, or a restart's) to its end."""
     t = sim.case.time
     fixed = sim.n_fixed_steps()
     if fixed is not None:
-        steps, how = fixed, "fixed"
+        last, how = fixed, "fixed"
     else:
-        steps, how = max(1, math.ceil(t.end / dt)), "adaptive; if the first step held"
-    if t.max_steps and t.max_steps < steps:
-        return t.max_steps, how + f", stopped by time.max_steps = {t.max_steps}"
-    return steps, how
+        left = t.end - sim.time
+        last = sim.step + (max(1, math.ceil(left / dt)) if left > t.end * 1e-12 else 0)
+        how = "adaptive; if the first step held"
+    if t.max_steps and t.max_steps < last:
+        last, how = t.max_steps, how + f", stopped by time.max_steps = {t.max_steps}"
+    return max(0, last - sim.step), how
+
+
+def _snapshots(first: int, steps: int, every: int) -> int:
+    """Snapshots a run writes from step ``first`` over ``steps`` steps: step 0's (a new
+    run), each multiple of ``every`` after ``first`` and the last step's."""
+    last = first + steps
+    count = 1 if first == 0 else 0
+    if every:
+        count += last // every - first // every
+    if steps and not (every and last % every == 0):
+        count += 1
+    return count
 
 
 def summary(sim, outdir: str) -> list[str]:
@@ -97,7 +117,7 @@ def summary(sim, outdir: str) -> list[str]:
     box = " x ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(sim.box.lower, sim.box.upper))
     phases = ", ".join(p.name for p in case.phases)
     every = case.output.every
-    snapshots = 1 + (steps // every if every else 0) + (0 if every and steps % every == 0 else 1)
+    snapshots = _snapshots(sim.step, steps, every)
     snapshot_bytes = n * 8 * (SNAPSHOT_FLOATS_PER_AXIS * sim.dim + SNAPSHOT_SCALARS)
     ckpt = case.checkpoint
     checkpoints = (f"a checkpoint every {ckpt.every} steps" if ckpt.every
@@ -112,16 +132,27 @@ def summary(sim, outdir: str) -> list[str]:
                    else "explicit, eq. (11)")
         solvers = (f"pressure {case.solver.ksp_type} + {case.solver.pc_type} "
                    f"(rtol {case.solver.rtol:g}); viscous term {viscous}")
+    restart = sim.restart
+    if restart is None:
+        opening = f"the case is valid and starts on {comm.size} rank(s)"
+    else:
+        reading = ("each rank reads back its particles" if restart.ranks == comm.size
+                   else "repartitioned")
+        opening = (f"the case is valid and restarts from {restart.path} (step {restart.step}, "
+                   f"t = {restart.time:.6g}, written on {restart.ranks} rank(s)) on "
+                   f"{comm.size} rank(s), {reading}")
     lines = [
-        f"mpisph: {case.path}: the case is valid and starts on {comm.size} rank(s); "
-        f"nothing was written",
+        f"mpisph: {case.path}: {opening}; nothing was written",
         f"  {case.name}: {sim.dim}D, box {box}, {_faces(sim)}; phases {phases}",
         f"  particles: {n:,} ({min(counts):,}-{max(counts):,} a rank), dx = {case.particles.spacing:g}, "
         f"h = {case.h:g} (h/dx = {case.particles.h_over_dx:g}), "
         f"~{ball_count(SUPPORT * case.h / case.particles.spacing, sim.dim) - 1:.0f} neighbours "
         f"each in the kernel support 3h",
-        f"  time: 0 to {case.time.end:g}, dt = {dt:.4g} ({how}): {steps:,} steps; the limits at "
-        f"t = 0 (fastest particle {speed:.4g}"
+        f"  time: {sim.time:.6g} to {case.time.end:g}, dt = {dt:.4g} ({how}): {steps:,} steps"
+        + (" left" if restart is not None else "")
+        + (" (the case is finished: the restart would only write its summary)"
+           if restart is not None and steps == 0 else "") + f"; the limits at "
+        f"t = {sim.time:.6g} (fastest particle {speed:.4g}"
         + (f", fastest wall {wall_speed:.4g}" if wall_speed > 0 else "") + f"): {limit_text}",
         f"  output: {outdir}, {snapshots} snapshot(s) of ~{format_bytes(snapshot_bytes)}"
         f" ({'every ' + str(every) + ' steps and the last' if every else 'the first and the last'}),"
@@ -135,19 +166,47 @@ def summary(sim, outdir: str) -> list[str]:
     return lines
 
 
-def run_check(comm, PETSc, case, outdir: str, overwrite: bool, out) -> int:
-    """Collective: the check of ``case`` for a run into ``outdir``; prints the summary
-    on rank 0 (and the warnings a run would give before its first step) and returns 0,
-    or raises the error a run would meet (a refused output directory as
-    ``OutputError``, after the summary)."""
+def removals(outdir: str, step: int) -> str | None:
+    """What a restart from checkpoint step ``step`` would remove from ``outdir``
+    (``checkpoint.trim_run``), as a summary line, or None (serial: rank 0)."""
+    files = checkpoint.files_after(outdir, step)
+    rows = checkpoint.diagnostics_rows_after(outdir, step)
+    if not files and not rows:
+        return None
+    kinds = {"snapshots": 0, checkpoint.DIRECTORY: 0}
+    other = []
+    for path in files:
+        folder = os.path.basename(os.path.dirname(path))
+        if folder in kinds and not path.endswith(".tmp"):
+            kinds[folder] += 1
+        else:
+            other.append(os.path.relpath(path, outdir))
+    parts = [f"{count} {name[:-1]}(s)" for name, count in kinds.items() if count]
+    parts += other
+    if rows:
+        parts.append(f"{rows} diagnostics row(s)")
+    return (f"  the restart would remove from {outdir} what was written after step {step}: "
+            + ", ".join(parts))
+
+
+def run_check(comm, PETSc, case, outdir: str, overwrite: bool, out, restart=None) -> int:
+    """Collective: the check of ``case`` for a run into ``outdir`` (continued from the
+    checkpoint ``restart``, if given); prints the summary on rank 0 (and the warnings a
+    run would give before its first step) and returns 0, or raises the error a run
+    would meet (a refused output directory as ``OutputError``, after the summary)."""
     from .simulation import Simulation
 
-    refusal = comm.bcast(output_refusal(outdir, overwrite) if comm.rank == 0 else None, root=0)
+    continued = restart is not None
+    refusal = comm.bcast(output_refusal(outdir, overwrite, continued) if comm.rank == 0
+                         else None, root=0)
     with temporary_directory(comm, prefix="mpisph-check-") as scratch, \
             open(os.devnull, "w") as quiet, \
-            Simulation(comm, case, scratch, PETSc, out=quiet) as sim:
+            Simulation(comm, case, scratch, PETSc, out=quiet, restart=restart) as sim:
         lines = summary(sim, outdir)
         if comm.rank == 0:
+            if continued:
+                removed = removals(outdir, restart.step) if os.path.isdir(outdir) else None
+                lines.append(removed or f"  the restart would remove nothing from {outdir}")
             print("\n".join(lines), file=out, flush=True)
         # the warnings a run gives before its first step (stderr, rank 0)
         sim.warn_fixed_dt()

@@ -560,14 +560,15 @@ class Checkpoint:
 
 # -- the output directory of a restart -------------------------------------------
 
-def _truncate_diagnostics(path: str, step: int) -> None:
-    """Keep the header and the rows of steps <= ``step`` (rank 0; atomic)."""
+def _diagnostics_kept(path: str, step: int) -> tuple[list[list[str]], int]:
+    """(the header and the rows of steps <= ``step``, how many rows go) of a
+    diagnostics file (serial; none for a missing or empty file)."""
     if not os.path.exists(path):
-        return
+        return [], 0
     with open(path, newline="") as stream:
         rows = list(csv.reader(stream))
     if not rows:
-        return
+        return [], 0
     header, kept = rows[0], [rows[0]]
     column = header.index("step") if "step" in header else 0
     for row in rows[1:]:
@@ -576,6 +577,15 @@ def _truncate_diagnostics(path: str, step: int) -> None:
                 kept.append(row)
         except ValueError:
             continue      # a row cut short by a crash
+    return kept, len(rows) - len(kept)
+
+
+def _truncate_diagnostics(path: str, step: int) -> None:
+    """Keep the header and the rows of steps <= ``step`` (rank 0; atomic)."""
+    kept, _ = _diagnostics_kept(path, step)
+    if not kept:
+        return
+    # rewritten even with nothing dropped: a last row's line end lost to a crash comes back
     tmp = path + ".tmp"
     with open(tmp, "w", newline="") as stream:
         csv.writer(stream, lineterminator="\n").writerows(kept)
@@ -592,19 +602,29 @@ def trim_run(comm, outdir: str, step: int) -> None:
     so that the continued run appends without duplicates.
     """
     def trim() -> None:
-        for name in ("summary.json", "summary.json.tmp"):
-            path = os.path.join(outdir, name)
-            if os.path.lexists(path):
-                os.remove(path)
-        for directory in ("snapshots", DIRECTORY):
-            for later, path in _numbered(os.path.join(outdir, directory)):
-                if later > step:
-                    os.remove(path)
-            for path in glob.glob(os.path.join(outdir, directory, "*.tmp")):
-                os.remove(path)
+        for path in files_after(outdir, step):
+            os.remove(path)
         _truncate_diagnostics(os.path.join(outdir, "diagnostics.csv"), step)
 
     io._on_root(comm, trim, f"{outdir}: cannot prepare the restart")
+
+
+def files_after(outdir: str, step: int) -> list[str]:
+    """The files a restart from checkpoint step ``step`` removes from ``outdir``
+    (``trim_run``): summary.json, the snapshots and checkpoints of later steps and
+    any ``.tmp`` left by a killed write (serial)."""
+    found = [os.path.join(outdir, name) for name in ("summary.json", "summary.json.tmp")
+             if os.path.lexists(os.path.join(outdir, name))]
+    for directory in ("snapshots", DIRECTORY):
+        found += [path for later, path in _numbered(os.path.join(outdir, directory))
+                  if later > step]
+        found += sorted(glob.glob(os.path.join(outdir, directory, "*.tmp")))
+    return found
+
+
+def diagnostics_rows_after(outdir: str, step: int) -> int:
+    """How many rows of ``outdir``'s diagnostics a restart from ``step`` drops (serial)."""
+    return _diagnostics_kept(os.path.join(outdir, "diagnostics.csv"), step)[1]
 
 
 # -- the schedule: when to write, when to stop -------------------------------------

@@ -21,7 +21,7 @@ import traceback
 from .errors import CaseError, MpisphError
 
 USAGE = """usage: python -m mpisph CASE.toml [-o OUTDIR] [--set KEY=VALUE ...] [--overwrite] [--check] [PETSc options]
-       python -m mpisph [CASE.toml] --restart FILE|latest [-o OUTDIR] [--set KEY=VALUE ...]
+       python -m mpisph [CASE.toml] --restart FILE|latest [-o OUTDIR] [--set KEY=VALUE ...] [--check]
        mpirun -n N python -m mpisph CASE.toml ...
 
 Run an incompressible SPH (ISPH) case described by a TOML case file.
@@ -38,7 +38,9 @@ options:
                         case, build and decompose the particles on these ranks,
                         check memory, solver options and OUTDIR), print what the
                         run would be (particles a rank, dt and its limits, steps,
-                        snapshots, memory) and exit; writes nothing
+                        snapshots, memory) and exit; writes nothing.  With
+                        --restart: read the checkpoint and repartition it on
+                        these ranks, and say what the restart would remove
   --restart FILE|latest continue a run from a checkpoint (OUTDIR/checkpoints/
                         step_NNNNNNN.h5, or the newest one of OUTDIR), on any
                         number of ranks, appending to OUTDIR (for FILE: the
@@ -146,8 +148,6 @@ def parse_arguments(argv: list[str]) -> Arguments:
         k += 1
     if args.case is None and not (args.help or args.version or args.restart):
         raise CaseError("no case file given (usage: python -m mpisph CASE.toml; --help for more)")
-    if args.check and args.restart:
-        raise CaseError("--check checks a new run of a case file; it does not take --restart")
     if args.restart and args.overwrite:
         raise CaseError("--restart continues a run, --overwrite replaces it: give one of them")
     if args.restart == "latest" and args.case is None and args.output is None:
@@ -220,8 +220,9 @@ def _collective_case(comm, load):
     return load()
 
 
-def _open_restart(comm, args: Arguments, case):
-    """(checkpoint, case, outdir) of ``--restart``; the case from the checkpoint if none given."""
+def _open_restart(comm, args: Arguments, case, announce: bool = True):
+    """(checkpoint, case, outdir) of ``--restart``; the case from the checkpoint if none given.
+    ``announce``: say on rank 0 which checkpoint the run continues from."""
     from . import checkpoint
     from .case import parse_case
 
@@ -244,7 +245,7 @@ def _open_restart(comm, args: Arguments, case):
         case = _collective_case(comm, lambda: parse_case(ckpt.case_text, ckpt.attrs["case_path"],
                                                          overrides))
     ckpt.check_case(case)
-    if comm.rank == 0:
+    if announce and comm.rank == 0:
         how = ("each rank reads back its particles" if ckpt.ranks == comm.size
                else "repartitioned")
         print(f"mpisph: restarting from {path}: step {ckpt.step}, t = {ckpt.time:.6g}, written on "
@@ -262,12 +263,12 @@ def _run(comm, PETSc, args: Arguments, argv: list[str]) -> int:
         case = _collective_case(comm, lambda: load_case(args.case, args.overrides))
     restart = None
     if args.restart is not None:
-        restart, case, outdir = _open_restart(comm, args, case)
+        restart, case, outdir = _open_restart(comm, args, case, announce=not args.check)
     else:
         outdir = args.output or os.path.join("out", case.name)
     if args.check:
         from .check import run_check
-        return run_check(comm, PETSc, case, outdir, args.overwrite, sys.stdout)
+        return run_check(comm, PETSc, case, outdir, args.overwrite, sys.stdout, restart)
     command_line = " ".join(shlex.quote(a) for a in ["python", "-m", "mpisph", *argv])
     stop = checkpoint.StopRequest()    # SIGTERM, SIGINT, SIGUSR1: checkpoint and stop
     with stop.catching(), Simulation(comm, case, outdir, PETSc, overwrite=args.overwrite,

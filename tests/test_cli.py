@@ -69,7 +69,7 @@ BROKEN_COMMAND_LINES = [
     (["CASE", "--set", "noequals"], "expected KEY=VALUE"),
     (["CASE", "-o"], "needs a directory"),
     (["CASE", "other.toml"], "one case file only"),
-    (["CASE", "--check", "--restart", "latest"], "does not take --restart"),
+    (["CASE", "--check", "--restart", "latest"], "--restart latest: no checkpoint in"),
 ]
 
 
@@ -150,6 +150,52 @@ def test_check_refuses_an_output_directory_a_run_would_refuse(tmp_path):
     assert sorted(os.listdir(out)) == before               # the old run is untouched
     assert mpisph(CASE, "--check", "-o", out, "--overwrite").returncode == 0
     assert sorted(os.listdir(out)) == before               # --check removes nothing
+
+
+def _files(directory):
+    """Every file under ``directory`` with its size and modification time."""
+    return sorted((os.path.relpath(os.path.join(root, name), directory),
+                   os.stat(os.path.join(root, name)).st_size,
+                   os.stat(os.path.join(root, name)).st_mtime_ns)
+                  for root, _, names in os.walk(directory) for name in names)
+
+
+def test_check_of_a_restart_reads_the_checkpoint_and_writes_nothing(tmp_path):
+    """--check --restart: the checkpoint's particles dealt to the new ranks, the rest of
+    the run, and what the restart would remove from OUTDIR; OUTDIR left as it was."""
+    out = str(tmp_path / "run")
+    first = mpisph(CASE, "-o", out, "--set", "time.end=0.1", "--set", "checkpoint.every=10",
+                   "--set", "output.every=10")
+    assert first.returncode == 0, first.stderr
+    before = _files(out)
+    ckpt = os.path.join(out, "checkpoints", "step_0000030.h5")
+    result = mpirun(2, "--check", "--restart", ckpt)      # the case from the checkpoint
+    assert result.returncode == 0, result.stderr
+    text = result.stdout
+    assert (f"restarts from {ckpt} (step 30, t = 0.075, written on 1 rank(s)) on 2 rank(s), "
+            "repartitioned; nothing was written") in text
+    assert "restarting from" not in text                   # the run's announcement is not made
+    assert "particles: 2,500 (1,250-1,250 a rank)" in text
+    assert "time: 0.075 to 0.1, dt = 0.0025 (fixed): 10 steps left" in text
+    assert "1 snapshot(s)" in text                          # step 40, the last
+    # step 40's snapshot and checkpoint, the summary and steps 31-40's diagnostics rows
+    assert (f"the restart would remove from {out} what was written after step 30: "
+            "1 snapshot(s), 1 checkpoint(s), summary.json, 10 diagnostics row(s)") in text
+    assert _files(out) == before
+    # from the last checkpoint the case is finished; a case the checkpoint's particles
+    # cannot continue under is refused as the restart refuses it
+    done = mpisph("--check", "--restart", "latest", "-o", out)
+    assert done.returncode == 0, done.stderr
+    assert "0 steps left (the case is finished" in done.stdout
+    assert f"the restart would remove from {out} what was written after step 40: summary.json" in done.stdout
+    other = mpisph(CASE, "--check", "--restart", "latest", "-o", out, "--set", "particles.spacing=0.025")
+    assert other.returncode == 2
+    assert "the case's [particles] differs from the checkpoint's" in other.stderr
+    assert _files(out) == before
+    # the restart removes what the check said and continues
+    again = mpisph("--restart", ckpt)
+    assert again.returncode == 0, again.stderr
+    assert [name for name, _, _ in _files(out)] == [name for name, _, _ in before]
 
 
 def test_check_finds_what_only_the_set_up_finds(tmp_path):
