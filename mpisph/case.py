@@ -805,6 +805,11 @@ register_section("viscosity", Section(
                     range=Range(0.0, 1.0, low_inclusive=False, high_inclusive=False)),
         "max_it": Key("int", "iteration limit of the implicit step", default=1000,
                       range=Range(0, None, low_inclusive=False)),
+        "options": FreeTable("extra PETSc options of the implicit step's solve, named without "
+                             "its prefix (ksp_monitor = true acts as -viscous_ksp_monitor); "
+                             "the command line's -viscous_* options win",
+                             ("str", "int", "float", "bool"), _check_petsc_option_name,
+                             name_doc="letters, digits and '_' (no leading '-')"),
     }))
 
 # ---------------------------------------------------------------------------

@@ -254,7 +254,7 @@ class Simulation:
                 v = case.viscosity
                 self.viscosity = ImplicitViscosity(comm, PETSc, {
                     "ksp_type": v.ksp_type, "pc_type": v.pc_type, "ksp_rtol": v.rtol,
-                    "ksp_max_it": v.max_it}, timers=self.timers)
+                    "ksp_max_it": v.max_it, **v.options}, timers=self.timers)
             io.prepare_output_dir(comm, outdir, overwrite, restart=restart is not None)
             if restart is not None:
                 checkpoint.trim_run(comm, outdir, restart.step)   # drop what came after it

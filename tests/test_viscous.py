@@ -235,3 +235,23 @@ def test_a_failing_viscous_solve_is_named(comm, mpi_tmp_path):
     with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
         with pytest.raises(SolverError, match=r"viscous solve failed at step \d+: KSP bcgs DIVERGED_MAX_IT"):
             sim.run()
+
+
+def test_viscosity_options_reach_its_solve_alone(comm, mpi_tmp_path):
+    """[viscosity.options] are PETSc options of the viscous KSP (prefix viscous_), not of
+    the pressure's, and the command line's -viscous_* options win over them."""
+    case = load_case(TAYLOR_GREEN, ["viscosity.scheme=implicit", "output.every=0",
+                                    "time.max_steps=2", 'viscosity.options.ksp_pc_side="right"'])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        assert sim.viscosity.solver.ksp.getPCSide() == PETSc.PC.Side.RIGHT
+        assert sim.solver.ksp.getPCSide() == PETSc.PC.Side.LEFT
+        sim.run()
+        assert sim.step == 2
+    db = PETSc.Options()
+    assert not db.hasName("viscous_ksp_pc_side")       # the case's options do not linger
+    db.setValue("viscous_ksp_pc_side", "left")         # as -viscous_ksp_pc_side left
+    try:
+        with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+            assert sim.viscosity.solver.ksp.getPCSide() == PETSc.PC.Side.LEFT
+    finally:
+        db.delValue("viscous_ksp_pc_side")
