@@ -30,9 +30,14 @@ well): runs/rayleigh_taylor.toml with its spacing refined to each size (a box wi
 walls and an interface cannot be tiled): GMRES + BoomerAMG, the Xu shift, the
 level-set correction and the mass redistribution every step.
 
+``--per-rank`` reads each size as particles per rank (N = size x ranks), for
+weak scaling.
+
 ``--scaling-report`` reads the JSON of runs at different rank counts (the
 fastest of several files of one configuration) and prints the parallel
-efficiency T1 / (R T_R) and the halo share at R ranks.
+efficiency T1 / (R T_R) and the halo share at R ranks; runs made with
+``--per-rank`` go into a weak-scaling table instead, whose efficiency is the
+particle-steps a second a rank at R ranks over those at one rank.
 """
 from __future__ import annotations
 
@@ -198,15 +203,18 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: boo
 
 
 def run_benchmark(comm, PETSc, sizes: dict[int, list[float]], steps: int, repeat: int = 1,
-                  out=sys.stdout, overrides: tuple[str, ...] = ()) -> dict:
-    """Every (dim, size), the fastest of ``repeat`` runs each (collective)."""
+                  out=sys.stdout, overrides: tuple[str, ...] = (), per_rank: bool = False) -> dict:
+    """Every (dim, size), the fastest of ``repeat`` runs each (collective); with
+    ``per_rank`` a size is particles per rank (weak scaling)."""
     results = []
     for dim, dim_sizes in sizes.items():
-        for n_target in dim_sizes:
+        for size in dim_sizes:
+            n_target = size * comm.size if per_rank else size
             runs = [measure(comm, PETSc, CASE_FILES[dim], n_target, steps,
                             tile=dim != TWO_PHASE, overrides=overrides)
                     for _ in range(repeat)]
             best = dict(min(runs, key=lambda r: r["seconds_per_step"]))
+            best["particles_per_rank_target"] = size if per_rank else None
             best["repeats_seconds_per_step"] = [r["seconds_per_step"] for r in runs]
             best["repeats_cpu_seconds_per_step"] = [r["cpu_seconds_per_step"] for r in runs]
             # memory: the largest of the runs (a run may reuse an earlier one's heap)
@@ -261,35 +269,66 @@ def markdown_table(results: list[dict], shares: str = "phase_fractions") -> str:
 
 
 def scaling_report(paths: list[str]) -> str:
-    """Parallel efficiency T1 / (R T_R) and halo share from bench JSON files at several rank counts.
+    """Parallel efficiency and halo share from bench JSON files at several rank counts.
 
-    The efficiency is given from wall time and from CPU time (the busiest
-    rank's, MPI's busy waiting included): on cores shared with other jobs the
-    CPU figure is the steadier one.
+    Strong scaling (runs of one N): T1 / (R T_R).  Weak scaling (``--per-rank`` runs
+    of one size a rank): the particle-steps a second a rank at R ranks over those at
+    one rank (N differs a little between rank counts: the lattice is rounded).  The
+    efficiency is given from wall time and from CPU time (the busiest rank's, MPI's
+    busy waiting included): on cores shared with other jobs the CPU figure is the
+    steadier one.
     """
-    runs: dict[tuple[str, int], dict[int, dict]] = {}
+    strong: dict[tuple[str, int], dict[int, dict]] = {}
+    weak: dict[tuple[str, float], dict[int, dict]] = {}
     for path in paths:
         with open(path) as stream:
             for r in json.load(stream)["results"]:
-                by_ranks = runs.setdefault((r["case"], r["particles"]), {})
-                known = by_ranks.get(r["ranks"])
+                per_rank = r.get("particles_per_rank_target")
+                group = (strong.setdefault((r["case"], r["particles"]), {}) if per_rank is None
+                         else weak.setdefault((r["case"], per_rank), {}))
+                known = group.get(r["ranks"])
                 # several files of one configuration (repeats): keep the fastest
                 if known is None or r["seconds_per_step"] < known["seconds_per_step"]:
-                    by_ranks[r["ranks"]] = r
+                    group[r["ranks"]] = r
     nan = float("nan")
-    lines = ["| case | N | ranks | s/step | CPU s/step | particle-steps/s/rank "
-             "| efficiency T1/(R T_R), wall | efficiency, CPU | halo + migration share "
-             "| KSP its/step |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for (name, n), by_ranks in sorted(runs.items()):
-        one = by_ranks.get(1)
-        for ranks, r in sorted(by_ranks.items()):
-            cpu = r.get("cpu_seconds_per_step", nan)
-            eff = one["seconds_per_step"] / (ranks * r["seconds_per_step"]) if one else nan
-            eff_cpu = one.get("cpu_seconds_per_step", nan) / (ranks * cpu) if one else nan
-            lines.append(f"| {name} | {n} | {ranks} | {r['seconds_per_step']:.3f} | {cpu:.3f} | "
-                         f"{r['particle_steps_per_second_per_rank']:.3g} | {eff:.2f} | "
-                         f"{eff_cpu:.2f} | {100 * r['phase_fractions']['halo_exchange']:.1f} % | "
-                         f"{r['ksp_iterations_per_step']:.1f} |")
+
+    def rate(r: dict, cpu: bool) -> float:
+        seconds = r.get("cpu_seconds_per_step", nan) if cpu else r["seconds_per_step"]
+        return r["particles"] / (r["ranks"] * seconds)
+
+    def row(name: str, size: str, r: dict, eff: float, eff_cpu: float) -> str:
+        return (f"| {name} | {size} | {r['ranks']} | {r['seconds_per_step']:.3f} | "
+                f"{r.get('cpu_seconds_per_step', nan):.3f} | "
+                f"{r['particle_steps_per_second_per_rank']:.3g} | {eff:.2f} | {eff_cpu:.2f} | "
+                f"{100 * r['phase_fractions']['halo_exchange']:.1f} % | "
+                f"{r['ksp_iterations_per_step']:.1f} |")
+
+    tail = ("| s/step | CPU s/step | particle-steps/s/rank | {} | efficiency, CPU "
+            "| halo + migration share | KSP its/step |")
+    rule = "|---|---|---|---|---|---|---|---|---|---|"
+    lines = []
+    if strong or not weak:
+        lines += ["| case | N | ranks " + tail.format("efficiency T1/(R T_R), wall"), rule]
+        for (name, n), by_ranks in sorted(strong.items()):
+            one = by_ranks.get(1)
+            for ranks, r in sorted(by_ranks.items()):
+                eff = one["seconds_per_step"] / (ranks * r["seconds_per_step"]) if one else nan
+                eff_cpu = (one.get("cpu_seconds_per_step", nan)
+                           / (ranks * r.get("cpu_seconds_per_step", nan)) if one else nan)
+                lines.append(row(name, str(n), r, eff, eff_cpu))
+    if weak:
+        if lines:
+            lines.append("")
+        lines += ["weak scaling (--per-rank):", "",
+                  "| case | N (per rank) | ranks " + tail.format("efficiency (rate a rank / 1 rank's), wall"),
+                  rule]
+        for (name, per_rank), by_ranks in sorted(weak.items()):
+            one = by_ranks.get(1)
+            for ranks, r in sorted(by_ranks.items()):
+                eff = rate(r, False) / rate(one, False) if one else nan
+                eff_cpu = rate(r, True) / rate(one, True) if one else nan
+                lines.append(row(name, f"{r['particles']} ({r['particles'] / ranks:.0f})", r,
+                                 eff, eff_cpu))
     return "\n".join(lines)
 
 
@@ -318,6 +357,8 @@ def parse_arguments(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
                              "(runs/rayleigh_taylor.toml refined to each size: GMRES, shifting, "
                              "level-set correction, mass redistribution; default sizes 1e4 1e5)")
     parser.add_argument("--steps", type=int, default=5, help="measured steps (default 5)")
+    parser.add_argument("--per-rank", action="store_true",
+                        help="each size is particles per rank (weak scaling: N = size x ranks)")
     parser.add_argument("--repeat", type=int, default=1,
                         help="runs per size, the fastest is kept (default 1)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -326,7 +367,8 @@ def parse_arguments(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
     parser.add_argument("--markdown", action="store_true", help="also print a markdown table")
     parser.add_argument("--scaling-report", nargs="+", metavar="JSON",
-                        help="print the strong-scaling table of earlier --json files and exit")
+                        help="print the strong- (and, for --per-rank runs, weak-) scaling "
+                             "tables of earlier --json files and exit")
     # PETSc's -help would otherwise be read as -h plus "elp"
     petsc_help = [w for w in argv if w == "-help"]
     args, rest = parser.parse_known_args([w for w in argv if w != "-help"])
@@ -356,7 +398,7 @@ def main(argv: list[str] | None = None) -> int:
         print(table_header(), flush=True)
     try:
         report = run_benchmark(comm, PETSc, sizes, args.steps, args.repeat,
-                               overrides=tuple(args.set))
+                               overrides=tuple(args.set), per_rank=args.per_rank)
     except Exception as err:
         # a failure on some ranks only would leave the others waiting in a collective
         print(f"mpisph.bench: rank {comm.rank}: {type(err).__name__}: {err}", file=sys.stderr,

@@ -98,6 +98,74 @@ def test_summary_has_the_time_breakdown(mpi_tmp_path):
     assert sum(breakdown.values()) >= summary["wall_seconds"] * (1 - 1e-9)
 
 
+def test_per_rank_sizes_grow_with_the_rank_count():
+    """--per-rank: a size is particles a rank, the lattice the nearest square to size x ranks."""
+    report = bench.run_benchmark(COMM, PETSc, {2: [200]}, steps=1, out=None, per_rank=True)
+    (result,) = report["results"]
+    assert result["particles"] == round((200 * COMM.size) ** 0.5) ** 2
+    assert result["particles_per_rank_target"] == 200
+    strong = bench.run_benchmark(COMM, PETSc, {2: [200]}, steps=1, out=None)["results"][0]
+    assert strong["particles"] == 196 and strong["particles_per_rank_target"] is None
+
+
+def _result(ranks, particles, seconds, per_rank=None):
+    shares = {k: 0.0 for k in bench.PHASE_COLUMNS}
+    shares["halo_exchange"] = 0.1
+    return {"case": "taylor_green", "particles": particles, "ranks": ranks,
+            "seconds_per_step": seconds, "cpu_seconds_per_step": seconds,
+            "particle_steps_per_second_per_rank": particles / seconds / ranks,
+            "phase_fractions": shares, "ksp_iterations_per_step": 5.0,
+            "particles_per_rank_target": per_rank}
+
+
+def test_scaling_report_strong_and_weak_efficiencies(tmp_path):
+    """Strong: T1 / (R T_R) of one N; weak: the rate a rank over one rank's; the fastest
+    of repeated files kept."""
+    runs = [_result(1, 1000, 1.0), _result(2, 1000, 0.625), _result(2, 1000, 0.8),
+            _result(1, 500, 0.5, per_rank=500), _result(4, 1936, 0.55, per_rank=500)]
+    paths = []
+    for k, r in enumerate(runs):
+        paths.append(str(tmp_path / f"{k}.json"))
+        with open(paths[-1], "w") as stream:
+            json.dump({"results": [r]}, stream)
+    table = bench.scaling_report(paths)
+    assert "| taylor_green | 1000 | 2 | 0.625 | 0.625 | 800 | 0.80 | 0.80 | 10.0 % | 5.0 |" in table
+    # weak: 1936 / 4 / 0.55 = 880 a rank against 1000: 0.88
+    assert "| taylor_green | 1936 (484) | 4 | 0.550 | 0.550 | 880 | 0.88 | 0.88 |" in table
+    assert table.index("| 1000 | 2 |") < table.index("weak scaling") < table.index("| 1936 (484) |")
+
+
+@pytest.mark.serial
+def test_slurm_scaling_job_runs_every_rank_count_and_reports(tmp_path):
+    """runs/slurm/scaling.sbatch with a stand-in srun (mpirun -n N): strong and weak runs
+    on 1 and 2 ranks, then both tables in OUTDIR/scaling.md."""
+    from conftest import MPI_ENV
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    srun = bin_dir / "srun"
+    srun.write_text('#!/bin/sh\n[ "$1" = -n ] || exit 9\nn=$2; shift 2\nexec mpirun -n "$n" "$@"\n')
+    srun.chmod(0o755)
+    out = tmp_path / "scaling"
+    env = dict(os.environ, **MPI_ENV, PATH=f"{bin_dir}:{os.environ['PATH']}", SLURM_NTASKS="2",
+               SLURM_JOB_ID="7", SLURM_SUBMIT_DIR=REPO, MPISPH_PYTHON=PYTHON,
+               STRONG_SIZE="900", WEAK_SIZE="400", STEPS="1", REPEAT="1")
+    job = subprocess.run(["bash", os.path.join(REPO, "runs", "slurm", "scaling.sbatch"), str(out)],
+                         cwd=REPO, capture_output=True, text=True, timeout=300, env=env)
+    assert job.returncode == 0, job.stdout + job.stderr
+    assert sorted(os.listdir(out)) == ["scaling.md", "strong_np1_round1.json",
+                                       "strong_np2_round1.json", "weak_np1_round1.json",
+                                       "weak_np2_round1.json"]
+    table = (out / "scaling.md").read_text()
+    assert "| taylor_green | 900 | 1 |" in table and "| taylor_green | 900 | 2 |" in table
+    assert "| taylor_green | 400 (400) | 1 |" in table and "| taylor_green | 784 (392) | 2 |" in table
+    # a rank count above the job's tasks is refused before any run
+    wrong = subprocess.run(["bash", os.path.join(REPO, "runs", "slurm", "scaling.sbatch"),
+                            str(tmp_path / "x")], cwd=REPO, capture_output=True, text=True,
+                           timeout=60, env=dict(env, RANKS="1 4"))
+    assert wrong.returncode == 2 and "asks for 4 ranks, the job has 2 tasks" in wrong.stderr
+    assert not (tmp_path / "x").exists()
+
+
 @pytest.mark.serial
 def test_command_line_writes_json_and_scaling_report(tmp_path):
     out = tmp_path / "bench.json"
