@@ -293,42 +293,36 @@ def scaling_report(paths: list[str]) -> str:
     nan = float("nan")
 
     def rate(r: dict, cpu: bool) -> float:
+        """Particle-steps a second a rank (of one N: T1 / (R T_R) as a ratio to 1 rank's)."""
         seconds = r.get("cpu_seconds_per_step", nan) if cpu else r["seconds_per_step"]
         return r["particles"] / (r["ranks"] * seconds)
 
-    def row(name: str, size: str, r: dict, eff: float, eff_cpu: float) -> str:
-        return (f"| {name} | {size} | {r['ranks']} | {r['seconds_per_step']:.3f} | "
-                f"{r.get('cpu_seconds_per_step', nan):.3f} | "
-                f"{r['particle_steps_per_second_per_rank']:.3g} | {eff:.2f} | {eff_cpu:.2f} | "
-                f"{100 * r['phase_fractions']['halo_exchange']:.1f} % | "
-                f"{r['ksp_iterations_per_step']:.1f} |")
+    def rows(groups: dict, size) -> list[str]:
+        out = []
+        for (name, key), by_ranks in sorted(groups.items()):
+            one = by_ranks.get(1)
+            for ranks, r in sorted(by_ranks.items()):
+                eff = rate(r, False) / rate(one, False) if one else nan
+                eff_cpu = rate(r, True) / rate(one, True) if one else nan
+                out.append(f"| {name} | {size(r)} | {ranks} | {r['seconds_per_step']:.3f} | "
+                           f"{r.get('cpu_seconds_per_step', nan):.3f} | "
+                           f"{r['particle_steps_per_second_per_rank']:.3g} | {eff:.2f} | "
+                           f"{eff_cpu:.2f} | {100 * r['phase_fractions']['halo_exchange']:.1f} % | "
+                           f"{r['ksp_iterations_per_step']:.1f} |")
+        return out
 
     tail = ("| s/step | CPU s/step | particle-steps/s/rank | {} | efficiency, CPU "
             "| halo + migration share | KSP its/step |")
     rule = "|---|---|---|---|---|---|---|---|---|---|"
     lines = []
     if strong or not weak:
-        lines += ["| case | N | ranks " + tail.format("efficiency T1/(R T_R), wall"), rule]
-        for (name, n), by_ranks in sorted(strong.items()):
-            one = by_ranks.get(1)
-            for ranks, r in sorted(by_ranks.items()):
-                eff = one["seconds_per_step"] / (ranks * r["seconds_per_step"]) if one else nan
-                eff_cpu = (one.get("cpu_seconds_per_step", nan)
-                           / (ranks * r.get("cpu_seconds_per_step", nan)) if one else nan)
-                lines.append(row(name, str(n), r, eff, eff_cpu))
+        lines += ["| case | N | ranks " + tail.format("efficiency T1/(R T_R), wall"), rule,
+                  *rows(strong, lambda r: str(r["particles"]))]
     if weak:
-        if lines:
-            lines.append("")
-        lines += ["weak scaling (--per-rank):", "",
-                  "| case | N (per rank) | ranks " + tail.format("efficiency (rate a rank / 1 rank's), wall"),
-                  rule]
-        for (name, per_rank), by_ranks in sorted(weak.items()):
-            one = by_ranks.get(1)
-            for ranks, r in sorted(by_ranks.items()):
-                eff = rate(r, False) / rate(one, False) if one else nan
-                eff_cpu = rate(r, True) / rate(one, True) if one else nan
-                lines.append(row(name, f"{r['particles']} ({r['particles'] / ranks:.0f})", r,
-                                 eff, eff_cpu))
+        lines += ["", "weak scaling (--per-rank):", ""] if lines else []
+        lines += ["| case | N (per rank) | ranks "
+                  + tail.format("efficiency (rate a rank / 1 rank's), wall"), rule,
+                  *rows(weak, lambda r: f"{r['particles']} ({r['particles'] / r['ranks']:.0f})")]
     return "\n".join(lines)
 
 

@@ -136,11 +136,9 @@ def summary(sim, outdir: str) -> list[str]:
     if restart is None:
         opening = f"the case is valid and starts on {comm.size} rank(s)"
     else:
-        reading = ("each rank reads back its particles" if restart.ranks == comm.size
-                   else "repartitioned")
         opening = (f"the case is valid and restarts from {restart.path} (step {restart.step}, "
                    f"t = {restart.time:.6g}, written on {restart.ranks} rank(s)) on "
-                   f"{comm.size} rank(s), {reading}")
+                   f"{comm.size} rank(s), {restart.reading(comm.size)}")
     lines = [
         f"mpisph: {case.path}: {opening}; nothing was written",
         f"  {case.name}: {sim.dim}D, box {box}, {_faces(sim)}; phases {phases}",

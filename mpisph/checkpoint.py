@@ -450,6 +450,10 @@ class Checkpoint:
     def case_text(self) -> str:
         return bytes(self.data["case_text"]).decode()
 
+    def reading(self, ranks: int) -> str:
+        """How ``read_particles`` deals the particles to ``ranks`` ranks, for messages."""
+        return "each rank reads back its particles" if self.ranks == ranks else "repartitioned"
+
     @classmethod
     def open(cls, comm, path: str) -> "Checkpoint":
         """Read the metadata of checkpoint ``path`` (rank 0 reads, all get it).  Collective."""

@@ -246,10 +246,9 @@ def _open_restart(comm, args: Arguments, case, announce: bool = True):
                                                          overrides))
     ckpt.check_case(case)
     if announce and comm.rank == 0:
-        how = ("each rank reads back its particles" if ckpt.ranks == comm.size
-               else "repartitioned")
         print(f"mpisph: restarting from {path}: step {ckpt.step}, t = {ckpt.time:.6g}, written on "
-              f"{ckpt.ranks} rank(s), continuing on {comm.size} ({how})", flush=True)
+              f"{ckpt.ranks} rank(s), continuing on {comm.size} ({ckpt.reading(comm.size)})",
+              flush=True)
     return ckpt, case, outdir
 
 
