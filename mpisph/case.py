@@ -542,11 +542,16 @@ SCHEMA: dict[str, Section] = {
                         "solution; plates normal to y, force along x, phase 0 below), "
                         "\"rayleigh_taylor\" (bubble and spike tips over time, the growth "
                         "rate of the fundamental mode, per-phase area errors; gravity along "
-                        "the last axis)", default=None,
+                        "the last axis), \"dam_break\" (the surge front of the heavy phase "
+                        "along the first axis over time, against analytic.reference; gravity "
+                        "along the last axis)", default=None,
                         choices=("poiseuille", "lid_driven_cavity", "hydrostatic",
-                                 "two_layer_poiseuille", "rayleigh_taylor"), default_doc="unset"),
+                                 "two_layer_poiseuille", "rayleigh_taylor", "dam_break"),
+                        default_doc="unset"),
             "reference": Key("str", "reference data file of the benchmark, relative to the "
-                             "case file (lid_driven_cavity: columns of Ghia et al. 1982)",
+                             "case file (lid_driven_cavity: columns of Ghia et al. 1982; "
+                             "dam_break: T = t sqrt(2 g / a) and Z = front / a, Martin & Moyce "
+                             "1952, a the column's initial width)",
                              default=None, default_doc="unset"),
             "growth_fit_start": Key("float", "rayleigh_taylor: the fundamental mode's growth "
                                     "rate is fitted (amplitude = c sinh(n t)) from this time ...",

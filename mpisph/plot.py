@@ -5,7 +5,9 @@ two-phase run, speed otherwise) and ``OUTDIR/figures/history.png`` (kinetic ener
 and for each phase V_n = V/V_0 of eq. (24) beside the geometric area A/A_0); for a
 Rayleigh-Taylor run ``rayleigh_taylor.png`` (phases at t = 1, 3, 5 and the tips over
 time), for a case with ``analytic.pressure`` ``pressure.png`` (p against height) and
-for a two-layer Poiseuille run ``profile.png`` (u(y) against the exact profile).
+for a two-layer Poiseuille run ``profile.png`` (u(y) against the exact profile), for a
+dam-break run ``dam_break.png`` (phases at T = 1, 2, 4 and the front against
+analytic.reference).
 Needs matplotlib (Debian's python3-matplotlib).
 """
 from __future__ import annotations
@@ -154,6 +156,46 @@ def rayleigh_taylor_figure(outdir: str, path: str) -> None:
     plt.close(fig)
 
 
+def dam_break_figure(outdir: str, path: str, case) -> None:
+    """The phases at the snapshots nearest T = t sqrt(2 g / a) = 1, 2, 4 and the front
+    Z = front / a against T (diagnostics.csv), beside analytic.reference's points."""
+    from .metrics import read_columns
+    plt = _pyplot()
+
+    d = read_diagnostics(outdir)
+    lower = float(case.domain.lower[0])
+    width = d["front"][0] - lower
+    scale = np.sqrt(2.0 * float(np.linalg.norm(case.forces.acceleration)) / width)
+    snaps = snapshots_near(outdir, [T / scale for T in (1.0, 2.0, 4.0)])
+    fig, axes = plt.subplots(len(snaps) + 1, 1, figsize=(6.4, 1.6 * len(snaps) + 3.2),
+                             gridspec_kw={"height_ratios": [1] * len(snaps) + [1.9]})
+    for ax, snap in zip(axes, snaps):
+        x = snap["x"]
+        for p in np.unique(snap["phase"]):
+            sel = snap["phase"] == p
+            ax.scatter(x[sel, 0], x[sel, 1], s=max(0.3, 6e3 / len(x)), linewidths=0,
+                       c=PHASE_COLOURS[int(p) % 4])
+        ax.set_aspect("equal")
+        ax.set_xlim(case.domain.lower[0], case.domain.upper[0])
+        ax.set_ylim(case.domain.lower[1], case.domain.upper[1])
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(f"T = {snap['attrs']['time'] * scale:.2f}", fontsize=9)
+    ax = axes[-1]
+    ax.plot(d["time"] * scale, (d["front"] - lower) / width, label="mpisph: front / a")
+    if case.analytic.reference is not None:
+        ref = read_columns(os.path.join(os.path.dirname(os.path.abspath(case.path)),
+                                        case.analytic.reference))
+        keep = ref["T"] <= d["time"][-1] * scale * 1.05
+        ax.plot(ref["T"][keep], ref["Z"][keep], "ko", ms=4, label="Martin & Moyce (1952)")
+    ax.set_xlabel("T = t sqrt(2 g / a)")
+    ax.set_ylabel("Z = front / a")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def pressure_profile_figure(outdir: str, path: str, case) -> None:
     """The last snapshot's pressure against the height, beside analytic.pressure (both
     with the mean removed: the PPE fixes p up to a constant)."""
@@ -233,6 +275,9 @@ def main(argv: list[str] | None = None) -> int:
         if case.analytic is not None and case.analytic.pressure is not None:
             pressure_profile_figure(outdir, os.path.join(figures, "pressure.png"), case)
             written.append(f"{figures}/pressure.png")
+        if case.analytic is not None and case.analytic.kind == "dam_break":
+            dam_break_figure(outdir, os.path.join(figures, "dam_break.png"), case)
+            written.append(f"{figures}/dam_break.png")
         if case.analytic is not None and case.analytic.kind == "two_layer_poiseuille":
             two_layer_profile_figure(outdir, os.path.join(figures, "profile.png"), case)
             written.append(f"{figures}/profile.png")

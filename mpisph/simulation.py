@@ -16,6 +16,7 @@ import time as wallclock
 import numpy as np
 
 from . import checkpoint
+from . import dam_break
 from . import instability
 from . import interface as two_phase
 from . import io
@@ -763,27 +764,37 @@ class Simulation:
         self.phase_counts = model.initial_counts.copy()
         return model
 
-    def _probing(self) -> bool:
+    def _probe_module(self):
+        """The module whose ``probe`` records a row a step (``instability`` for
+        Rayleigh-Taylor, ``dam_break``), or None."""
         analytic = self.case.analytic
-        return analytic is not None and analytic.kind == "rayleigh_taylor"
+        kind = analytic.kind if analytic is not None else None
+        return {"rayleigh_taylor": instability, "dam_break": dam_break}.get(kind)
 
     def _record_probe(self) -> dict:
-        """Collective: append this step's instability.probe row (Rayleigh-Taylor cases);
-        returns its columns for diagnostics.csv ({} otherwise)."""
-        if not self._probing() or self.interface is None:
+        """Collective: append this step's probe row (Rayleigh-Taylor and dam-break
+        cases); returns its columns for diagnostics.csv ({} otherwise)."""
+        module = self._probe_module()
+        if module is None or self.interface is None:
             return {}
         p = self.particles
-        light = int(np.argmin(self.interface.density))
-        row = instability.probe(self.comm, p["x"], p["v"], p["mass"] / p["rho"], p["phase"], light,
-                                self.box.lower, self.box.length, self.time)
+        if module is dam_break:
+            row = dam_break.probe(self.comm, p["x"], p["phase"],
+                                  int(np.argmax(self.interface.density)),
+                                  self.case.particles.spacing, self.time)
+        else:
+            light = int(np.argmin(self.interface.density))
+            row = instability.probe(self.comm, p["x"], p["v"], p["mass"] / p["rho"], p["phase"],
+                                    light, self.box.lower, self.box.length, self.time)
         self.history_probe.append(row)
-        return dict(zip(instability.PROBE_COLUMNS[1:], (float(r) for r in row[1:])))
+        return dict(zip(module.PROBE_COLUMNS[1:], (float(r) for r in row[1:])))
 
     def _probe_columns(self) -> list[str]:
         """diagnostics.csv columns of ``_record_probe`` (after the interface columns)."""
-        if not self._probing() or not two_phase.has_interface(self.case):
+        module = self._probe_module()
+        if module is None or not two_phase.has_interface(self.case):
             return []
-        return list(instability.PROBE_COLUMNS[1:])
+        return list(module.PROBE_COLUMNS[1:])
 
     def _viscous_columns(self) -> list[str]:
         """diagnostics.csv's column of the implicit viscous step (after the fixed ones)."""
@@ -1030,10 +1041,34 @@ def _rayleigh_taylor_metrics(sim: "Simulation") -> dict:
     return out
 
 
+def _dam_break_metrics(sim: "Simulation") -> dict:
+    """The front over time (``dam_break.probe``) and, against analytic.reference (T, Z
+    rows: Martin & Moyce 1952), Z and its relative error at each reference T the run
+    covers; a, the column's width, is the front at t = 0, g the body force's size."""
+    case = sim.case
+    history = np.array(sim.history_probe)
+    if sim.interface is None or not len(history):
+        raise CaseError(f"{case.path}: analytic.kind = \"dam_break\" needs two phases "
+                        "and interface.level_set")
+    lower = float(sim.box.lower[0])
+    width = float(history[0, 1]) - lower
+    gravity = float(np.linalg.norm(sim.body_force))
+    out = {"column_width": width, "front_final": float(history[-1, 1]),
+           "history_time": history[:, 0].tolist(), "history_front": history[:, 1].tolist()}
+    if case.analytic.reference is not None and gravity > 0:
+        path = os.path.join(os.path.dirname(os.path.abspath(case.path)), case.analytic.reference)
+        columns = metrics.read_columns(path)
+        if not {"T", "Z"} <= set(columns):
+            raise CaseError(f"{path}: analytic.reference of a dam break needs columns T and Z")
+        reference = np.column_stack((columns["T"], columns["Z"]))
+        out.update(dam_break.front_errors(history, reference, width, gravity, lower))
+    return out
+
+
 BENCHMARKS = {"poiseuille": _poiseuille_metrics, "lid_driven_cavity": _cavity_metrics,
               "hydrostatic": _hydrostatic_metrics,
               "two_layer_poiseuille": _two_layer_poiseuille_metrics,
-              "rayleigh_taylor": _rayleigh_taylor_metrics}
+              "rayleigh_taylor": _rayleigh_taylor_metrics, "dam_break": _dam_break_metrics}
 """analytic.kind -> the function of the Simulation giving its summary metrics (collective)."""
 
 TIME_DEPENDENT_BENCHMARKS = {"poiseuille"}

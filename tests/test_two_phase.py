@@ -1,6 +1,7 @@
 """Dynamic two-phase ISPH (issue #7): hydrostatic wall ghosts, the density-averaged
 pressure acceleration, the pairwise viscous step limit, and the validation cases
-(two-phase hydrostatics, two-layer Poiseuille, Rayleigh-Taylor) in short versions."""
+(two-phase hydrostatics, two-layer Poiseuille, Rayleigh-Taylor, the dam break against
+Martin & Moyce) in short versions."""
 import io
 import json
 import math
@@ -10,7 +11,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from mpisph import instability, metrics
+from mpisph import dam_break, instability, metrics
 from mpisph import operators as ops
 from mpisph.case import load_case
 from mpisph.simulation import Simulation, effective_viscosity
@@ -162,6 +163,35 @@ def test_rayleigh_taylor_to_t1_on_two_ranks_matches_one(tmp_path):
 def _max():
     from mpi4py import MPI
     return MPI.MAX
+
+
+def test_front_errors_against_a_reference():
+    """Z and T scaled by the column's width and g, Z interpolated in time, the reference
+    times outside the run left out."""
+    history = np.array([[0.0, 1.5], [1.0, 2.5], [2.0, 3.5]])      # front = 1.5 + t, wall at 0.5
+    reference = np.array([[0.5, 1.0], [math.sqrt(2.0), 1.8], [9.0, 5.0]])   # T, Z
+    out = dam_break.front_errors(history, reference, width=1.0, gravity=1.0, lower=0.5)
+    # T = t sqrt(2): T = 0.5 at t = 0.354, Z = 1.354; T = sqrt(2) at t = 1, Z = 2
+    assert out["front_Z_T0_5"] == pytest.approx(1.0 + 0.5 / math.sqrt(2.0), rel=1e-12)
+    assert out["front_error_T0_5"] == pytest.approx(0.5 / math.sqrt(2.0), rel=1e-12)
+    assert out["front_error_T1_41421"] == pytest.approx(0.2 / 1.8, rel=1e-12)
+    assert "front_Z_T9" not in out                                  # after the run's end
+    assert out["front_error_max"] == pytest.approx(0.5 / math.sqrt(2.0), rel=1e-12)
+
+
+def test_dam_break_front_runs_as_martin_and_moyce_measured(comm, mpi_tmp_path):
+    """runs/dam_break.toml at a/10 to t = 1.5 (T = 2.1): water and air at 1000 : 1 keep
+    their volumes and the front is within 25% of Martin & Moyce's at
+    each of their times up to T = 2 (measured 10 / 16 / 18%, ahead of the experiment;
+    a/25 and a/50 in the README)."""
+    summary = run(comm, mpi_tmp_path, "dam_break.toml",
+                  ["particles.spacing=0.1", "time.end=1.5", "output.every=0"])
+    m = summary["metrics"]
+    assert m["max_volume_deviation"] < 1e-10
+    assert m["column_width"] == pytest.approx(1.0, abs=1e-12)
+    assert m["history_front"][0] == pytest.approx(1.0) and m["front_final"] > 2.5
+    errors = [m[f"front_error_T{t}"] for t in ("0_832", "1_219", "1_997")]
+    assert max(errors) == m["front_error_max"] < 0.25
 
 
 def test_cg_for_two_densities_is_warned_once(comm, mpi_tmp_path, capfd):

@@ -1,0 +1,59 @@
+"""The collapse of a liquid column (dam break): the surge front against Martin & Moyce.
+
+Martin & Moyce (1952, Phil. Trans. R. Soc. A 244:312) released a column of water of
+width a and height n^2 a on a dry horizontal plane and filmed the front (the toe of the
+surge) spreading along it; they give its distance from the back wall, Z = z / a, against
+T = t sqrt(2 g / a).  Here the heavy phase is the liquid, gravity points down the last
+axis and the front moves along the first one, away from the wall at its lower end.
+
+Pure numpy except the ``probe`` (collective: it reduces over ranks and takes the
+communicator first).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .parallel import global_max
+
+PROBE_COLUMNS = ("time", "front")
+"""One row per step: the time and the front, the largest first coordinate of the heavy
+phase's particles plus half a particle spacing (the edge of the last particle's cell)."""
+
+
+def probe(comm, x: np.ndarray, phase: np.ndarray, heavy: int, spacing: float,
+          time: float) -> np.ndarray:
+    """Collective: a row of :data:`PROBE_COLUMNS`."""
+    front = global_max(comm, np.max(x[phase == heavy, 0], initial=-np.inf))
+    return np.array([time, front + 0.5 * spacing])
+
+
+def scaled(history: np.ndarray, width: float, gravity: float) -> tuple[np.ndarray, np.ndarray]:
+    """(T, Z) of a probe history: T = t sqrt(2 g / a), Z = front / a (a the column's
+    width, measured from the wall at the origin of the first axis)."""
+    return history[:, 0] * math.sqrt(2.0 * gravity / width), history[:, 1] / width
+
+
+def front_errors(history: np.ndarray, reference: np.ndarray, width: float, gravity: float,
+                 lower: float = 0.0) -> dict[str, float]:
+    """The front against ``reference`` rows (T, Z) at the reference times the run covers
+    (the front interpolated linearly in time between steps): Z at each as
+    ``front_Z_T<T>`` with its relative error ``front_error_T<T>``, and the largest
+    error, ``front_error_max``.  ``lower``: the back wall's first coordinate."""
+    shifted = history.copy()
+    shifted[:, 1] -= lower
+    T, Z = scaled(shifted, width, gravity)
+    out: dict[str, float] = {}
+    worst = 0.0
+    for t_ref, z_ref in np.asarray(reference, dtype=np.float64).reshape(-1, 2):
+        if not T[0] <= t_ref <= T[-1]:
+            continue
+        z = float(np.interp(t_ref, T, Z))
+        label = f"{t_ref:g}".replace(".", "_")
+        out[f"front_Z_T{label}"] = z
+        error = abs(z - z_ref) / z_ref
+        out[f"front_error_T{label}"] = error
+        worst = max(worst, error)
+    out["front_error_max"] = worst if out else float("nan")
+    return out

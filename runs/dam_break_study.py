@@ -1,0 +1,100 @@
+"""Dam break against Martin & Moyce (1952): runs runs/dam_break.toml at a/25 and a/50
+(the implicit viscous step it ships with) and at a/25 with the paper's explicit one, and
+prints the README's table; the figure of the a/50 run goes to docs/figures/dam_break.png.
+
+    .venv/bin/python runs/dam_break_study.py [--ranks N] [--out DIR]   # about 12 min on 1 rank
+
+Each run is ``mpirun -n N python -m mpisph runs/dam_break.toml -o DIR/<label> --set ...``;
+its summary.json holds the front at Martin & Moyce's times (analytic.kind = "dam_break")
+and ``python -m mpisph.plot`` draws it.
+"""
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+
+from mpisph.metrics import read_columns
+from mpisph.parallel import mpirun_environment, mpisph_command
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REPO = os.path.dirname(HERE)
+FIGURES = os.path.join(REPO, "docs", "figures")
+REFERENCE = os.path.join(HERE, "data", "martin_moyce1952_n2.csv")
+
+VARIANTS = [
+    ("a/25", []),
+    ("a/50", ["particles.spacing=0.02"]),
+    ("a/25, explicit viscous step (the paper's)", ['viscosity.scheme="explicit"']),
+]
+FIGURE_OF = "a/50"
+
+
+def run(label: str, overrides: list[str], ranks: int, out: str) -> dict | str:
+    outdir = os.path.join(out, label.split(",")[0].replace("/", "_"),
+                          "explicit" if "explicit" in label else "")
+    args = mpisph_command(ranks, os.path.join(HERE, "dam_break.toml"), outdir, overrides)
+    done = subprocess.run(args, capture_output=True, text=True, cwd=REPO, env=mpirun_environment())
+    if done.returncode != 0:
+        lines = done.stderr.strip().splitlines() or ["failed"]
+        errors = [line for line in lines if line.startswith("mpisph: error")]
+        return (errors or lines)[-1][:110]
+    subprocess.run([sys.executable, "-m", "mpisph.plot", outdir], cwd=REPO, capture_output=True)
+    summary = json.load(open(os.path.join(outdir, "summary.json")))
+    summary["outdir"] = outdir
+    return summary
+
+
+def lag(summary: dict, t_ref: float, z_ref: float) -> float:
+    """T_ref minus the T at which the run's front reached Z_ref (> 0: the run is ahead)."""
+    m = summary["metrics"]
+    t = np.array(m["history_time"])
+    z = np.array(m["history_front"]) / m["column_width"]   # the back wall at x = 0
+    T = t * np.sqrt(2.0 / m["column_width"])              # g = 1
+    reached = np.maximum.accumulate(z)             # the front's furthest advance so far
+    if z_ref > reached[-1]:
+        return float("nan")
+    return float(t_ref - np.interp(z_ref, reached, T))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ranks", type=int, default=1)
+    parser.add_argument("--out", default=os.path.join(REPO, "out", "dam_break_study"))
+    a = parser.parse_args()
+    os.makedirs(FIGURES, exist_ok=True)
+    ref = read_columns(REFERENCE)
+    runs = [(label, run(label, overrides, a.ranks, a.out)) for label, overrides in VARIANTS]
+    done = [(label, s) for label, s in runs if not isinstance(s, str)]
+    for label, s in runs:
+        if isinstance(s, str):
+            print(f"{label}: failed: {s}")
+    header = ["T", "Z (Martin & Moyce)"] + [f"Z, {label}" for label, _ in done]
+    print("| " + " | ".join(header) + " |")
+    print("|" + " --- |" * len(header))
+    for t_ref, z_ref in zip(ref["T"], ref["Z"]):
+        cells = []
+        for label, s in done:
+            key = f"{t_ref:g}".replace(".", "_")
+            z = s["metrics"].get(f"front_Z_T{key}")
+            if z is None:
+                break
+            cells.append(f"{z:.3f} ({100 * (z - z_ref) / z_ref:+.0f}%, ahead by T {lag(s, t_ref, z_ref):.2f})")
+        if len(cells) == len(done):
+            print(f"| {t_ref:g} | {z_ref:g} | " + " | ".join(cells) + " |")
+    print()
+    for label, s in done:
+        m = s["metrics"]
+        print(f"{label}: {s['particles']} particles, {s['steps']} steps, {s['wall_seconds']:.0f} s "
+              f"on {s['ranks']} rank(s); volumes kept to {m['max_volume_deviation']:.1e}; "
+              f"largest front error {100 * m['front_error_max']:.0f}%")
+        if label == FIGURE_OF:
+            shutil.copy(os.path.join(s["outdir"], "figures", "dam_break.png"),
+                        os.path.join(FIGURES, "dam_break.png"))
+
+
+if __name__ == "__main__":
+    main()
