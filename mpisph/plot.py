@@ -32,6 +32,13 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, path: str) -> None:
+    """Lay out, write (110 dpi) and close a figure."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def read_diagnostics(outdir: str) -> dict[str, np.ndarray]:
     with open(os.path.join(outdir, "diagnostics.csv")) as f:
         rows = list(csv.DictReader(f))
@@ -71,9 +78,7 @@ def particles_figure(outdir: str, path: str) -> None:
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title(f"step {s['attrs']['step']}, t = {s['attrs']['time']:.3g}", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def history_figure(outdir: str, path: str) -> None:
@@ -100,9 +105,7 @@ def history_figure(outdir: str, path: str) -> None:
         ax.set_xlabel("t")
         ax.set_ylabel("relative to t = 0")
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def _run_case(outdir: str):
@@ -125,6 +128,26 @@ def snapshots_near(outdir: str, times) -> list[dict]:
     return [snaps[k] for k in picks]
 
 
+def _phase_panel(ax, snap: dict, title: str, dots: float, reverse: bool = False,
+                 box=None) -> None:
+    """A snapshot's particles coloured by phase (the last phase drawn on top, or the
+    first with ``reverse``), dots of area ``dots`` / N, no ticks; ``box`` (lower, upper)
+    sets the limits."""
+    x = snap["x"]
+    phases = np.unique(snap["phase"])
+    for p in phases[::-1] if reverse else phases:
+        sel = snap["phase"] == p
+        ax.scatter(x[sel, 0], x[sel, 1], s=max(0.3, dots / len(x)), linewidths=0,
+                   c=PHASE_COLOURS[int(p) % 4])
+    ax.set_aspect("equal")
+    if box is not None:
+        ax.set_xlim(box[0][0], box[1][0])
+        ax.set_ylim(box[0][1], box[1][1])
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(title, fontsize=9)
+
+
 def rayleigh_taylor_figure(outdir: str, path: str) -> None:
     """The phases at the snapshots nearest t = 1, 3, 5 and the bubble and spike tips
     (diagnostics.csv) over time."""
@@ -135,15 +158,7 @@ def rayleigh_taylor_figure(outdir: str, path: str) -> None:
     fig, axes = plt.subplots(1, len(snaps) + 1, figsize=(2.4 * len(snaps) + 4.5, 4.4),
                              gridspec_kw={"width_ratios": [1] * len(snaps) + [2.2]})
     for ax, snap in zip(axes, snaps):
-        x = snap["x"]
-        for p in np.unique(snap["phase"])[::-1]:
-            sel = snap["phase"] == p
-            ax.scatter(x[sel, 0], x[sel, 1], s=max(0.3, 1.2e4 / len(x)), linewidths=0,
-                       c=PHASE_COLOURS[int(p) % 4])
-        ax.set_aspect("equal")
-        ax.set_xticks([])
-        ax.set_yticks([])
-        ax.set_title(f"t = {snap['attrs']['time']:.2f}", fontsize=9)
+        _phase_panel(ax, snap, f"t = {snap['attrs']['time']:.2f}", 1.2e4, reverse=True)
     ax = axes[-1]
     keep = np.isfinite(d["bubble_tip"])
     ax.plot(d["time"][keep], d["bubble_tip"][keep], label="bubble tip (highest light particle)")
@@ -151,9 +166,7 @@ def rayleigh_taylor_figure(outdir: str, path: str) -> None:
     ax.set_xlabel("t")
     ax.set_ylabel("y")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def dam_break_figure(outdir: str, path: str, case) -> None:
@@ -170,17 +183,8 @@ def dam_break_figure(outdir: str, path: str, case) -> None:
     fig, axes = plt.subplots(len(snaps) + 1, 1, figsize=(6.4, 1.6 * len(snaps) + 3.2),
                              gridspec_kw={"height_ratios": [1] * len(snaps) + [1.9]})
     for ax, snap in zip(axes, snaps):
-        x = snap["x"]
-        for p in np.unique(snap["phase"]):
-            sel = snap["phase"] == p
-            ax.scatter(x[sel, 0], x[sel, 1], s=max(0.3, 6e3 / len(x)), linewidths=0,
-                       c=PHASE_COLOURS[int(p) % 4])
-        ax.set_aspect("equal")
-        ax.set_xlim(case.domain.lower[0], case.domain.upper[0])
-        ax.set_ylim(case.domain.lower[1], case.domain.upper[1])
-        ax.set_xticks([])
-        ax.set_yticks([])
-        ax.set_title(f"T = {snap['attrs']['time'] * scale:.2f}", fontsize=9)
+        _phase_panel(ax, snap, f"T = {snap['attrs']['time'] * scale:.2f}", 6e3,
+                     box=(case.domain.lower, case.domain.upper))
     ax = axes[-1]
     ax.plot(d["time"] * scale, (d["front"] - lower) / width, label="mpisph: front / a")
     if case.analytic.reference is not None:
@@ -191,9 +195,7 @@ def dam_break_figure(outdir: str, path: str, case) -> None:
     ax.set_xlabel("T = t sqrt(2 g / a)")
     ax.set_ylabel("Z = front / a")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def pressure_profile_figure(outdir: str, path: str, case) -> None:
@@ -216,9 +218,7 @@ def pressure_profile_figure(outdir: str, path: str, case) -> None:
     ax.set_ylabel("height")
     ax.set_title(f"{case.name}, t = {snap['attrs']['time']:.3g}", fontsize=9)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def two_layer_profile_figure(outdir: str, path: str, case) -> None:
@@ -247,9 +247,7 @@ def two_layer_profile_figure(outdir: str, path: str, case) -> None:
     ax.set_title(f"t = {snap['attrs']['time']:.3g}, L2 error "
                  f"{100 * metrics['two_layer_poiseuille_l2_error']:.2f}%", fontsize=9)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def main(argv: list[str] | None = None) -> int:

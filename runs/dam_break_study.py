@@ -4,21 +4,19 @@ prints the README's table; the figure of the a/50 run goes to docs/figures/dam_b
 
     .venv/bin/python runs/dam_break_study.py [--ranks N] [--out DIR]   # about 12 min on 1 rank
 
-Each run is ``mpirun -n N python -m mpisph runs/dam_break.toml -o DIR/<label> --set ...``;
+Each run is ``mpirun -n N python -m mpisph runs/dam_break.toml -o DIR/dam_break/<label>
+--set ...`` (``two_phase_study.run``);
 its summary.json holds the front at Martin & Moyce's times (analytic.kind = "dam_break")
 and ``python -m mpisph.plot`` draws it.
 """
 import argparse
-import json
 import os
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 
 from mpisph.metrics import read_columns
-from mpisph.parallel import mpirun_environment, mpisph_command
+from two_phase_study import run   # runs/ is this script's directory
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
@@ -31,21 +29,6 @@ VARIANTS = [
     ("a/25, explicit viscous step (the paper's)", ['viscosity.scheme="explicit"']),
 ]
 FIGURE_OF = "a/50"
-
-
-def run(label: str, overrides: list[str], ranks: int, out: str) -> dict | str:
-    outdir = os.path.join(out, label.split(",")[0].replace("/", "_"),
-                          "explicit" if "explicit" in label else "")
-    args = mpisph_command(ranks, os.path.join(HERE, "dam_break.toml"), outdir, overrides)
-    done = subprocess.run(args, capture_output=True, text=True, cwd=REPO, env=mpirun_environment())
-    if done.returncode != 0:
-        lines = done.stderr.strip().splitlines() or ["failed"]
-        errors = [line for line in lines if line.startswith("mpisph: error")]
-        return (errors or lines)[-1][:110]
-    subprocess.run([sys.executable, "-m", "mpisph.plot", outdir], cwd=REPO, capture_output=True)
-    summary = json.load(open(os.path.join(outdir, "summary.json")))
-    summary["outdir"] = outdir
-    return summary
 
 
 def lag(summary: dict, t_ref: float, z_ref: float) -> float:
@@ -67,7 +50,8 @@ def main() -> None:
     a = parser.parse_args()
     os.makedirs(FIGURES, exist_ok=True)
     ref = read_columns(REFERENCE)
-    runs = [(label, run(label, overrides, a.ranks, a.out)) for label, overrides in VARIANTS]
+    runs = [(label, run("dam_break.toml", label, overrides, a.ranks, a.out))
+            for label, overrides in VARIANTS]
     done = [(label, s) for label, s in runs if not isinstance(s, str)]
     for label, s in runs:
         if isinstance(s, str):

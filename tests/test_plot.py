@@ -9,16 +9,24 @@ from conftest import PYTHON, REPO
 pytestmark = pytest.mark.serial
 
 
-def test_plot_command_draws_a_run(tmp_path):
-    out = tmp_path / "run"
-    case = os.path.join(REPO, "runs", "taylor_green.toml")
-    run = subprocess.run([PYTHON, "-m", "mpisph", case, "-o", str(out), "--set", "time.end=0.0075",
-                          "--set", "output.every=1", "--set", "particles.spacing=0.05"],
+def run_and_plot(out, case_file, *settings):
+    """Run ``runs/case_file`` into ``out`` with ``--set`` settings, then plot it; the
+    plot command's output."""
+    case = os.path.join(REPO, "runs", case_file)
+    args = [a for item in settings for a in ("--set", item)]
+    run = subprocess.run([PYTHON, "-m", "mpisph", case, "-o", str(out), *args],
                          capture_output=True, text=True, timeout=120, cwd=REPO)
     assert run.returncode == 0, run.stderr
     plot = subprocess.run([PYTHON, "-m", "mpisph.plot", str(out)], capture_output=True, text=True,
                           timeout=120, cwd=REPO)
     assert plot.returncode == 0, plot.stderr
+    return plot.stdout
+
+
+def test_plot_command_draws_a_run(tmp_path):
+    out = tmp_path / "run"
+    run_and_plot(out, "taylor_green.toml", "time.end=0.0075", "output.every=1",
+                 "particles.spacing=0.05")
     for name in ("particles.png", "history.png"):
         path = out / "figures" / name
         assert path.exists() and path.stat().st_size > 10_000
@@ -29,13 +37,7 @@ def test_plot_command_draws_a_run(tmp_path):
 
 def test_plot_draws_the_dam_break_against_its_reference(tmp_path):
     out = tmp_path / "dam"
-    case = os.path.join(REPO, "runs", "dam_break.toml")
-    run = subprocess.run([PYTHON, "-m", "mpisph", case, "-o", str(out), "--set", "time.end=0.3",
-                          "--set", "output.every=5", "--set", "particles.spacing=0.1"],
-                         capture_output=True, text=True, timeout=120, cwd=REPO)
-    assert run.returncode == 0, run.stderr
-    plot = subprocess.run([PYTHON, "-m", "mpisph.plot", str(out)], capture_output=True, text=True,
-                          timeout=120, cwd=REPO)
-    assert plot.returncode == 0, plot.stderr
+    printed = run_and_plot(out, "dam_break.toml", "time.end=0.3", "output.every=5",
+                           "particles.spacing=0.1")
     path = out / "figures" / "dam_break.png"
-    assert "dam_break.png" in plot.stdout and path.exists() and path.stat().st_size > 10_000
+    assert "dam_break.png" in printed and path.exists() and path.stat().st_size > 10_000
