@@ -29,10 +29,12 @@ def probe(comm, x: np.ndarray, phase: np.ndarray, heavy: int, spacing: float,
     return np.array([time, front + 0.5 * spacing])
 
 
-def scaled(history: np.ndarray, width: float, gravity: float) -> tuple[np.ndarray, np.ndarray]:
-    """(T, Z) of a probe history: T = t sqrt(2 g / a), Z = front / a (a the column's
-    width, measured from the wall at the origin of the first axis)."""
-    return history[:, 0] * math.sqrt(2.0 * gravity / width), history[:, 1] / width
+def scaled(time, front, width: float, gravity: float,
+           lower: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(T, Z) of fronts at times: T = t sqrt(2 g / a), Z = (front - lower) / a, a the
+    column's width and ``lower`` the back wall's first coordinate."""
+    time, front = np.asarray(time, dtype=np.float64), np.asarray(front, dtype=np.float64)
+    return time * math.sqrt(2.0 * gravity / width), (front - lower) / width
 
 
 def front_errors(history: np.ndarray, reference: np.ndarray, width: float, gravity: float,
@@ -41,9 +43,7 @@ def front_errors(history: np.ndarray, reference: np.ndarray, width: float, gravi
     (the front interpolated linearly in time between steps): Z at each as
     ``front_Z_T<T>`` with its relative error ``front_error_T<T>``, and the largest
     error, ``front_error_max``.  ``lower``: the back wall's first coordinate."""
-    shifted = history.copy()
-    shifted[:, 1] -= lower
-    T, Z = scaled(shifted, width, gravity)
+    T, Z = scaled(history[:, 0], history[:, 1], width, gravity, lower)
     out: dict[str, float] = {}
     worst = 0.0
     for t_ref, z_ref in np.asarray(reference, dtype=np.float64).reshape(-1, 2):

@@ -172,25 +172,27 @@ def rayleigh_taylor_figure(outdir: str, path: str) -> None:
 def dam_break_figure(outdir: str, path: str, case) -> None:
     """The phases at the snapshots nearest T = t sqrt(2 g / a) = 1, 2, 4 and the front
     Z = front / a against T (diagnostics.csv), beside analytic.reference's points."""
+    from .dam_break import scaled
     from .metrics import read_columns
     plt = _pyplot()
 
     d = read_diagnostics(outdir)
     lower = float(case.domain.lower[0])
     width = d["front"][0] - lower
-    scale = np.sqrt(2.0 * float(np.linalg.norm(case.forces.acceleration)) / width)
-    snaps = snapshots_near(outdir, [T / scale for T in (1.0, 2.0, 4.0)])
+    T, Z = scaled(d["time"], d["front"], width, float(np.linalg.norm(case.forces.acceleration)),
+                  lower)
+    snaps = snapshots_near(outdir, np.interp((1.0, 2.0, 4.0), T, d["time"]))
     fig, axes = plt.subplots(len(snaps) + 1, 1, figsize=(6.4, 1.6 * len(snaps) + 3.2),
                              gridspec_kw={"height_ratios": [1] * len(snaps) + [1.9]})
     for ax, snap in zip(axes, snaps):
-        _phase_panel(ax, snap, f"T = {snap['attrs']['time'] * scale:.2f}", 6e3,
+        _phase_panel(ax, snap, f"T = {np.interp(snap['attrs']['time'], d['time'], T):.2f}", 6e3,
                      box=(case.domain.lower, case.domain.upper))
     ax = axes[-1]
-    ax.plot(d["time"] * scale, (d["front"] - lower) / width, label="mpisph: front / a")
+    ax.plot(T, Z, label="mpisph: front / a")
     if case.analytic.reference is not None:
         ref = read_columns(os.path.join(os.path.dirname(os.path.abspath(case.path)),
                                         case.analytic.reference))
-        keep = ref["T"] <= d["time"][-1] * scale * 1.05
+        keep = ref["T"] <= T[-1] * 1.05
         ax.plot(ref["T"][keep], ref["Z"][keep], "ko", ms=4, label="Martin & Moyce (1952)")
     ax.set_xlabel("T = t sqrt(2 g / a)")
     ax.set_ylabel("Z = front / a")

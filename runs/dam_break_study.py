@@ -15,6 +15,8 @@ import shutil
 
 import numpy as np
 
+from mpisph.case import load_case
+from mpisph.dam_break import scaled
 from mpisph.metrics import read_columns
 from two_phase_study import run   # runs/ is this script's directory
 
@@ -22,6 +24,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
 FIGURES = os.path.join(REPO, "docs", "figures")
 REFERENCE = os.path.join(HERE, "data", "martin_moyce1952_n2.csv")
+_CASE = load_case(os.path.join(HERE, "dam_break.toml"))
+GRAVITY = float(np.linalg.norm(_CASE.forces.acceleration))
+LOWER = float(_CASE.domain.lower[0])   # the back wall
 
 VARIANTS = [
     ("a/25", []),
@@ -34,10 +39,8 @@ FIGURE_OF = "a/50"
 def lag(summary: dict, t_ref: float, z_ref: float) -> float:
     """T_ref minus the T at which the run's front reached Z_ref (> 0: the run is ahead)."""
     m = summary["metrics"]
-    t = np.array(m["history_time"])
-    z = np.array(m["history_front"]) / m["column_width"]   # the back wall at x = 0
-    T = t * np.sqrt(2.0 / m["column_width"])              # g = 1
-    reached = np.maximum.accumulate(z)             # the front's furthest advance so far
+    T, Z = scaled(m["history_time"], m["history_front"], m["column_width"], GRAVITY, LOWER)
+    reached = np.maximum.accumulate(Z)             # the front's furthest advance so far
     if z_ref > reached[-1]:
         return float("nan")
     return float(t_ref - np.interp(z_ref, reached, T))
