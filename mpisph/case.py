@@ -722,6 +722,14 @@ register_section("walls", Section(
         "clearance": Key("float", "particle shifting never brings a particle closer to a "
                          "wall than this, in units of particles.spacing", default=0.1,
                          range=Range(0.0, 0.5, high_inclusive=False)),
+        "no_slip_in": Key("str", "where no-slip walls act through their ghosts' velocity "
+                          "2 u_wall - u: \"all\" operators (METHOD.md §5: the viscous term, "
+                          "div v* and the Taylor correction) or the \"viscous\" term only "
+                          "(Adami et al. 2012), div v* and the Taylor correction then seeing "
+                          "the ghost's velocity reflected (normal part reversed) as at a "
+                          "free-slip wall (measured on the cavities, Poiseuille and the dam "
+                          "break: README, Walls)",
+                          default="all", choices=("all", "viscous")),
     },
     checks=(_check_walls,)))
 

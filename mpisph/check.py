@@ -25,6 +25,7 @@ from .io import existing_run_message, holds_run
 from .kernel import SUPPORT
 from .parallel import global_count, temporary_directory
 from .resources import available_memory_per_rank, ball_count, estimate_memory, format_bytes
+from .walls import NO_SLIP_VISCOUS, NOSLIP
 
 AXES = "xyz"
 
@@ -69,6 +70,9 @@ def _faces(sim) -> str:
         parts.append("periodic in " + ", ".join(periodic))
     if walls:
         parts.append("walls " + ", ".join(walls))
+        no_slip = any(kind == NOSLIP for kinds in sim.walls.kinds for kind in kinds)
+        if no_slip and sim.walls.no_slip_in == NO_SLIP_VISCOUS:
+            parts[-1] += " (no-slip in the viscous term only)"
     return "; ".join(parts) or "no periodic axis, no walls"
 
 

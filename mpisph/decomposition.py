@@ -198,6 +198,18 @@ class Halo:
             return self._send([v[self.send_index] * self.velocity_sign + self.velocity_offset])[0]
         return self._send([v[self.send_index]])[0]
 
+    def exchange_reflected_velocity(self, v_owned: np.ndarray) -> np.ndarray:
+        """Halo velocities ``(n, dim)`` with a wall ghost's the reflection of its
+        partner's (normal component reversed, tangential kept) whatever the wall's kind:
+        what div v* (12) and the Taylor correction (17) see with walls.no_slip_in =
+        "viscous" (walls.py).
+        Collective; periodic and inter-rank copies are plain copies.
+        """
+        v = np.asarray(v_owned, dtype=np.float64)
+        if self.mirrored:   # a ghost's position sign is -1 on each axis it is mirrored across
+            return self._send([v[self.send_index] * self.send_sign])[0]
+        return self._send([v[self.send_index]])[0]
+
     def velocity_rule(self) -> tuple[np.ndarray, np.ndarray]:
         """(sign, offset), each ``(n, dim)``: a halo copy's velocity is its owner's times
         sign plus offset (``exchange_velocity``), the affine map an implicit viscous

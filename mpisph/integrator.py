@@ -21,7 +21,7 @@ from .ppe import PC_SUPPORT, PressureSolver, assemble_system
 from .scratch import Scratch
 from .timing import Timers
 from .viscous import system_rows
-from .walls import clip_shift
+from .walls import NO_SLIP_EVERYWHERE, clip_shift
 
 
 class Neighbourhood:
@@ -98,6 +98,18 @@ class Neighbourhood:
         or the mirrored normal component (free-slip), METHOD.md §5 (collective)."""
         with self.timers.phase("halo_exchange"):
             return np.concatenate((v_owned, self.halo.exchange_velocity(v_owned)))
+
+    def with_halo_kinematic_velocity(self, v_owned: np.ndarray) -> np.ndarray:
+        """Owned velocities followed by the halo's as the divergence (12) and the Taylor
+        correction (17) see them: the wall rule of ``with_halo_velocity``, or with
+        ``walls.no_slip_in = "viscous"`` a wall ghost's velocity reflected from its
+        partner's on either wall kind (``Halo.exchange_reflected_velocity``; walls.py).
+        Collective."""
+        walls = self.decomposition.walls
+        if walls is None or walls.no_slip_in == NO_SLIP_EVERYWHERE:
+            return self.with_halo_velocity(v_owned)
+        with self.timers.phase("halo_exchange"):
+            return np.concatenate((v_owned, self.halo.exchange_reflected_velocity(v_owned)))
 
     def velocity_rule(self, n_owned: int) -> tuple[np.ndarray, np.ndarray]:
         """(sign, offset) on owned + halo rows: a copy's velocity is its owner's times
@@ -186,14 +198,15 @@ def warm_up_kernels(dim: int, implicit_viscosity: bool = False) -> None:
 
 def _with_halo_predicted(nb: Neighbourhood, v_star: np.ndarray, body_force: np.ndarray,
                          dt: float) -> np.ndarray:
-    """v* (11) on owned + halo particles.  A wall ghost follows the wall rule for
-    v^n + dt (viscous term) and takes the body-force part dt F unmirrored: the force
+    """v* (11) on owned + halo particles, for div v* (12).  A wall ghost follows the
+    kinematic wall rule (``with_halo_kinematic_velocity``) for v^n + dt (viscous term)
+    and takes the body-force part dt F unmirrored: the force
     acts on both sides of the wall alike, and the wall's reaction to it is the
     hydrostatic ghost pressure (``ghost_pressure_offset``), so a fluid at rest under
     gravity has div v* = 0 instead of a source layer at the walls."""
     kick = dt * np.asarray(body_force, dtype=np.float64)
     n = len(v_star)
-    v_all = nb.with_halo_velocity(v_star - kick)
+    v_all = nb.with_halo_kinematic_velocity(v_star - kick)
     v_all[:n] = v_star
     v_all[n:] += kick
     return v_all
@@ -238,7 +251,9 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     shift (Xu 15-16 or Fickian) and the Taylor correction (17) at x^{n+1}, and with an
     ``interface`` (an ``interface.PhaseModel``) the level-set correction and phase
     switch (19)-(23).  The report carries the closest pair at x^n (clustering).
-    Velocities of wall ghosts follow the wall rule (``with_halo_velocity``); with
+    Velocities of wall ghosts follow the wall rule (``with_halo_velocity``) in the
+    viscous term, and in div v* and the Taylor correction the kinematic one
+    (``with_halo_kinematic_velocity``: the same unless walls.no_slip_in = "viscous"); with
     ``wall_limits`` = (low, high, clearance) the shift is clipped inside the walls.
     ``gradient_correction``: the gradients and divergences (6), (12), (13), (17) use
     the Bonet & Lok (1999) corrected kernel gradients (``ops.corrected_gradients``);
@@ -386,7 +401,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
             # on owned + halo: columns 0..dim-1 v, dim p (its ghosts' offset added),
             # dim + 1 phi
             p_all = nb.with_halo(p_new) + nb.ghost_pressure_offset(x_new, body_force)
-            columns = [nb.with_halo_velocity(v_new), p_all]
+            columns = [nb.with_halo_kinematic_velocity(v_new), p_all]
             if with_phi:
                 columns.append(nb.with_halo(state["phi"]))
             fields = np.column_stack(columns)

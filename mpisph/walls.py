@@ -21,6 +21,21 @@ moving wall meets another (a lid corner: 2 U first, then mirrored, gives -2 U; t
 other order +2 U): the ghost of a ghost gets the average over the orders (at a
 lid corner, v_ghost = v; at a corner of walls at rest the order does not matter).
 
+Where the no-slip ghost velocity acts (``no_slip_in``, ``[walls] no_slip_in``):
+* "all" (METHOD.md §5): in every operator that reads ghost velocities, the viscous
+  term (11), div v* (12) and the Taylor correction (17);
+* "viscous": in the viscous term only, as Adami, Hu & Adams (2012) use their no-slip
+  wall velocity; in div v* and the Taylor correction a ghost's velocity is then its
+  partner's reflected (normal reversed, tangential kept) whatever the wall's kind, the
+  field's even continuation across the wall.  The no-slip ghost reverses the tangential
+  part: its share of the divergence sum is -d(u_t)/dt plus 2 u_t times the ghost
+  layer's first moment, which is not zero where particles are disordered, and in the
+  Taylor correction it makes grad u_t ~ u_t / y at the first row however unresolved
+  the boundary layer is, so each shift away from the wall adds speed along it.  Where
+  the flow slips along the first row (the foot of a dam break's front at Re 1000)
+  that drives a jet along the wall; where the layer is resolved the odd continuation
+  is the smooth one (README, "Walls", measures both).
+
 Shifting (Xu) counts ghosts as neighbours, so it pushes particles away from a
 wall like from any crowd; ``clip_shift`` also keeps a shifted particle at least
 ``clearance`` (a fraction of the lattice spacing) inside every wall.  A
@@ -38,6 +53,8 @@ from .domain import Box
 PERIODIC = "periodic"
 NOSLIP = "noslip"
 FREESLIP = "freeslip"
+NO_SLIP_EVERYWHERE = "all"
+NO_SLIP_VISCOUS = "viscous"
 KINDS = (PERIODIC, NOSLIP, FREESLIP)
 FACE_NAMES = (("xmin", "xmax"), ("ymin", "ymax"), ("zmin", "zmax"))
 """Face names of ``walls.velocity_<face>``: FACE_NAMES[axis][0 lower, 1 upper]."""
@@ -49,12 +66,14 @@ class Walls:
 
     ``kinds[axis][side]`` (side 0 lower, 1 upper) is one of :data:`KINDS`;
     ``velocity[axis, side]`` is that wall's velocity (dim,), tangential;
-    ``clearance`` the closest a shift may bring a particle to a wall (a length).
+    ``clearance`` the closest a shift may bring a particle to a wall (a length);
+    ``no_slip_in`` which operators see the no-slip ghost velocity (module docstring).
     """
 
     kinds: tuple[tuple[str, str], ...]
     velocity: np.ndarray
     clearance: float = 0.0
+    no_slip_in: str = NO_SLIP_EVERYWHERE
 
     @classmethod
     def periodic(cls, box: Box) -> "Walls":
@@ -75,7 +94,8 @@ class Walls:
                     velocity[axis, side] = given
         kinds = tuple((wall_kind(case.sections, a, 0), wall_kind(case.sections, a, 1))
                       for a in range(dim))
-        return cls(kinds, velocity, settings.clearance * case.particles.spacing)
+        return cls(kinds, velocity, settings.clearance * case.particles.spacing,
+                   settings.no_slip_in)
 
     def is_wall(self, axis: int, side: int) -> bool:
         return self.kinds[axis][side] in (NOSLIP, FREESLIP)

@@ -1,8 +1,9 @@
 """Dam break against Martin & Moyce (1952): runs runs/dam_break.toml at a/25 and a/50
-(the implicit viscous step it ships with) and at a/25 with the paper's explicit one, and
-prints the README's table; the figure of the a/50 run goes to docs/figures/dam_break.png.
+(the implicit viscous step it ships with), at a/25 with the paper's explicit one, and
+with no-slip walls (walls.no_slip_in "all" and "viscous"), and prints the README's table;
+the figure of the a/50 run goes to docs/figures/dam_break.png.
 
-    .venv/bin/python runs/dam_break_study.py [--ranks N] [--out DIR]   # about 12 min on 1 rank
+    .venv/bin/python runs/dam_break_study.py [--ranks N] [--out DIR]   # about 20 min on 1 rank
 
 Each run is ``mpirun -n N python -m mpisph runs/dam_break.toml -o DIR/dam_break/<label>
 --set ...`` (``two_phase_study.run``);
@@ -28,10 +29,17 @@ _CASE = load_case(os.path.join(HERE, "dam_break.toml"))
 GRAVITY = float(np.linalg.norm(_CASE.forces.acceleration))
 LOWER = float(_CASE.domain.lower[0])   # the back wall
 
+NO_SLIP = ['walls.lower=["noslip", "noslip"]', 'walls.upper=["noslip", "noslip"]']
 VARIANTS = [
     ("a/25", []),
     ("a/50", ["particles.spacing=0.02"]),
     ("a/25, explicit viscous step (the paper's)", ['viscosity.scheme="explicit"']),
+    # no-slip walls: with the no-slip ghost velocity in every operator the run blows up
+    # (its failure is printed); with it in the viscous term only it runs (walls.py)
+    ("a/25, no-slip walls", NO_SLIP),
+    ("a/25, no-slip walls, viscous-only no-slip", NO_SLIP + ['walls.no_slip_in="viscous"']),
+    ("a/50, no-slip walls, viscous-only no-slip",
+     NO_SLIP + ['walls.no_slip_in="viscous"', "particles.spacing=0.02"]),
 ]
 FIGURE_OF = "a/50"
 

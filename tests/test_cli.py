@@ -134,7 +134,13 @@ def test_check_takes_the_lid_into_the_cfl_limit(tmp_path):
     assert result.returncode == 0, result.stderr
     assert "ymax noslip moving at (1, 0)" in result.stdout
     assert "(fastest particle 0, fastest wall 1): CFL 0.005," in result.stdout
+    assert "no-slip in the viscous term only" not in result.stdout
     assert not (tmp_path / "c").exists()
+    # where the walls' no-slip acts is said when it is not everywhere
+    viscous = mpisph(cavity, "--check", "-o", str(tmp_path / "c"),
+                     "--set", 'walls.no_slip_in="viscous"')
+    assert viscous.returncode == 0, viscous.stderr
+    assert "moving at (1, 0) (no-slip in the viscous term only)" in viscous.stdout
 
 
 def test_check_refuses_an_output_directory_a_run_would_refuse(tmp_path):

@@ -179,13 +179,20 @@ def test_front_errors_against_a_reference():
     assert out["front_error_max"] == pytest.approx(0.5 / math.sqrt(2.0), rel=1e-12)
 
 
-def test_dam_break_front_runs_as_martin_and_moyce_measured(comm, mpi_tmp_path):
+@pytest.mark.parametrize("walls", ["freeslip", "noslip"])
+def test_dam_break_front_runs_as_martin_and_moyce_measured(comm, mpi_tmp_path, walls):
     """runs/dam_break.toml at a/10 to t = 1.5 (T = 2.1): water and air at 1000 : 1 keep
     their volumes and the front is within 25% of Martin & Moyce's at
-    each of their times up to T = 2 (measured 10 / 16 / 18%, ahead of the experiment;
-    a/25 and a/50 in the README)."""
+    each of their times up to T = 2 (measured 10 / 16 / 18% with free-slip walls and
+    9 / 16 / 23% with no-slip ones and walls.no_slip_in = "viscous", ahead of the
+    experiment; a/25 and a/50 in the README).  With no_slip_in = "all" (the no-slip
+    ghost velocity in div v* and the Taylor correction too) the no-slip front ran 82%
+    ahead at T = 2, and at a/20 and a/25 the run blew up."""
+    kinds = f'["{walls}", "{walls}"]'
     summary = run(comm, mpi_tmp_path, "dam_break.toml",
-                  ["particles.spacing=0.1", "time.end=1.5", "output.every=0"])
+                  ["particles.spacing=0.1", "time.end=1.5", "output.every=0",
+                   f"walls.lower={kinds}", f"walls.upper={kinds}",
+                   'walls.no_slip_in="viscous"'])
     m = summary["metrics"]
     assert m["max_volume_deviation"] < 1e-10
     assert m["column_width"] == pytest.approx(1.0, abs=1e-12)

@@ -48,9 +48,10 @@ def wall_cloud(comm, kinds, n):
     halo = decomposition.build_halo(owned["x"])
     rows = global_rows(comm, len(owned))
     return dict(
-        box=box, walls=walls, dx=dx, n_owned=len(owned),
+        box=box, walls=walls, dx=dx, n_owned=len(owned), halo=halo,
         x=np.concatenate((owned["x"], halo.exchange_positions(owned["x"]))),
         v=np.concatenate((owned["v"], halo.exchange_velocity(owned["v"]))),
+        v_reflected=np.concatenate((owned["v"], halo.exchange_reflected_velocity(owned["v"]))),
         ids=np.concatenate((owned["id"], halo.exchange(owned["id"]))),
         rows=np.concatenate((rows, halo.exchange(rows))),
         all_x=np.concatenate(comm.allgather(owned["x"])),
@@ -107,6 +108,11 @@ def test_ghosts_mirror_positions_velocities_and_rows(comm, kinds, n):
         p = partner[k]
         want = expected_copy(c, c["all_x"][p], c["all_v"][p], c["x"][k])
         np.testing.assert_allclose(c["v"][k], want, rtol=0, atol=1e-14)
+        # the divergence's rule on either kind: each mirrored axis's component reversed
+        mirrored = ~np.asarray(c["box"].periodic) & ((c["x"][k] < 0) | (c["x"][k] > 1))
+        np.testing.assert_allclose(c["v_reflected"][k],
+                                   np.where(mirrored, -1.0, 1.0) * c["all_v"][p],
+                                   rtol=0, atol=1e-14)
         assert c["rows"][k] == c["all_rows"][p]
         outside = np.sum((c["x"][k] < 0) | (c["x"][k] > 1))
         ghosts += outside > 0
@@ -152,6 +158,67 @@ def test_neumann_ghosts_keep_rows_summing_to_zero(comm):
     assert indices.max() < 144
     sums = np.add.reduceat(values, indptr[:-1]) if len(values) else np.zeros(0)
     np.testing.assert_allclose(sums, 0.0, atol=1e-10 * np.abs(values).max())
+
+
+def _field_and_derivatives(x):
+    """u = (sin 2 pi x cos pi y, sin pi y): even in y about y = 0 and 1 in its first
+    component, odd in its second, so its reflection across either wall is itself."""
+    return np.column_stack((np.sin(2 * np.pi * x[:, 0]) * np.cos(np.pi * x[:, 1]),
+                            np.sin(np.pi * x[:, 1])))
+
+
+def _div_and_grad(comm, x_all, n_owned, v_all, dx):
+    """Gathered over the ranks, sorted by lattice cell: cells, div v, grad v."""
+    pairs = find_pairs(x_all, n_owned, SUPPORT * dx)
+    g = ops.PairGeometry.from_pairs(pairs, x_all, dx)
+    volume = np.full(len(x_all), dx ** 2)
+    cells = np.floor(x_all[:n_owned] / dx).astype(np.int64)
+    div = ops.divergence(g, volume, v_all)
+    grad = ops.gradient(g, volume, v_all).reshape(n_owned, -1)
+    cells, div, grad = (np.concatenate(comm.allgather(a)) for a in (cells, div, grad))
+    order = np.lexsort(cells.T[::-1])
+    return cells[order], div[order], grad[order]
+
+
+@pytest.mark.mpi3
+def test_reflected_ghosts_give_the_divergence_and_gradient_of_the_reflected_field(comm):
+    """div v (12) and grad v (17) next to no-slip walls y = 0, 1 (periodic in x), with
+    the ghosts' velocity reflected (the rule div v* and the Taylor correction use), are
+    those of the same lattice and field continued periodically across y = 0 and 2: to
+    round-off, on every row.  The no-slip ghost (2 u_wall - u, the viscous term's)
+    reverses u_x there and is not: its wall rows' divergence is off by more than the
+    interior's own error (checked, so that the test can fail)."""
+    n = 16
+    c = wall_cloud(comm, [(PERIODIC, PERIODIC), (NOSLIP, NOSLIP)], n)
+    dx, k = c["dx"], c["n_owned"]
+    u = _field_and_derivatives(c["x"][:k])
+    reflected = np.concatenate((u, c["halo"].exchange_reflected_velocity(u)))
+    cells, div, grad = _div_and_grad(comm, c["x"], k, reflected, dx)
+
+    # the periodic continuation: y in [0, 2), the field itself (its own reflection)
+    box = Box(np.zeros(2), np.array([1.0, 2.0]), (True, True))
+    x, ids = lattice_chunk(comm, box, dx)
+    decomposition = Decomposition(comm, box, SUPPORT * dx, min_width=dx)
+    decomposition.partition(x)
+    owned = decomposition.migrate(ParticleSet({"x": x, "id": ids}))["x"]
+    halo = decomposition.build_halo(owned)
+    x_all = np.concatenate((owned, halo.exchange_positions(owned)))
+    v = _field_and_derivatives(owned)
+    cells_p, div_p, grad_p = _div_and_grad(comm, x_all, len(owned),
+                                           np.concatenate((v, halo.exchange(v))), dx)
+    lower = cells_p[:, 1] < n
+    np.testing.assert_array_equal(cells, cells_p[lower])
+    scale = 2 * np.pi
+    np.testing.assert_allclose(div, div_p[lower], rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(grad, grad_p[lower], rtol=0, atol=1e-12 * scale)
+
+    no_slip = np.concatenate((u, c["halo"].exchange_velocity(u)))
+    _, div_no_slip, _ = _div_and_grad(comm, c["x"], k, no_slip, dx)
+    centre = (cells[:, 1] + 0.5) * dx
+    exact = (2 * np.pi * np.cos(2 * np.pi * (cells[:, 0] + 0.5) * dx) + np.pi) * np.cos(np.pi * centre)
+    wall_rows = (centre < 2 * dx) | (centre > 1 - 2 * dx)
+    interior_error = np.max(np.abs(div - exact)[~wall_rows])
+    assert np.max(np.abs(div_no_slip - exact)[wall_rows]) > 3 * interior_error
 
 
 def test_shift_is_clipped_inside_the_walls():
@@ -220,17 +287,20 @@ def test_poiseuille_steady_profile_stays_within_the_ceiling(comm, mpi_tmp_path):
 
 
 @pytest.mark.serial
-@pytest.mark.parametrize("viscous_scheme", ["explicit", "implicit"])
-def test_walls_give_the_same_run_on_1_2_and_3_ranks(tmp_path, viscous_scheme):
+@pytest.mark.parametrize("viscous_scheme,no_slip_in", [("explicit", "all"), ("implicit", "all"),
+                                                       ("implicit", "viscous")])
+def test_walls_give_the_same_run_on_1_2_and_3_ranks(tmp_path, viscous_scheme, no_slip_in):
     """A lid-driven box (no-slip, moving lid and free-slip walls, corners) for 10 steps:
     final x, v, p by id agree to 1e-8 absolute + 1e-12 relative on 1, 2 and 3 ranks;
     with the implicit viscous step too (its solve at rtol 1e-12: its matrix and the
-    wall rule in it are split over the ranks)."""
+    wall rule in it are split over the ranks), and with the no-slip ghost velocity in
+    the viscous term only (the reflected ghosts of div v* and the Taylor correction)."""
     from mpisph.io import read_snapshot
     env = dict(os.environ, **MPI_ENV)
     overrides = ["particles.spacing=0.05", "time.end=0.05", "time.dt=0.005",
                  "time.steady_tolerance=1e-12", "output.every=0", "walls.lower=[\"freeslip\", \"noslip\"]",
-                 f"viscosity.scheme={viscous_scheme}", "viscosity.rtol=1e-12"]
+                 f"viscosity.scheme={viscous_scheme}", "viscosity.rtol=1e-12",
+                 f'walls.no_slip_in="{no_slip_in}"']
     results = {}
     for n in (1, 2, 3):
         out = tmp_path / f"run{n}"
@@ -253,16 +323,22 @@ def test_walls_give_the_same_run_on_1_2_and_3_ranks(tmp_path, viscous_scheme):
 
 
 @pytest.mark.serial
-def test_cavity_stops_at_the_steady_state(comm, mpi_tmp_path):
+@pytest.mark.parametrize("no_slip_in", ["all", "viscous"])
+def test_cavity_stops_at_the_steady_state(comm, mpi_tmp_path, no_slip_in):
     """A coarse cavity (dx = 1/20) stops once the kinetic energy changes by less than
     1e-2 per unit time over a window of 1, long before time.end.  Its centreline
     deviations from Ghia et al. are at the mercy of round-off: over seven runs that
     differ only in the solver's round-off (rtol 1e-8/1e-10/1e-12, BoomerAMG set up on
     A or on the 1.8 h / 2.1 h pairs) it stopped at t = 4.0-5.8, with max deviations
     0.024-0.042 (u and v) and RMS deviations 0.013-0.026 (the later the stop, the
-    smaller).  The bounds sit above that spread."""
+    smaller).  The bounds sit above that spread.  With walls.no_slip_in = "viscous"
+    (the no-slip ghost velocity in the viscous term only) the same bounds hold: measured
+    max 0.019 / 0.024 and RMS 0.012 / 0.015 (u / v), the default 0.023 / 0.017 and
+    0.014 / 0.011 on the same code (at dx = 1/50 "viscous" is 2.5-3 times closer: README,
+    Walls)."""
     case = load_case(os.path.join(REPO, "runs", "lid_driven_cavity.toml"),
-                     ["particles.spacing=0.05", "time.steady_tolerance=1e-2", "output.every=0"])
+                     ["particles.spacing=0.05", "time.steady_tolerance=1e-2", "output.every=0",
+                      f'walls.no_slip_in="{no_slip_in}"'])
     with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
         summary = sim.run()
     m = summary["metrics"]
