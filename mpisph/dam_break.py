@@ -38,16 +38,26 @@ def scaled(time, front, width: float, gravity: float,
 
 
 def front_errors(history: np.ndarray, reference: np.ndarray, width: float, gravity: float,
-                 lower: float = 0.0) -> dict[str, float]:
+                 lower: float = 0.0, upper: float = math.inf,
+                 spacing: float = 0.0) -> dict[str, float]:
     """The front against ``reference`` rows (T, Z) at the reference times the run covers
     (the front interpolated linearly in time between steps): Z at each as
     ``front_Z_T<T>`` with its relative error ``front_error_T<T>``, and the largest
-    error, ``front_error_max``.  ``lower``: the back wall's first coordinate."""
+    error, ``front_error_max``.  ``lower``: the back wall's first coordinate; ``upper``:
+    the far wall's.  A reference time is left out once the run's front has reached the
+    far wall (within ``spacing``) or where the experiment's front lies beyond it: the
+    tank ends there, the experiment's plane did not."""
     T, Z = scaled(history[:, 0], history[:, 1], width, gravity, lower)
+    reached = np.nonzero(history[:, 1] >= upper - spacing)[0]
+    T_end = T[-1]
+    if len(reached):   # the time it got there, interpolated between the steps
+        k = reached[0]
+        T_end = T[k] if k == 0 else float(np.interp(
+            upper - spacing, history[k - 1:k + 1, 1], T[k - 1:k + 1]))
     out: dict[str, float] = {}
     worst = 0.0
     for t_ref, z_ref in np.asarray(reference, dtype=np.float64).reshape(-1, 2):
-        if not T[0] <= t_ref <= T[-1]:
+        if not T[0] <= t_ref <= T_end or lower + z_ref * width >= upper:
             continue
         z = float(np.interp(t_ref, T, Z))
         label = f"{t_ref:g}".replace(".", "_")

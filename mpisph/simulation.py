@@ -1061,7 +1061,8 @@ def _dam_break_metrics(sim: "Simulation") -> dict:
         if not {"T", "Z"} <= set(columns):
             raise CaseError(f"{path}: analytic.reference of a dam break needs columns T and Z")
         reference = np.column_stack((columns["T"], columns["Z"]))
-        out.update(dam_break.front_errors(history, reference, width, gravity, lower))
+        out.update(dam_break.front_errors(history, reference, width, gravity, lower,
+                                          float(sim.box.upper[0]), case.particles.spacing))
     return out
 
 

@@ -177,17 +177,27 @@ def test_front_errors_against_a_reference():
     assert out["front_error_T1_41421"] == pytest.approx(0.2 / 1.8, rel=1e-12)
     assert "front_Z_T9" not in out                                  # after the run's end
     assert out["front_error_max"] == pytest.approx(0.5 / math.sqrt(2.0), rel=1e-12)
+    # a far wall at x = 3: the front reaches it (within the spacing 0.1) at t = 1.4,
+    # T = 1.98; the experiment's Z = 1.8 at T = sqrt(2) is still inside the tank (2.3)
+    walled = dam_break.front_errors(history, reference, 1.0, 1.0, lower=0.5, upper=3.0,
+                                    spacing=0.1)
+    assert set(walled) == {"front_Z_T0_5", "front_error_T0_5", "front_Z_T1_41421",
+                           "front_error_T1_41421", "front_error_max"}
+    late = np.array([[1.9, 2.0], [2.1, 2.0], [1.0, 2.6]])        # after it; beyond the wall
+    assert dam_break.front_errors(history, late, 1.0, 1.0, lower=0.5, upper=3.0,
+                                  spacing=0.1).keys() == {"front_Z_T1_9", "front_error_T1_9",
+                                                          "front_error_max"}
 
 
 @pytest.mark.parametrize("walls", ["freeslip", "noslip"])
 def test_dam_break_front_runs_as_martin_and_moyce_measured(comm, mpi_tmp_path, walls):
     """runs/dam_break.toml at a/10 to t = 1.5 (T = 2.1): water and air at 1000 : 1 keep
     their volumes and the front is within 25% of Martin & Moyce's at
-    each of their times up to T = 2 (measured 10 / 16 / 18% with free-slip walls and
-    9 / 16 / 23% with no-slip ones and walls.no_slip_in = "viscous", ahead of the
+    each of their times up to T = 2 (measured 10 / 14 / 14% with free-slip walls and
+    8 / 12 / 16% with no-slip ones and walls.no_slip_in = "viscous", ahead of the
     experiment; a/25 and a/50 in the README).  With no_slip_in = "all" (the no-slip
-    ghost velocity in div v* and the Taylor correction too) the no-slip front ran 82%
-    ahead at T = 2, and at a/20 and a/25 the run blew up."""
+    ghost velocity in div v* and the Taylor correction too) the no-slip front runs 31%
+    ahead at T = 2 (82% with the case's earlier shifting.coefficient = 0.04)."""
     kinds = f'["{walls}", "{walls}"]'
     summary = run(comm, mpi_tmp_path, "dam_break.toml",
                   ["particles.spacing=0.1", "time.end=1.5", "output.every=0",
