@@ -3,7 +3,7 @@
 with no-slip walls (walls.no_slip_in "all" and "viscous"), and prints the README's table;
 the figure of the a/50 run goes to docs/figures/dam_break.png.
 
-    .venv/bin/python runs/dam_break_study.py [--ranks N] [--out DIR]   # about 20 min on 1 rank
+    .venv/bin/python runs/dam_break_study.py [--ranks N] [--out DIR]   # about 25 min on 1 rank
 
 Each run is ``mpirun -n N python -m mpisph runs/dam_break.toml -o DIR/dam_break/<label>
 --set ...`` (``two_phase_study.run``);
@@ -34,8 +34,8 @@ VARIANTS = [
     ("a/25", []),
     ("a/50", ["particles.spacing=0.02"]),
     ("a/25, explicit viscous step (the paper's)", ['viscosity.scheme="explicit"']),
-    # no-slip walls: with the no-slip ghost velocity in every operator the run blows up
-    # (its failure is printed); with it in the viscous term only it runs (walls.py)
+    # no-slip walls, with the no-slip ghost velocity in every operator and in the viscous
+    # term only (walls.py): neither runs to the end, each failure is printed (README)
     ("a/25, no-slip walls", NO_SLIP),
     ("a/25, no-slip walls, viscous-only no-slip", NO_SLIP + ['walls.no_slip_in="viscous"']),
     ("a/50, no-slip walls, viscous-only no-slip",
