@@ -187,28 +187,22 @@ class Halo:
             return self._send([x[self.send_index] * self.send_sign + self.send_shift])[0]
         return self._send([x[self.send_index] + self.send_shift])[0]
 
-    def exchange_velocity(self, v_owned: np.ndarray) -> np.ndarray:
-        """Halo velocities ``(n, dim)``: wall ghosts get the no-slip/free-slip rule.
+    def exchange_velocity(self, v_owned: np.ndarray, reflected: bool = False) -> np.ndarray:
+        """Halo velocities ``(n, dim)``: wall ghosts get the no-slip/free-slip rule, or
+        with ``reflected`` their partner's velocity reflected (normal component
+        reversed, tangential kept) whatever the wall's kind, what div v* (12) and the
+        Taylor correction (17) see with walls.no_slip_in = "viscous".
 
         Collective.  Periodic and inter-rank copies are plain copies; a ghost's
-        velocity is ``v * velocity_sign + velocity_offset`` (walls.py).
+        velocity is ``v * velocity_sign + velocity_offset`` (walls.py), reflected
+        ``v * send_sign`` (the position's sign: -1 on each axis mirrored across).
         """
         v = np.asarray(v_owned, dtype=np.float64)
-        if self.mirrored:
-            return self._send([v[self.send_index] * self.velocity_sign + self.velocity_offset])[0]
-        return self._send([v[self.send_index]])[0]
-
-    def exchange_reflected_velocity(self, v_owned: np.ndarray) -> np.ndarray:
-        """Halo velocities ``(n, dim)`` with a wall ghost's the reflection of its
-        partner's (normal component reversed, tangential kept) whatever the wall's kind:
-        what div v* (12) and the Taylor correction (17) see with walls.no_slip_in =
-        "viscous" (walls.py).
-        Collective; periodic and inter-rank copies are plain copies.
-        """
-        v = np.asarray(v_owned, dtype=np.float64)
-        if self.mirrored:   # a ghost's position sign is -1 on each axis it is mirrored across
+        if not self.mirrored:
+            return self._send([v[self.send_index]])[0]
+        if reflected:
             return self._send([v[self.send_index] * self.send_sign])[0]
-        return self._send([v[self.send_index]])[0]
+        return self._send([v[self.send_index] * self.velocity_sign + self.velocity_offset])[0]
 
     def velocity_rule(self) -> tuple[np.ndarray, np.ndarray]:
         """(sign, offset), each ``(n, dim)``: a halo copy's velocity is its owner's times

@@ -21,7 +21,7 @@ from .ppe import PC_SUPPORT, PressureSolver, assemble_system
 from .scratch import Scratch
 from .timing import Timers
 from .viscous import system_rows
-from .walls import NO_SLIP_EVERYWHERE, clip_shift
+from .walls import NO_SLIP_VISCOUS, clip_shift
 
 
 class Neighbourhood:
@@ -93,23 +93,21 @@ class Neighbourhood:
         with self.timers.phase("halo_exchange"):
             return np.concatenate((owned, self.halo.exchange(owned)))
 
-    def with_halo_velocity(self, v_owned: np.ndarray) -> np.ndarray:
+    def with_halo_velocity(self, v_owned: np.ndarray, reflected: bool = False) -> np.ndarray:
         """Owned velocities followed by the halo's: wall ghosts get 2 u_wall - v (no-slip)
-        or the mirrored normal component (free-slip), METHOD.md §5 (collective)."""
+        or the mirrored normal component (free-slip), METHOD.md §5, or with
+        ``reflected`` the mirrored normal component on either kind (collective)."""
         with self.timers.phase("halo_exchange"):
-            return np.concatenate((v_owned, self.halo.exchange_velocity(v_owned)))
+            return np.concatenate((v_owned, self.halo.exchange_velocity(v_owned, reflected)))
 
     def with_halo_kinematic_velocity(self, v_owned: np.ndarray) -> np.ndarray:
         """Owned velocities followed by the halo's as the divergence (12) and the Taylor
         correction (17) see them: the wall rule of ``with_halo_velocity``, or with
         ``walls.no_slip_in = "viscous"`` a wall ghost's velocity reflected from its
-        partner's on either wall kind (``Halo.exchange_reflected_velocity``; walls.py).
-        Collective."""
+        partner's on either wall kind (walls.py).  Collective."""
         walls = self.decomposition.walls
-        if walls is None or walls.no_slip_in == NO_SLIP_EVERYWHERE:
-            return self.with_halo_velocity(v_owned)
-        with self.timers.phase("halo_exchange"):
-            return np.concatenate((v_owned, self.halo.exchange_reflected_velocity(v_owned)))
+        return self.with_halo_velocity(
+            v_owned, reflected=walls is not None and walls.no_slip_in == NO_SLIP_VISCOUS)
 
     def velocity_rule(self, n_owned: int) -> tuple[np.ndarray, np.ndarray]:
         """(sign, offset) on owned + halo rows: a copy's velocity is its owner's times

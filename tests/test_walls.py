@@ -51,7 +51,7 @@ def wall_cloud(comm, kinds, n):
         box=box, walls=walls, dx=dx, n_owned=len(owned), halo=halo,
         x=np.concatenate((owned["x"], halo.exchange_positions(owned["x"]))),
         v=np.concatenate((owned["v"], halo.exchange_velocity(owned["v"]))),
-        v_reflected=np.concatenate((owned["v"], halo.exchange_reflected_velocity(owned["v"]))),
+        v_reflected=np.concatenate((owned["v"], halo.exchange_velocity(owned["v"], reflected=True))),
         ids=np.concatenate((owned["id"], halo.exchange(owned["id"]))),
         rows=np.concatenate((rows, halo.exchange(rows))),
         all_x=np.concatenate(comm.allgather(owned["x"])),
@@ -160,7 +160,7 @@ def test_neumann_ghosts_keep_rows_summing_to_zero(comm):
     np.testing.assert_allclose(sums, 0.0, atol=1e-10 * np.abs(values).max())
 
 
-def _field_and_derivatives(x):
+def _self_reflecting_field(x):
     """u = (sin 2 pi x cos pi y, sin pi y): even in y about y = 0 and 1 in its first
     component, odd in its second, so its reflection across either wall is itself."""
     return np.column_stack((np.sin(2 * np.pi * x[:, 0]) * np.cos(np.pi * x[:, 1]),
@@ -191,8 +191,8 @@ def test_reflected_ghosts_give_the_divergence_and_gradient_of_the_reflected_fiel
     n = 16
     c = wall_cloud(comm, [(PERIODIC, PERIODIC), (NOSLIP, NOSLIP)], n)
     dx, k = c["dx"], c["n_owned"]
-    u = _field_and_derivatives(c["x"][:k])
-    reflected = np.concatenate((u, c["halo"].exchange_reflected_velocity(u)))
+    u = _self_reflecting_field(c["x"][:k])
+    reflected = np.concatenate((u, c["halo"].exchange_velocity(u, reflected=True)))
     cells, div, grad = _div_and_grad(comm, c["x"], k, reflected, dx)
 
     # the periodic continuation: y in [0, 2), the field itself (its own reflection)
@@ -203,7 +203,7 @@ def test_reflected_ghosts_give_the_divergence_and_gradient_of_the_reflected_fiel
     owned = decomposition.migrate(ParticleSet({"x": x, "id": ids}))["x"]
     halo = decomposition.build_halo(owned)
     x_all = np.concatenate((owned, halo.exchange_positions(owned)))
-    v = _field_and_derivatives(owned)
+    v = _self_reflecting_field(owned)
     cells_p, div_p, grad_p = _div_and_grad(comm, x_all, len(owned),
                                            np.concatenate((v, halo.exchange(v))), dx)
     lower = cells_p[:, 1] < n
