@@ -238,16 +238,24 @@ def test_a_signal_on_one_rank_stops_every_rank_at_the_same_step(comm, mpi_tmp_pa
 
 @pytest.mark.mpi3
 def test_wall_limit_stops_before_the_limit_with_a_checkpoint(comm, mpi_tmp_path):
-    """With checkpoint.wall_minutes = 0.005 (0.3 s) checkpoints are written on the way."""
+    """With checkpoint.wall_minutes = 0.005 (0.3 s) checkpoints are written on the way.
+
+    The limit is 5 s, not less: the margin is 3 longest steps until a checkpoint has been
+    written, and the first step (the compiled kernels' load, the first AMG set-up) takes
+    about 1 s on 3 ranks sharing 2 busy cores, so a 2 s limit stopped after step 1 and
+    overran by its write.  A one-step run first loads the kernels, so the test does not
+    depend on which tests ran before it in the process."""
+    _run_in_process(comm, os.path.join(mpi_tmp_path, "warm-up"),
+                    load_case(TAYLOR_GREEN, ["particles.spacing=0.1", "time.max_steps=1"]))
     case = load_case(TAYLOR_GREEN, ["particles.spacing=0.1", "time.end=1000",
-                                    'run.wall_limit="00:00:02"', "checkpoint.wall_minutes=0.005",
+                                    'run.wall_limit="00:00:05"', "checkpoint.wall_minutes=0.005",
                                     "checkpoint.keep=1000"])
     result, sim = _run_in_process(comm, mpi_tmp_path, case)
     assert isinstance(result, checkpoint.Stopped)
-    assert result.reason == "run.wall_limit = 00:00:02" and result.step >= 1
+    assert result.reason == "run.wall_limit = 00:00:05" and result.step >= 1
     assert os.path.exists(result.checkpoint)
     # stopped early enough: the margin (2 longest steps + a write) held
-    assert sim.checkpoints.wall_seconds() < 2.0
+    assert sim.checkpoints.wall_seconds() < 5.0
     written = checkpoint.list_checkpoints(mpi_tmp_path)
     assert len(written) >= 2 and written[-1] == (result.step, result.checkpoint)
 
