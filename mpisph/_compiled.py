@@ -1459,6 +1459,38 @@ def taylor_corrected(values, gradient, displacement, first=0):
     return out
 
 
+@njit(cache=True)
+def neighbour_range(x, row_start, j, cutoff, f):
+    """The least and the greatest of each column of ``f`` (owned + halo, (n_total, k))
+    over each owned particle and the particles of its row closer than ``cutoff``
+    (``_inside``'s test): ``(low, high)``, each (n_owned, k)."""
+    n_owned = len(row_start) - 1
+    dim = x.shape[1]
+    k = f.shape[1]
+    below, above = _support_edges(cutoff)
+    low = np.empty((n_owned, k))
+    high = np.empty((n_owned, k))
+    for i in range(n_owned):
+        for c in range(k):
+            low[i, c] = f[i, c]
+            high[i, c] = f[i, c]
+        for p in range(row_start[i], row_start[i + 1]):
+            q = j[p]
+            r2 = 0.0
+            for b in range(dim):
+                d = x[i, b] - x[q, b]
+                r2 += d * d
+            if not _inside(r2, np.sqrt(r2), cutoff, below, above):
+                continue
+            for c in range(k):
+                value = f[q, c]
+                if value < low[i, c]:
+                    low[i, c] = value
+                if value > high[i, c]:
+                    high[i, c] = value
+    return low, high
+
+
 # -- the phase-area diagnostic (interface.colour_areas) ------------------------------
 
 @njit(cache=True, inline="always")

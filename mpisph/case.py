@@ -488,6 +488,12 @@ SCHEMA: dict[str, Section] = {
                                     "particle spacings (not in the paper: Xu's 1/r^2 weight "
                                     "throws a particle of a close pair far, README); 0: no limit",
                                     default=0.2, range=NON_NEGATIVE),
+            "bounded_correction": Key("bool", "keep the Taylor-corrected velocity (17) within "
+                                      "the range of the velocities of the particle and its "
+                                      "neighbours inside 3h, component by component (a "
+                                      "slope limiter, not in the paper: without it the toe "
+                                      "of a dam break on no-slip walls runs away, README)",
+                                      default=False),
         }),
     "solver": Section(
         "The pressure Poisson solve (PETSc KSP).",

@@ -190,6 +190,7 @@ def warm_up_kernels(dim: int, implicit_viscosity: bool = False) -> None:
         jacobian = shifting.xu_sums(pairs, x, h, ones, np.column_stack(columns))[1]
     shifting.taylor_correct(v, jacobian, v, column=0)
     shifting.taylor_correct(ones, jacobian, v, column=dim)
+    shifting.neighbour_range(pairs, x, h, v)
     ops.largest_displacement(x, x)
     shifting.xu_displacement(g, 0.1, 1.0, 1.0)
 
@@ -389,25 +390,30 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
         one_pass = rule.kind == shifting.XU and not gradient_correction
         with_phi = one_pass and interface is not None and interface.correction
         dim = x_new.shape[1]
-        if one_pass:
-            x_all = nb.positions(x_new)
-        else:
-            g = nb.geometry(x_new, in_scratch=True)   # the x* one is gone (del above)
+        x_all = nb.positions(x_new)
+        if not one_pass:
+            with timers.phase("operators"):   # in scratch: the x* geometry is gone (del above)
+                g = ops.pair_geometry(nb.pairs, x_all, nb.h, nb.scratch)
         with timers.phase("shifting"):
             volume = nb.constants["mass"] / nb.constants["rho"]
             max_speed = global_max_norm(nb.comm, v_new)
             # on owned + halo: columns 0..dim-1 v, dim p (its ghosts' offset added),
             # dim + 1 phi
             p_all = nb.with_halo(p_new) + nb.ghost_pressure_offset(x_new, body_force)
-            columns = [nb.with_halo_kinematic_velocity(v_new), p_all]
+            v_all = nb.with_halo_kinematic_velocity(v_new)
+            columns = [v_all, p_all]
             if with_phi:
                 columns.append(nb.with_halo(state["phi"]))
             fields = np.column_stack(columns)
+            # the range the corrected velocity is kept in (shifting.bounded; not in the paper)
+            v_range = (shifting.neighbour_range(nb.pairs, x_all, nb.h, v_all)
+                       if rule.bounded else None)
             if one_pass:
                 x_sum, jacobian = shifting.xu_sums(nb.pairs, x_all, nb.h, volume, fields)
                 del x_all
                 delta = shifting.xu_scaled(rule.coefficient, max_speed, dt, x_sum)
             else:
+                del x_all
                 delta = shifting.displacement(rule, g, volume, max_speed, dt)
                 gc = ops.corrected_gradients(g, volume) if gradient_correction else g
                 jacobian = ops.gradient(gc, volume, fields)
@@ -415,6 +421,8 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
             if wall_limits is not None:
                 delta = clip_shift(x_new, delta, *wall_limits)
             v_new = shifting.taylor_correct(v_new, jacobian, delta, column=0)
+            if v_range is not None:
+                v_new = shifting.bounded(v_new, *v_range)
             p_new = shifting.taylor_correct(p_new, jacobian, delta, column=dim)
             x_new = x_new + delta
             max_shift = global_max_norm(nb.comm, delta)

@@ -100,12 +100,14 @@ class ShiftRule:
     kind "xu": Xu et al. (2009), eqs. (15)-(16), coefficient C (alpha = v_max dt);
     kind "fickian": Lind et al. (2012), coefficient A (D = A h^2).  ``limit``: the
     largest displacement of one particle in one step (a length; None: no limit), see
-    ``limited``.
+    ``limited``.  ``bounded``: the Taylor-corrected velocity is kept within the range of
+    its neighbourhood's (``neighbour_range``, ``bounded``).
     """
 
     kind: str
     coefficient: float
     limit: float | None = None
+    bounded: bool = False
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -142,6 +144,28 @@ def limited(delta: np.ndarray, limit: float | None) -> np.ndarray:
     delta = delta.copy()
     delta[over] *= (limit / length[over])[:, None]
     return delta
+
+
+def neighbour_range(pairs, x: np.ndarray, h: float,
+                    f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high), each (n_owned, k): the least and the greatest of each column of
+    ``f`` (owned + halo, (n_total, k)) over each owned particle and its neighbours
+    inside the support 3h, from the search ``pairs`` at ``x`` (compiled, one pass)."""
+    return _compiled.neighbour_range(_f64(x), pairs.row_start, pairs.j, support_cutoff(h),
+                                     _f64(f.reshape(len(f), -1)))
+
+
+def bounded(values: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Taylor-corrected ``values`` (n, k) clipped, column by column, to [low, high]: the
+    range of the field over the particle and its neighbours (``neighbour_range``).
+    Not in the paper: a slope limiter on (17), as finite-volume schemes bound a
+    reconstruction (Barth & Jespersen 1989) so that it makes no new extremum.  Where a
+    particle is the fastest of its neighbourhood and the SPH gradient is one-sided (the
+    toe of a dam-break surge on a no-slip floor: still air ahead, a wall's ghosts
+    below) (17) extrapolates it to a speed no neighbour has, every step it is shifted;
+    measured, that runaway ends the no-slip dam break (README).  Inside a smooth field
+    the correction lies within the range and the values keep their bits."""
+    return np.minimum(np.maximum(values, low), high)
 
 
 def taylor_correct(values: np.ndarray, gradient: np.ndarray, displacement: np.ndarray,

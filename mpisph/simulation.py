@@ -408,16 +408,17 @@ class Simulation:
                       f"distribution or the time step may be degrading", file=sys.stderr, flush=True)
 
     def shift_rule(self) -> ShiftRule | None:
-        """The case's shift (kind, coefficient, the longest displacement), None without
-        shifting."""
+        """The case's shift (kind, coefficient, the longest displacement, whether the
+        corrected velocity is bounded), None without shifting."""
         shifting = self.case.shifting
         if not shifting.enabled:
             return None
         limit = (shifting.max_displacement * self.case.particles.spacing
                  if shifting.max_displacement > 0 else None)
         if shifting.kind == FICKIAN:
-            return ShiftRule(FICKIAN, shifting.fickian_coefficient, limit)
-        return ShiftRule(XU, shifting.coefficient, limit)
+            return ShiftRule(FICKIAN, shifting.fickian_coefficient, limit,
+                             shifting.bounded_correction)
+        return ShiftRule(XU, shifting.coefficient, limit, shifting.bounded_correction)
 
     def track_min_distance(self, report, step: int) -> None:
         """Collective: the run's minimum pair distance (from the pairs of the step's

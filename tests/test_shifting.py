@@ -254,3 +254,81 @@ def test_taylor_correction_matches_numpy():
             shifting.taylor_correct(values[:, 1], jacobian, delta, column=dim),
             shifting.taylor_correct(values[:, 1], jacobian[:, dim, :], delta))
     assert shifting.taylor_correct(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros((0, 2))).shape == (0, 2)
+
+
+# -- the bounded Taylor correction (shifting.bounded_correction; not in the paper) --
+
+@pytest.mark.mpi3
+def test_neighbour_range_is_the_least_and_greatest_within_the_support(comm):
+    """The compiled range over a particle and its neighbours inside 3h, on a perturbed
+    periodic cloud decomposed over the ranks (halo copies included), against numpy on
+    the pair geometry (whose pairs are exactly those inside the support)."""
+    c = periodic_cloud(comm, 2, 16, perturb=0.2)
+    f = np.random.default_rng(5).normal(size=(16 * 16, 3))[c.ids]   # by id: any rank count
+    pairs = find_pairs(c.x, c.n_owned, SUPPORT * c.dx + 0.5 * c.dx)   # a search radius with skin
+    low, high = shifting.neighbour_range(pairs, c.x, c.dx, f)
+    g = c.geometry
+    expected_low, expected_high = f[:c.n_owned].copy(), f[:c.n_owned].copy()
+    for col in range(3):
+        np.minimum.at(expected_low[:, col], g.i, f[g.j, col])
+        np.maximum.at(expected_high[:, col], g.i, f[g.j, col])
+    np.testing.assert_array_equal(low, expected_low)
+    np.testing.assert_array_equal(high, expected_high)
+    # pairs beyond the support (the search's skin) are not counted: with them the range
+    # would be wider somewhere
+    far = shifting._compiled.neighbour_range(c.x, pairs.row_start, pairs.j,
+                                             (SUPPORT + 0.5) * c.dx, f)
+    assert np.any(far[1] > high) and np.all(far[1] >= high)
+
+
+def test_bounded_correction_makes_no_new_extremum_and_keeps_smooth_fields():
+    """At the fastest particle of a row of speeds, with a one-sided gradient (slow
+    particles on one side only, the toe of a surge on a no-slip floor), the plain
+    Taylor correction (17) gives it a speed no neighbour has; bounded, it stays within
+    its neighbourhood's range.  In a linear field the corrected values of particles with
+    a full support of neighbours lie within the range and are kept bit for bit."""
+    dx = 1.0
+    x = np.stack([np.arange(7.0) * dx, np.zeros(7)], axis=1)
+    u = np.array([[1.0, 0.0], [1.2, 0.0], [1.4, 0.0], [2.0, 0.0], [0.1, 0.0], [0.05, 0.0],
+                  [0.0, 0.0]])
+    pairs = find_pairs(x, len(x), SUPPORT * dx, anchor=np.zeros(2))
+    low, high = shifting.neighbour_range(pairs, x, dx, u)
+    # particle 3 (u = 2) shifted back, against the gradient the still particles ahead give
+    jacobian = np.zeros((7, 2, 2))
+    jacobian[3, 0, 0] = -0.6          # du/dx < 0 at the toe (the slow particles ahead)
+    delta = np.zeros((7, 2))
+    delta[3, 0] = -0.1 * dx
+    plain = shifting.taylor_correct(u, jacobian, delta)
+    assert plain[3, 0] > u.max()      # the runaway: faster than every neighbour
+    kept = shifting.bounded(plain, low, high)
+    assert kept[3, 0] == u[3, 0] == high[3, 0]
+    np.testing.assert_array_equal(np.delete(kept, 3, axis=0), np.delete(plain, 3, axis=0))
+    # a linear field on a 2D lattice, small shifts: nothing clipped
+    r = np.arange(9.0) * dx
+    lattice = np.stack(np.meshgrid(r, r, indexing="ij"), axis=-1).reshape(-1, 2)
+    a = np.array([[0.3, -1.2], [0.8, 0.1]])
+    v = lattice @ a.T
+    pairs = find_pairs(lattice, len(lattice), SUPPORT * dx, anchor=np.zeros(2))
+    low, high = shifting.neighbour_range(pairs, lattice, dx, v)
+    shift = np.random.default_rng(2).uniform(-0.1 * dx, 0.1 * dx, size=lattice.shape)
+    moved = shifting.taylor_correct(v, np.broadcast_to(a, (len(v), 2, 2)), shift)
+    out = shifting.bounded(moved, low, high)
+    # inside (a full support of neighbours) nothing is clipped; at the lattice's edge,
+    # with no neighbours beyond, a shift outward is an extrapolation and may be
+    inside = np.all((lattice >= 3 * dx) & (lattice <= 5 * dx), axis=1)
+    np.testing.assert_array_equal(out[inside], moved[inside])
+    assert np.all((out >= low) & (out <= high))
+
+
+def test_the_case_sets_the_bounded_correction():
+    """shifting.bounded_correction (default false: the paper's (17)) reaches the rule."""
+    import os
+    from types import SimpleNamespace
+    from mpisph.case import load_case
+    from mpisph.simulation import Simulation
+    path = os.path.join(os.path.dirname(__file__), "..", "runs", "dam_break.toml")
+    for overrides, expected in (([], False), (["shifting.bounded_correction=true"], True),
+                                (['shifting.kind="fickian"', "shifting.bounded_correction=true"],
+                                 True)):
+        rule = Simulation.shift_rule(SimpleNamespace(case=load_case(path, overrides)))
+        assert rule.bounded is expected

@@ -189,20 +189,24 @@ def test_front_errors_against_a_reference():
                                                           "front_error_max"}
 
 
-@pytest.mark.parametrize("walls", ["freeslip", "noslip"])
-def test_dam_break_front_runs_as_martin_and_moyce_measured(comm, mpi_tmp_path, walls):
+@pytest.mark.parametrize("walls,settings", [
+    ("freeslip", []),
+    ("noslip", ['walls.no_slip_in="viscous"']),
+    ("noslip", ["shifting.bounded_correction=true"]),
+], ids=["freeslip", "noslip-viscous", "noslip-bounded"])
+def test_dam_break_front_runs_as_martin_and_moyce_measured(comm, mpi_tmp_path, walls, settings):
     """runs/dam_break.toml at a/10 to t = 1.5 (T = 2.1): water and air at 1000 : 1 keep
     their volumes and the front is within 25% of Martin & Moyce's at
-    each of their times up to T = 2 (measured 10 / 14 / 14% with free-slip walls and
-    8 / 12 / 16% with no-slip ones and walls.no_slip_in = "viscous", ahead of the
-    experiment; a/25 and a/50 in the README).  With no_slip_in = "all" (the no-slip
-    ghost velocity in div v* and the Taylor correction too) the no-slip front runs 31%
-    ahead at T = 2 (82% with the case's earlier shifting.coefficient = 0.04)."""
+    each of their times up to T = 2 (measured 10 / 14 / 14% with free-slip walls,
+    8 / 12 / 16% with no-slip ones and walls.no_slip_in = "viscous", and 8 / 16 / 11%
+    with no-slip ones, the paper's rule and the bounded Taylor correction, ahead of the
+    experiment; a/25 and a/50 in the README).  With no-slip walls, the paper's rule and
+    the plain correction (17) the front runs 31% ahead at T = 2 (82% with the case's
+    earlier shifting.coefficient = 0.04), and at a/25 that run fails at t = 2.31."""
     kinds = f'["{walls}", "{walls}"]'
     summary = run(comm, mpi_tmp_path, "dam_break.toml",
                   ["particles.spacing=0.1", "time.end=1.5", "output.every=0",
-                   f"walls.lower={kinds}", f"walls.upper={kinds}",
-                   'walls.no_slip_in="viscous"'])
+                   f"walls.lower={kinds}", f"walls.upper={kinds}", *settings])
     m = summary["metrics"]
     assert m["max_volume_deviation"] < 1e-10
     assert m["column_width"] == pytest.approx(1.0, abs=1e-12)
