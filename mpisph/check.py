@@ -21,7 +21,7 @@ import numpy as np
 
 from . import checkpoint
 from .errors import OutputError
-from .io import existing_run_message, holds_run
+from .io import existing_run_message, holds_other_run, holds_run, other_run_message
 from .kernel import SUPPORT
 from .parallel import global_count, temporary_directory
 from .resources import available_memory_per_rank, ball_count, estimate_memory, format_bytes
@@ -33,11 +33,13 @@ SNAPSHOT_FLOATS_PER_AXIS = 2   # x and v
 SNAPSHOT_SCALARS = 6           # p, rho, mass, phi, id (int64), phase (stored as 8 bytes)
 
 
-def output_refusal(outdir: str, overwrite: bool, restart: bool = False) -> str | None:
+def output_refusal(outdir: str, overwrite: bool, restart: str | None = None) -> str | None:
     """Why a run could not write into ``outdir`` (io.prepare_output_dir's checks,
-    without creating anything), or None; a ``restart`` continues the run there.
-    Serial: rank 0 calls it."""
+    without creating anything), or None; a ``restart`` (the run directory of its
+    checkpoint) continues the run there.  Serial: rank 0 calls it."""
     if os.path.isdir(outdir):
+        if restart and holds_other_run(outdir, restart):
+            return other_run_message(outdir, restart)
         if holds_run(outdir) and not overwrite and not restart:
             return existing_run_message(outdir)
         if not os.access(outdir, os.W_OK | os.X_OK):
@@ -199,14 +201,15 @@ def run_check(comm, PETSc, case, outdir: str, overwrite: bool, out, restart=None
     from .simulation import Simulation
 
     continued = restart is not None
-    refusal = comm.bcast(output_refusal(outdir, overwrite, continued) if comm.rank == 0
+    run_directory = checkpoint.run_directory(restart.path) if continued else None
+    refusal = comm.bcast(output_refusal(outdir, overwrite, run_directory) if comm.rank == 0
                          else None, root=0)
     with temporary_directory(comm, prefix="mpisph-check-") as scratch, \
             open(os.devnull, "w") as quiet, \
             Simulation(comm, case, scratch, PETSc, out=quiet, restart=restart) as sim:
         lines = summary(sim, outdir)
         if comm.rank == 0:
-            if continued:
+            if continued and refusal is None:   # a refused OUTDIR would lose nothing
                 removed = removals(outdir, restart.step) if os.path.isdir(outdir) else None
                 lines.append(removed or f"  the restart would remove nothing from {outdir}")
             print("\n".join(lines), file=out, flush=True)

@@ -81,6 +81,28 @@ def existing_run_message(outdir: str) -> str:
             "or --restart to continue it")
 
 
+def other_run_message(outdir: str, checkpoint_run: str) -> str:
+    """The refusal of a restart into an ``outdir`` that holds a run other than the
+    checkpoint's (its rows, snapshots and summary would be mixed with the restart's)."""
+    return (f"{outdir}: already holds a run other than the checkpoint's ({checkpoint_run}); "
+            f"restart into {checkpoint_run} (leave out -o) or into a new or empty directory")
+
+
+def holds_other_run(outdir: str, checkpoint_run: str) -> bool:
+    """Whether ``outdir`` holds a run other than the one in ``checkpoint_run``, the run
+    directory of a restart's checkpoint (the parent of its ``checkpoints/``).
+
+    A run is known by its directory: the checkpoint must lie in ``outdir/checkpoints``
+    (``--restart latest`` and ``--restart FILE`` without ``-o`` always do).  Serial.
+    """
+    if not os.path.isdir(outdir) or not holds_run(outdir):
+        return False
+    try:
+        return not os.path.samefile(outdir, checkpoint_run)
+    except OSError:   # the checkpoint's directory is gone: not this one
+        return True
+
+
 def holds_run(outdir: str) -> bool:
     """Whether ``outdir`` holds a run's files (a new run there needs --overwrite)."""
     if any(os.path.exists(os.path.join(outdir, name))
@@ -104,7 +126,7 @@ def _remove_run(outdir: str) -> None:
             shutil.rmtree(path)
 
 
-def prepare_output_dir(comm, outdir: str, overwrite: bool, restart: bool = False) -> None:
+def prepare_output_dir(comm, outdir: str, overwrite: bool, restart: str | None = None) -> None:
     """Create ``outdir`` and ``outdir/snapshots`` for a new run.  Collective.
 
     Raises ``OutputError`` on every rank if ``outdir`` already holds a run
@@ -112,15 +134,19 @@ def prepare_output_dir(comm, outdir: str, overwrite: bool, restart: bool = False
     ``checkpoints/step_*.h5``) and
     ``overwrite`` is false, or if the directory cannot be created or written.
     With ``overwrite`` the previous run's files (``RUN_FILES``, ``RUN_DIRS``)
-    are removed first; any other file in ``outdir`` is left alone.  With
-    ``restart`` (``--restart``: the run continues where a checkpoint left it)
-    an existing run is kept as it is; checkpoint.py trims what came after.
+    are removed first; any other file in ``outdir`` is left alone.  ``restart``
+    (``--restart``: the run continues where a checkpoint left it) is the run
+    directory of the checkpoint: the run there is kept as it is (checkpoint.py
+    trims what came after), a different run in ``outdir`` is refused.
     """
     if overwrite and restart:
         raise ValueError("prepare_output_dir: overwrite and restart exclude each other")
 
     def prepare() -> None:
-        if os.path.isdir(outdir) and holds_run(outdir) and not restart:
+        if restart:
+            if holds_other_run(outdir, restart):
+                raise OutputError(other_run_message(outdir, restart))
+        elif os.path.isdir(outdir) and holds_run(outdir):
             if not overwrite:
                 raise OutputError(existing_run_message(outdir))
             _remove_run(outdir)

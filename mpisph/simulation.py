@@ -256,7 +256,8 @@ class Simulation:
                 self.viscosity = ImplicitViscosity(comm, PETSc, {
                     "ksp_type": v.ksp_type, "pc_type": v.pc_type, "ksp_rtol": v.rtol,
                     "ksp_max_it": v.max_it, **v.options}, timers=self.timers)
-            io.prepare_output_dir(comm, outdir, overwrite, restart=restart is not None)
+            io.prepare_output_dir(comm, outdir, overwrite, restart=(
+                None if restart is None else checkpoint.run_directory(restart.path)))
             if restart is not None:
                 checkpoint.trim_run(comm, outdir, restart.step)   # drop what came after it
             self.diagnostics = io.DiagnosticsWriter(comm, f"{outdir}/diagnostics.csv",

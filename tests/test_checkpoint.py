@@ -387,6 +387,45 @@ def test_a_full_disk_ends_with_exit_4_and_the_previous_checkpoint_intact(tmp_pat
     assert not (directory / "step_0000020.h5").exists()
 
 
+# -- the output directory of a restart ----------------------------------------------------
+
+def _files(directory: str) -> list[tuple[str, int, int]]:
+    """Every file under ``directory`` with its size and modification time."""
+    return sorted((os.path.relpath(os.path.join(root, name), directory),
+                   os.stat(os.path.join(root, name)).st_size,
+                   os.stat(os.path.join(root, name)).st_mtime_ns)
+                  for root, _, names in os.walk(directory) for name in names)
+
+
+@pytest.mark.serial
+def test_a_restart_into_a_directory_holding_another_run_is_refused(tmp_path):
+    """--restart FILE -o OUTDIR where OUTDIR holds another run: refused with exit 4 (by
+    --check too) and OUTDIR left as it was, instead of the other run's rows 1-3 followed
+    by the restart's 5-8; an empty OUTDIR or the checkpoint's own one takes the restart."""
+    source, other, empty = (str(tmp_path / name) for name in ("source", "other", "empty"))
+    quick = ["--set", "particles.spacing=0.1"]
+    assert run(0, TAYLOR_GREEN, "-o", source, *quick, "--set", "time.max_steps=4",
+               "--set", "checkpoint.every=2").returncode == 0
+    assert run(0, TAYLOR_GREEN, "-o", other, *quick, "--set", "time.max_steps=3").returncode == 0
+    ckpt = checkpoint.checkpoint_path(source, 4)
+    before = _files(other)
+    for check in ([], ["--check"]):
+        refused = run(0, "--restart", ckpt, "-o", other, "--set", "time.max_steps=8", *check)
+        assert refused.returncode == 4, refused.stderr
+        assert [line for line in refused.stderr.splitlines() if line.startswith("mpisph:")] == [
+            f"mpisph: error: {other}: already holds a run other than the checkpoint's "
+            f"({source}); restart into {source} (leave out -o) or into a new or empty directory"]
+        assert _files(other) == before
+    os.mkdir(empty)
+    assert run(0, "--restart", ckpt, "-o", empty, "--set", "time.max_steps=8").returncode == 0
+    assert diagnostics_steps(empty) == [5, 6, 7, 8]
+    # the checkpoint's own run directory, spelt another way
+    own = run(0, "--restart", ckpt, "-o", os.path.relpath(source, REPO),
+              "--set", "time.max_steps=6")
+    assert own.returncode == 0, own.stderr
+    assert diagnostics_steps(source) == list(range(1, 7))
+
+
 # -- the command line ------------------------------------------------------------------
 
 def test_restart_arguments():

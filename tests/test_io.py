@@ -77,6 +77,27 @@ def test_prepare_refuses_existing_run(comm, mpi_tmp_path, marker):
     assert os.path.exists(os.path.join(outdir, marker))  # nothing removed
 
 
+def test_prepare_for_a_restart_refuses_another_run(comm, mpi_tmp_path):
+    """A restart (``restart``: the checkpoint's run directory) continues the run there,
+    takes an empty directory, and refuses one that holds another run."""
+    own, other = os.path.join(mpi_tmp_path, "own"), os.path.join(mpi_tmp_path, "other")
+    if comm.rank == 0:
+        for outdir in (own, other):
+            os.makedirs(os.path.join(outdir, "checkpoints"))
+            with open(os.path.join(outdir, "diagnostics.csv"), "w") as f:
+                f.write("step\n1\n")
+    comm.barrier()
+    prepare_output_dir(comm, own, overwrite=False, restart=own)
+    prepare_output_dir(comm, os.path.join(mpi_tmp_path, "new"), overwrite=False, restart=own)
+    with pytest.raises(OutputError) as info:
+        prepare_output_dir(comm, other, overwrite=False, restart=own)
+    assert str(info.value) == (f"{other}: already holds a run other than the checkpoint's "
+                               f"({own}); restart into {own} (leave out -o) or into a new or "
+                               "empty directory")
+    assert info.value.exit_code == 4
+    assert open(os.path.join(other, "diagnostics.csv")).read() == "step\n1\n"
+
+
 def test_prepare_overwrite_removes_only_run_files(comm, mpi_tmp_path):
     outdir = os.path.join(mpi_tmp_path, "run")
     old = ["diagnostics.csv", "summary.json", "particles.xdmf",
