@@ -56,6 +56,7 @@ from ._deps import h5py as _import_h5py
 from ._deps import mpi
 from .case import parse_wall_limit
 from .errors import CaseError, OutputError
+from .interface import has_interface
 from .particles import ParticleSet
 
 FORMAT = "mpisph-checkpoint-1"
@@ -68,6 +69,20 @@ checkpoint write (1: the first), after the .tmp file is complete, before the ren
 # sections whose change makes a checkpoint's particles meaningless for the case
 _STATE_SECTIONS = ("domain", "particles", "phases", "walls")
 _NAME = re.compile(r"^step_(\d+)\.h5$")
+# what a restart reads unconditionally (checked when the file is opened, before the
+# restart trims OUTDIR: a damaged checkpoint must not cost the run's later outputs)
+_REQUIRED_ATTRS = {"step": int, "time": float, "dt": float, "n_global": int, "ranks": int,
+                   "dimension": int, "field_order": list, "phase_changes_total": int,
+                   "neighbour_rebuilds": int, "steady": bool, "case_path": str,
+                   "case_overrides": list, "case_raw": dict,
+                   "decomposition_rebalance_count": int}
+_REQUIRED_DATA = ("case_text", "rank_counts", "history/time", "history/kinetic_energy",
+                  "history/ksp_iterations", "history/volume", "history/area_step",
+                  "history/area", "decomposition/lowers", "decomposition/uppers",
+                  "decomposition/region_lower", "decomposition/region_upper",
+                  "decomposition/counts")
+_INTERFACE_DATA = ("interface/total_mass", "interface/initial_counts", "interface/phase_counts")
+_FINITE_FIELDS = ("x", "v", "p")   # those the run checks every step (check_finite)
 _SNAPSHOT_ATTR_LIMIT = 48_000   # HDF5 attributes must stay below 64 kB
 
 
@@ -461,29 +476,36 @@ class Checkpoint:
 
         def read() -> None:
             h5py = _import_h5py()
+            rows: dict[str, tuple[int, ...]] = {}   # the particle datasets' shapes
             try:
                 with h5py.File(path, "r") as h5file:
                     raw = {k: io._decode_attr(v) for k, v in h5file.attrs.items()}
                     data = {}
 
                     def take(name, obj):
-                        if isinstance(obj, h5py.Dataset) and not name.startswith("particles/"):
+                        if not isinstance(obj, h5py.Dataset):
+                            return
+                        if name.startswith("particles/"):
+                            rows[name[len("particles/"):]] = obj.shape
+                        else:
                             data[name] = obj[()]
                     h5file.visititems(take)
-            except OSError as exc:
+            except (OSError, RuntimeError, ValueError) as exc:
                 raise OutputError(f"{path}: cannot read checkpoint: {exc}") from None
-            for name in json.loads(raw.pop(io._JSON_ATTRS, "[]")):
-                raw[name] = json.loads(raw[name])
             if raw.get("format") != FORMAT:
                 raise OutputError(f"{path}: not an mpisph checkpoint (format "
                                   f"{raw.get('format')!r}, expected {FORMAT!r})")
+            problem = _decode_json_attrs(raw) or _damage(raw, data, rows)
+            if problem:
+                raise OutputError(f"{path}: cannot read checkpoint: {problem}")
             found.update(attrs=raw, data=data)
         io._on_root(comm, read, f"{path}: cannot read checkpoint")
         found = comm.bcast(found, root=0)
         return cls(path, found["attrs"], found["data"])
 
     def check_case(self, case) -> None:
-        """CaseError if ``case`` describes other particles than the checkpoint holds."""
+        """CaseError if ``case`` describes other particles than the checkpoint holds;
+        OutputError if the checkpoint lacks the interface state the case needs."""
         saved = self.attrs["case_raw"]
         for section in _STATE_SECTIONS:
             old = json.dumps(saved.get(section), sort_keys=True)
@@ -495,6 +517,14 @@ class Checkpoint:
         if case.dimension != int(self.attrs["dimension"]):
             raise CaseError(f"--restart {self.path}: the checkpoint is {self.attrs['dimension']}D, "
                             f"the case {case.dimension}D")
+        missing = [name for name in _INTERFACE_DATA if name not in self.data]
+        if has_interface(case) and missing:
+            if not isinstance(saved.get("interface"), dict) or not (
+                    {"level_set", "points"} & set(saved["interface"])):
+                raise CaseError(f"--restart {self.path}: the case defines an interface, the "
+                                "checkpoint's run had none (no M_P, N_P(0) to continue from)")
+            raise OutputError(f"{self.path}: cannot read checkpoint: dataset {missing[0]!r} "
+                              "is missing")
 
     def read_particles(self, comm, decomposition) -> ParticleSet:
         """Every rank's particles, with the decomposition in force.  Collective.
@@ -525,6 +555,8 @@ class Checkpoint:
             failure = f"{self.path}: cannot read checkpoint: {exc}"
         finally:
             h5file.close()
+        if failure is None:
+            failure = _non_finite(self.path, fields, begin)
         io._agree(comm, failure)
         particles = ParticleSet(fields)
         if same:
@@ -560,6 +592,77 @@ class Checkpoint:
             sim.interface.total_mass = np.array(d["interface/total_mass"])
             sim.interface.initial_counts = np.array(d["interface/initial_counts"])
             sim.phase_counts = np.array(d["interface/phase_counts"])
+
+
+def _decode_json_attrs(raw: dict[str, Any]) -> str | None:
+    """Decode the JSON-encoded attributes of ``raw`` in place; what is wrong, or None."""
+    try:
+        names = json.loads(raw.pop(io._JSON_ATTRS, "[]"))
+    except (TypeError, ValueError) as exc:
+        return f"attribute {io._JSON_ATTRS!r} is not valid JSON ({exc})"
+    for name in names if isinstance(names, list) else []:
+        if name not in raw:
+            continue   # a missing attribute is named by _damage if the restart needs it
+        try:
+            raw[name] = json.loads(raw[name])
+        except (TypeError, ValueError) as exc:
+            return f"attribute {name!r} is not valid JSON ({exc})"
+    return None
+
+
+def _damage(attrs: Mapping[str, Any], data: Mapping[str, np.ndarray],
+            rows: Mapping[str, tuple[int, ...]]) -> str | None:
+    """What makes a checkpoint's decoded ``attrs``, replicated ``data`` and particle
+    dataset shapes ``rows`` unusable for a restart, or None (serial)."""
+    for name, kind in _REQUIRED_ATTRS.items():
+        if name not in attrs:
+            return f"attribute {name!r} is missing"
+        value = attrs[name]
+        if kind in (int, float):   # a number, not a bool; an int will do for a float
+            fits = (isinstance(value, (int, float) if kind is float else int)
+                    and not isinstance(value, bool))
+        else:
+            fits = isinstance(value, kind)
+        if not fits:
+            return f"attribute {name!r} is {value!r}, not of type {kind.__name__}"
+    for name in _REQUIRED_DATA:
+        if name not in data:
+            return f"dataset {name!r} is missing"
+    try:
+        bytes(data["case_text"]).decode()
+    except (TypeError, ValueError) as exc:
+        return f"dataset 'case_text' is not a case file's text ({exc})"
+    n = attrs["n_global"]
+    order = attrs["field_order"]
+    if not all(isinstance(name, str) for name in order) or not {"x", "v", "id"} <= set(order):
+        return f"attribute 'field_order' is {order!r}, not a list of the particle fields"
+    for name in order:
+        if name not in rows:
+            return f"dataset 'particles/{name}' is missing"
+        if not rows[name] or rows[name][0] != n:
+            found = rows[name][0] if rows[name] else "no"
+            return f"dataset 'particles/{name}' has {found} rows, not n_global = {n}"
+    counts = np.asarray(data["rank_counts"])
+    if (counts.ndim != 1 or len(counts) != attrs["ranks"] or counts.dtype.kind not in "iu"
+            or np.any(counts < 0) or int(counts.sum()) != n):
+        return (f"dataset 'rank_counts' is {counts.tolist()}, not {attrs['ranks']} counts "
+                f"adding up to n_global = {n}")
+    return None
+
+
+def _non_finite(path: str, fields: Mapping[str, np.ndarray], begin: int) -> str | None:
+    """The message for the first NaN/inf in this rank's ``fields`` (its rows from
+    ``begin``) of the fields the run keeps finite, or None."""
+    for name in _FINITE_FIELDS:
+        if name not in fields:
+            continue
+        a = fields[name]
+        bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            return (f"{path}: cannot read checkpoint: particles/{name} holds NaN or inf "
+                    f"(row {begin + k}, particle id {int(fields['id'][k])})")
+    return None
 
 
 # -- the output directory of a restart -------------------------------------------

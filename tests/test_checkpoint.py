@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from mpisph import checkpoint
-from mpisph.case import load_case
+from mpisph.case import load_case, parse_case
 from mpisph.cli import parse_arguments
 from mpisph.errors import CaseError, OutputError
 from mpisph.io import read_snapshot, snapshot_path
@@ -385,6 +385,120 @@ def test_a_full_disk_ends_with_exit_4_and_the_previous_checkpoint_intact(tmp_pat
                       f"{reason}; the previous checkpoint {directory}/step_0000010.h5 is intact"]
     assert checkpoint.Checkpoint.open(comm, str(directory / "step_0000010.h5")).step == 10
     assert not (directory / "step_0000020.h5").exists()
+
+
+# -- damaged checkpoints -----------------------------------------------------------------
+
+def _delete_attr(name):
+    return lambda h5file: h5file.attrs.__delitem__(name)
+
+
+def _set_row(name, row, column, value):
+    def damage(h5file):
+        h5file[name][row, column] = value
+    return damage
+
+
+def _cut_rows(name, rows):
+    def damage(h5file):
+        kept = h5file[name][:rows]
+        del h5file[name]
+        h5file[name] = kept
+    return damage
+
+
+def _set_attr(name, value):
+    return lambda h5file: h5file.attrs.__setitem__(name, value)
+
+
+# what a bug-bash did to checkpoints with h5py (each was an internal error, exit 1)
+DAMAGES = [
+    (_delete_attr("case_raw"), r"attribute 'case_raw' is missing"),
+    (lambda h5file: h5file.__delitem__("case_text"), r"dataset 'case_text' is missing"),
+    (_set_attr("case_raw", "{not json"),
+     r"attribute 'case_raw' is not valid JSON \(Expecting property name"),
+    (_set_attr("step", "four"), r"attribute 'step' is 'four', not of type int"),
+    (_cut_rows("particles/x", 50), r"dataset 'particles/x' has 50 rows, not n_global = 100"),
+    (_set_row("particles/x", 7, 0, np.nan),
+     r"particles/x holds NaN or inf \(row 7, particle id \d+\)"),
+    (_set_row("particles/v", 3, 1, np.inf),
+     r"particles/v holds NaN or inf \(row 3, particle id \d+\)"),
+]
+
+
+def _damaged_copy(comm, source: str, directory: str, damage) -> str:
+    """A copy of checkpoint ``source`` in ``directory``/checkpoints, damaged (rank 0)."""
+    h5py = checkpoint._import_h5py()
+    path = os.path.join(directory, "checkpoints", os.path.basename(source))
+    if comm.rank == 0:
+        os.makedirs(os.path.dirname(path))
+        shutil.copy(source, path)
+        with h5py.File(path, "a") as h5file:
+            damage(h5file)
+    comm.barrier()
+    return path
+
+
+@pytest.mark.mpi3
+def test_a_damaged_checkpoint_is_refused_on_every_rank_before_the_restart_writes(
+        comm, mpi_tmp_path):
+    """Missing or malformed attributes and datasets, particle datasets of another length,
+    a NaN or inf position or velocity: OutputError (exit 4) naming the file and the
+    damage, on every rank, and the run directory left as it was."""
+    case = load_case(TAYLOR_GREEN, ["particles.spacing=0.1", "time.max_steps=4",
+                                    "checkpoint.every=4"])
+    _run_in_process(comm, f"{mpi_tmp_path}/run", case)
+    source = checkpoint.checkpoint_path(f"{mpi_tmp_path}/run", 4)
+    for k, (damage, reason) in enumerate(DAMAGES):
+        directory = f"{mpi_tmp_path}/damaged{k}"
+        path = _damaged_copy(comm, source, directory, damage)
+        with pytest.raises(OutputError, match=f"^{re.escape(path)}: cannot read checkpoint: "
+                                              f"{reason}") as info:
+            _run_in_process(comm, directory, case, restart=checkpoint.Checkpoint.open(comm, path))
+        assert info.value.exit_code == 4 and info.value.collective
+        assert os.listdir(directory) == ["checkpoints"]    # nothing written, nothing trimmed
+
+
+@pytest.mark.mpi3
+def test_a_restart_needing_interface_state_the_checkpoint_lacks_is_refused(comm, mpi_tmp_path):
+    """An interface's M_P and N_P(0) (eq. 25) missing from the checkpoint: the damaged
+    file is an OutputError, a case adding an [interface] the run had not a CaseError,
+    both found by check_case, before the restart touches OUTDIR (restore's KeyError was
+    raised after the outputs of later steps were trimmed)."""
+    settings = ["particles.spacing=0.1", "time.max_steps=1", "checkpoint.every=1"]
+    with_interface = load_case(REVERSED_VORTEX, settings)
+    text = re.sub(r"\[interface\].*?\n\n", "", open(REVERSED_VORTEX).read(), flags=re.S)
+    without = parse_case(text, REVERSED_VORTEX, settings)
+    _run_in_process(comm, f"{mpi_tmp_path}/plain", without)
+    plain = checkpoint.Checkpoint.open(comm, checkpoint.checkpoint_path(f"{mpi_tmp_path}/plain", 1))
+    with pytest.raises(CaseError, match="the case defines an interface, the checkpoint's run "
+                                        "had none"):
+        plain.check_case(with_interface)
+    _run_in_process(comm, f"{mpi_tmp_path}/run", with_interface)
+    path = _damaged_copy(comm, checkpoint.checkpoint_path(f"{mpi_tmp_path}/run", 1),
+                         f"{mpi_tmp_path}/damaged",
+                         lambda h5file: h5file.__delitem__("interface/total_mass"))
+    with pytest.raises(OutputError, match=f"^{re.escape(path)}: cannot read checkpoint: "
+                                          "dataset 'interface/total_mass' is missing$"):
+        checkpoint.Checkpoint.open(comm, path).check_case(with_interface)
+
+
+@pytest.mark.serial
+def test_a_damaged_checkpoint_ends_the_restart_and_its_check_with_exit_4(tmp_path, comm):
+    outdir = str(tmp_path / "run")
+    assert run(0, TAYLOR_GREEN, "-o", outdir, "--set", "particles.spacing=0.1",
+               "--set", "time.max_steps=4", "--set", "checkpoint.every=4").returncode == 0
+    source = checkpoint.checkpoint_path(outdir, 4)
+    for k, (damage, reason) in enumerate([DAMAGES[2], DAMAGES[5]]):
+        path = _damaged_copy(comm, source, str(tmp_path / f"damaged{k}"), damage)
+        for check in ([], ["--check"]):
+            result = run(0, "--restart", path, *check)
+            assert result.returncode == 4, result.stderr
+            errors = [line for line in result.stderr.splitlines() if line.startswith("mpisph:")]
+            assert len(errors) == 1 and re.fullmatch(
+                f"mpisph: error: {re.escape(path)}: cannot read checkpoint: {reason}.*",
+                errors[0]), result.stderr
+            assert "Traceback" not in result.stderr
 
 
 # -- the output directory of a restart ----------------------------------------------------
