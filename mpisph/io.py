@@ -409,6 +409,7 @@ class DiagnosticsWriter:
         self.columns = list(columns)
         self._file = None
         self._writer = None
+        self._failed = False   # a row could not be written (and its error was raised)
         if len(set(self.columns)) != len(self.columns):
             raise ValueError(f"diagnostics columns repeat a name: {self.columns}")
 
@@ -447,23 +448,44 @@ class DiagnosticsWriter:
                 raise ValueError(f"unknown diagnostics columns: {sorted(unknown)}")
             if self._writer is None:
                 raise OutputError(f"{self.path}: diagnostics writer is closed")
-            self._writer.writerow([_format_value(values.get(c)) for c in self.columns])
-            self._file.flush()
+            try:
+                self._writer.writerow([_format_value(values.get(c)) for c in self.columns])
+                self._file.flush()
+            except OSError:
+                self._failed = True
+                raise
 
         _on_root(self.comm, write, f"{self.path}: cannot write diagnostics")
 
     def close(self) -> None:
-        """Close the file (rank 0); later ``write_row`` calls raise."""
-        if self._file is not None:
-            self._file.close()
-            self._file = None
-            self._writer = None
+        """Close the file (rank 0); later ``write_row`` calls raise.
+
+        Every row was flushed as it was written, so the close has nothing to write
+        unless a row failed: the retry of its bytes fails again (a full disk) and is
+        not reported twice.  Any other failure (a full disk that a network file
+        system reports only at close) raises OutputError on rank 0 alone.
+        """
+        if self._file is None:
+            return
+        stream, self._file, self._writer = self._file, None, None
+        try:
+            stream.close()   # closed even if its flush raises
+        except OSError as exc:
+            if self._failed:
+                return
+            error = OutputError(f"{self.path}: cannot write diagnostics: {_reason(exc)}")
+            error.collective = False   # the other ranks hold no file: rank 0 alone knows
+            raise error from None
 
     def __enter__(self) -> "DiagnosticsWriter":
         return self
 
-    def __exit__(self, *exc_info) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            self.close()
+        except OutputError:
+            if exc is None:
+                raise   # else the error unwinding is the one to report, not the close's
 
 
 # -- JSON --------------------------------------------------------------------

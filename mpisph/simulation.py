@@ -23,7 +23,7 @@ from . import io
 from . import metrics
 from .decomposition import Decomposition, global_rows
 from .case import DT_FLOOR_FRACTION
-from .errors import CaseError, MpisphError, SolverError
+from .errors import CaseError, MpisphError, OutputError, SolverError
 from .integrator import Neighbourhood, prescribed_step, projection_step, warm_up_kernels
 from .kernel import SUPPORT
 from .parallel import first_failure, global_count, global_max_norm, global_min, global_sum
@@ -914,12 +914,16 @@ class Simulation:
         return self
 
     def __exit__(self, exc_type, exc, tb):
-        if exc is not None and not (isinstance(exc, MpisphError) and exc.collective):
-            # this rank alone failed (the run is about to be aborted): destroying the
-            # PETSc objects is collective and could wait for the others for ever
-            self.diagnostics.close()
-            return
-        self.close()
+        try:
+            if exc is not None and not (isinstance(exc, MpisphError) and exc.collective):
+                # this rank alone failed (the run is about to be aborted): destroying the
+                # PETSc objects is collective and could wait for the others for ever
+                self.diagnostics.close()
+                return
+            self.close()
+        except OutputError:
+            if exc is None:
+                raise   # else the error unwinding is the one to report, not the close's
 
 
 def _poiseuille_metrics(sim: "Simulation") -> dict:

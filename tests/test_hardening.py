@@ -884,6 +884,39 @@ def test_two_ranks_a_full_disk_at_a_snapshot_exits_4_and_keeps_the_earlier_outpu
     assert_outputs_intact(str(outdir), 4, failure_snapshot=False)
 
 
+def test_a_full_disk_at_the_diagnostics_ends_the_run_with_its_output_error(comm, mpi_tmp_path):
+    """In-process on every rank count: diagnostics.csv's rows meet a full disk (rank 0's
+    file swapped for /dev/full after step 2).  Every rank leaves the Simulation with the
+    OutputError (exit 4), not with the OSError of closing the file whose buffer still held
+    the failed row, on rank 0 alone (measured on a 2 MB tmpfs: an internal error, exit 1);
+    the rows written before are kept."""
+    import csv
+    import io as textio
+    from conftest import PETSc
+    from mpisph.errors import OutputError
+    from mpisph.simulation import Simulation
+    case = parse_case(VALID_TEXT, SOURCE, ["particles.spacing=0.1", "time.max_steps=6",
+                                           "output.every=0"])
+    path = os.path.join(mpi_tmp_path, "diagnostics.csv")
+    with pytest.raises(OutputError) as info:
+        with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True,
+                        out=textio.StringIO()) as sim:
+            writer = sim.diagnostics
+            write_row = writer.write_row
+
+            def write_then_fill(values):
+                write_row(values)
+                if values["step"] == 2 and comm.rank == 0:
+                    writer._file.close()
+                    writer._file = open("/dev/full", "w", newline="")
+                    writer._writer = csv.writer(writer._file, lineterminator="\n")
+            writer.write_row = write_then_fill
+            sim.run()
+    assert str(info.value) == f"{path}: cannot write diagnostics: No space left on device"
+    assert info.value.exit_code == 4
+    assert [line.split(",")[0] for line in open(path).read().splitlines()] == ["step", "1", "2"]
+
+
 def test_the_default_dt_floor_is_a_millionth_of_the_first_step(comm, mpi_tmp_path):
     """In-process on every rank count: a particle flung to 1e7 collapses the CFL step below
     1e-6 of the first one; every rank raises the same line, naming that particle."""

@@ -306,6 +306,31 @@ def test_diagnostics_unwritable_raises_on_every_rank(comm, mpi_tmp_path):
     assert _same_on_all_ranks(comm, str(info.value))
 
 
+def _fill_the_disk(writer: DiagnosticsWriter) -> None:
+    """From here on rank 0's rows go to /dev/full: ENOSPC on the flush, as on a full disk."""
+    if writer.comm.rank == 0:
+        writer._file.close()
+        writer._file = open("/dev/full", "w", newline="")
+        writer._writer = csv.writer(writer._file, lineterminator="\n")
+
+
+def test_diagnostics_full_disk_raises_on_every_rank_and_the_close_does_not_mask_it(
+        comm, mpi_tmp_path):
+    """The row that met the full disk stays in the file's buffer, and the close's flush
+    failed on it again: an OSError out of close() (and of the with block) on rank 0 hid
+    the OutputError, which became an internal error and MPI_Abort (exit 1, not 4)."""
+    path = os.path.join(mpi_tmp_path, "diagnostics.csv")
+    with pytest.raises(OutputError) as info:
+        with DiagnosticsWriter(comm, path, ["step"]) as writer:
+            writer.write_row({"step": 1})
+            _fill_the_disk(writer)
+            writer.write_row({"step": 2})
+    assert str(info.value) == f"{path}: cannot write diagnostics: No space left on device"
+    assert info.value.exit_code == 4 and info.value.collective
+    writer.close()                     # closed already: nothing to do, nothing raised
+    assert open(path).read() == "step\n1\n"
+
+
 # -- JSON --------------------------------------------------------------------
 
 def test_write_json_numpy_and_atomic(comm, mpi_tmp_path):
