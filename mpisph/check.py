@@ -21,7 +21,8 @@ import numpy as np
 
 from . import checkpoint
 from .errors import OutputError
-from .io import existing_run_message, holds_other_run, holds_run, other_run_message
+from .io import (blocked_run_dir, existing_run_message, holds_other_run, holds_run,
+                 other_run_message)
 from .kernel import SUPPORT
 from .parallel import global_count, temporary_directory
 from .resources import available_memory_per_rank, ball_count, estimate_memory, format_bytes
@@ -42,6 +43,9 @@ def output_refusal(outdir: str, overwrite: bool, restart: str | None = None) -> 
             return other_run_message(outdir, restart)
         if holds_run(outdir) and not overwrite and not restart:
             return existing_run_message(outdir)
+        blocked = blocked_run_dir(outdir)
+        if blocked:
+            return blocked
         if not os.access(outdir, os.W_OK | os.X_OK):
             return f"{outdir}: cannot use as output directory (not writable)"
         return None

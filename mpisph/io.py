@@ -113,6 +113,18 @@ def holds_run(outdir: str) -> bool:
                for directory in ("snapshots", "checkpoints"))
 
 
+def blocked_run_dir(outdir: str) -> str | None:
+    """Why ``outdir`` cannot hold the run's directories (``RUN_DIRS``): one of them is
+    a file or a dangling link, in the way of the run's snapshots or checkpoints; or None.
+    Serial."""
+    for name in RUN_DIRS:
+        path = os.path.join(outdir, name)
+        if os.path.lexists(path) and not os.path.isdir(path):
+            what = "a file, not a directory" if os.path.isfile(path) else "not a directory"
+            return f"{outdir}: cannot use as output directory: {path} is {what}"
+    return None
+
+
 def _remove_run(outdir: str) -> None:
     for name in RUN_FILES:
         path = os.path.join(outdir, name)
@@ -150,6 +162,9 @@ def prepare_output_dir(comm, outdir: str, overwrite: bool, restart: str | None =
             if not overwrite:
                 raise OutputError(existing_run_message(outdir))
             _remove_run(outdir)
+        blocked = blocked_run_dir(outdir)
+        if blocked:
+            raise OutputError(blocked)
         os.makedirs(os.path.join(outdir, "snapshots"), exist_ok=True)
         # Permission bits say nothing for root or on read-only mounts: try it.
         probe = os.path.join(outdir, f".mpisph-write-test-{os.getpid()}")

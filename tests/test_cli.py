@@ -158,6 +158,19 @@ def test_check_refuses_an_output_directory_a_run_would_refuse(tmp_path):
     assert sorted(os.listdir(out)) == before               # --check removes nothing
 
 
+def test_check_names_a_file_in_the_way_of_the_snapshots(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "snapshots").write_text("mine\n")
+    expected = [f"mpisph: error: {out}: cannot use as output directory: {out}/snapshots is a "
+                "file, not a directory"]
+    for check in (["--check"], []):
+        result = mpisph(CASE, "-o", str(out), "--set", "time.max_steps=1", *check)
+        assert result.returncode == 4
+        assert result.stderr.strip().splitlines() == expected
+    assert sorted(os.listdir(out)) == ["snapshots"]
+
+
 def _files(directory):
     """Every file under ``directory`` with its size and modification time."""
     return sorted((os.path.relpath(os.path.join(root, name), directory),

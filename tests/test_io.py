@@ -120,6 +120,28 @@ def test_prepare_overwrite_removes_only_run_files(comm, mpi_tmp_path):
     assert os.path.exists(os.path.join(outdir, "notes", "todo.txt"))
 
 
+@pytest.mark.parametrize("name", ["snapshots", "checkpoints"])
+def test_prepare_names_a_file_in_the_way_of_the_run_directories(comm, mpi_tmp_path, name):
+    """A plain file OUTDIR/snapshots gave 'OUTDIR: cannot use as output directory: File
+    exists' (and OUTDIR/checkpoints failed only at the first checkpoint); --check, which
+    does not create the directories, passed: both now name the file."""
+    from mpisph.check import output_refusal
+    outdir = os.path.join(mpi_tmp_path, "run")
+    blocker = os.path.join(outdir, name)
+    if comm.rank == 0:
+        os.makedirs(outdir)
+        with open(blocker, "w") as f:
+            f.write("mine\n")
+    comm.barrier()
+    expected = f"{outdir}: cannot use as output directory: {blocker} is a file, not a directory"
+    for overwrite in (False, True):
+        with pytest.raises(OutputError) as info:
+            prepare_output_dir(comm, outdir, overwrite=overwrite)
+        assert str(info.value) == expected and info.value.exit_code == 4
+        assert output_refusal(outdir, overwrite) == expected
+    assert open(blocker).read() == "mine\n"
+
+
 def test_prepare_unusable_path_raises_on_every_rank(comm, mpi_tmp_path):
     blocker = os.path.join(mpi_tmp_path, "a-file")
     if comm.rank == 0:
