@@ -22,7 +22,7 @@ import errno
 import glob
 import json
 import os
-import shutil
+import re
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -30,9 +30,15 @@ import numpy as np
 from mpisph._deps import h5py as _import_h5py
 from mpisph.errors import MpisphError, OutputError
 
-# Files and directories a run writes into OUTDIR; --overwrite removes these only.
+# Files and directories a run writes into OUTDIR (and the ``.tmp`` of a write that was
+# killed); --overwrite removes these only: a user's file anywhere in OUTDIR stays.
 RUN_FILES = ("diagnostics.csv", "summary.json", "particles.xdmf")
 RUN_DIRS = ("snapshots", "checkpoints")
+RUN_DIR_FILES = {
+    "snapshots": re.compile(r"^(step|failure_step|polyvertex)_\d+\.h5(\.tmp)?$"),
+    "checkpoints": re.compile(r"^step_\d+\.h5(\.tmp)?$"),
+}
+"""The names of the files a run writes in each of ``RUN_DIRS``."""
 
 # Attribute listing which snapshot attributes hold JSON-encoded values.
 _JSON_ATTRS = "_json_attrs"
@@ -126,16 +132,22 @@ def blocked_run_dir(outdir: str) -> str | None:
 
 
 def _remove_run(outdir: str) -> None:
+    """Remove the files a run wrote in ``outdir`` (``RUN_FILES`` and their ``.tmp``,
+    ``RUN_DIR_FILES``), then ``RUN_DIRS`` if that left them empty (--overwrite)."""
     for name in RUN_FILES:
-        path = os.path.join(outdir, name)
-        if os.path.lexists(path):
-            os.remove(path)
-    for name in RUN_DIRS:
-        path = os.path.join(outdir, name)
-        if os.path.islink(path) or os.path.isfile(path):
-            os.remove(path)
-        elif os.path.isdir(path):
-            shutil.rmtree(path)
+        for path in (os.path.join(outdir, name), os.path.join(outdir, name + ".tmp")):
+            if os.path.lexists(path):
+                os.remove(path)
+    for name, pattern in RUN_DIR_FILES.items():
+        directory = os.path.join(outdir, name)
+        if not os.path.isdir(directory):
+            continue   # a file in its way is refused by blocked_run_dir, not removed
+        for entry in os.listdir(directory):
+            path = os.path.join(directory, entry)
+            if pattern.match(entry) and not os.path.isdir(path):
+                os.remove(path)
+        if not os.path.islink(directory) and not os.listdir(directory):
+            os.rmdir(directory)   # a link to a directory elsewhere is the user's: kept
 
 
 def prepare_output_dir(comm, outdir: str, overwrite: bool, restart: str | None = None) -> None:
@@ -145,8 +157,8 @@ def prepare_output_dir(comm, outdir: str, overwrite: bool, restart: str | None =
     (a ``diagnostics.csv``, ``summary.json``, ``snapshots/step_*.h5`` or
     ``checkpoints/step_*.h5``) and
     ``overwrite`` is false, or if the directory cannot be created or written.
-    With ``overwrite`` the previous run's files (``RUN_FILES``, ``RUN_DIRS``)
-    are removed first; any other file in ``outdir`` is left alone.  ``restart``
+    With ``overwrite`` the previous run's files (``RUN_FILES``, ``RUN_DIR_FILES``)
+    are removed first; any other file in ``outdir`` or its ``RUN_DIRS`` is left alone.  ``restart``
     (``--restart``: the run continues where a checkpoint left it) is the run
     directory of the checkpoint: the run there is kept as it is (checkpoint.py
     trims what came after), a different run in ``outdir`` is refused.

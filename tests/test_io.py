@@ -142,6 +142,36 @@ def test_prepare_names_a_file_in_the_way_of_the_run_directories(comm, mpi_tmp_pa
     assert open(blocker).read() == "mine\n"
 
 
+def test_prepare_overwrite_keeps_the_users_files_in_the_run_directories(comm, mpi_tmp_path):
+    """--overwrite removed snapshots/ and checkpoints/ whole, a user's files in them too,
+    though the README says it removes only the run's own files."""
+    outdir = os.path.join(mpi_tmp_path, "run")
+    written = ["diagnostics.csv", "summary.json.tmp", "particles.xdmf.tmp",
+               os.path.join("snapshots", "step_0000010.h5"),
+               os.path.join("snapshots", "failure_step_0000011.h5"),
+               os.path.join("snapshots", "polyvertex_100.h5"),
+               os.path.join("snapshots", "polyvertex_100.h5.tmp"),
+               os.path.join("checkpoints", "step_0000010.h5"),
+               os.path.join("checkpoints", "step_0000020.h5.tmp")]
+    mine = [os.path.join("snapshots", "step_0000010.h5.bak"),
+            os.path.join("snapshots", "notes.txt"),
+            os.path.join("checkpoints", "step_0000010-before-the-fix.h5"),
+            os.path.join("checkpoints", "keep", "step_0000030.h5")]
+    if comm.rank == 0:
+        os.makedirs(os.path.join(outdir, "checkpoints", "keep"))
+        os.makedirs(os.path.join(outdir, "snapshots"))
+        for name in written + mine:
+            with open(os.path.join(outdir, name), "w") as f:
+                f.write("x\n")
+    comm.barrier()
+    prepare_output_dir(comm, outdir, overwrite=True)
+    for name in written:
+        assert not os.path.exists(os.path.join(outdir, name)), name
+    for name in mine:
+        assert open(os.path.join(outdir, name)).read() == "x\n", name
+    assert sorted(os.listdir(outdir)) == ["checkpoints", "snapshots"]
+
+
 def test_prepare_unusable_path_raises_on_every_rank(comm, mpi_tmp_path):
     blocker = os.path.join(mpi_tmp_path, "a-file")
     if comm.rank == 0:
