@@ -22,7 +22,7 @@ import errno
 import glob
 import json
 import os
-import shutil
+import re
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -30,9 +30,15 @@ import numpy as np
 from mpisph._deps import h5py as _import_h5py
 from mpisph.errors import MpisphError, OutputError
 
-# Files and directories a run writes into OUTDIR; --overwrite removes these only.
+# Files and directories a run writes into OUTDIR (and the ``.tmp`` of a write that was
+# killed); --overwrite removes these only: a user's file anywhere in OUTDIR stays.
 RUN_FILES = ("diagnostics.csv", "summary.json", "particles.xdmf")
 RUN_DIRS = ("snapshots", "checkpoints")
+RUN_DIR_FILES = {
+    "snapshots": re.compile(r"^(step|failure_step|polyvertex)_\d+\.h5(\.tmp)?$"),
+    "checkpoints": re.compile(r"^step_\d+\.h5(\.tmp)?$"),
+}
+"""The names of the files a run writes in each of ``RUN_DIRS``."""
 
 # Attribute listing which snapshot attributes hold JSON-encoded values.
 _JSON_ATTRS = "_json_attrs"
@@ -81,6 +87,28 @@ def existing_run_message(outdir: str) -> str:
             "or --restart to continue it")
 
 
+def other_run_message(outdir: str, checkpoint_run: str) -> str:
+    """The refusal of a restart into an ``outdir`` that holds a run other than the
+    checkpoint's (its rows, snapshots and summary would be mixed with the restart's)."""
+    return (f"{outdir}: already holds a run other than the checkpoint's ({checkpoint_run}); "
+            f"restart into {checkpoint_run} (leave out -o) or into a new or empty directory")
+
+
+def holds_other_run(outdir: str, checkpoint_run: str) -> bool:
+    """Whether ``outdir`` holds a run other than the one in ``checkpoint_run``, the run
+    directory of a restart's checkpoint (the parent of its ``checkpoints/``).
+
+    A run is known by its directory: the checkpoint must lie in ``outdir/checkpoints``
+    (``--restart latest`` and ``--restart FILE`` without ``-o`` always do).  Serial.
+    """
+    if not os.path.isdir(outdir) or not holds_run(outdir):
+        return False
+    try:
+        return not os.path.samefile(outdir, checkpoint_run)
+    except OSError:   # the checkpoint's directory is gone: not this one
+        return True
+
+
 def holds_run(outdir: str) -> bool:
     """Whether ``outdir`` holds a run's files (a new run there needs --overwrite)."""
     if any(os.path.exists(os.path.join(outdir, name))
@@ -91,39 +119,64 @@ def holds_run(outdir: str) -> bool:
                for directory in ("snapshots", "checkpoints"))
 
 
-def _remove_run(outdir: str) -> None:
-    for name in RUN_FILES:
-        path = os.path.join(outdir, name)
-        if os.path.lexists(path):
-            os.remove(path)
+def blocked_run_dir(outdir: str) -> str | None:
+    """Why ``outdir`` cannot hold the run's directories (``RUN_DIRS``): one of them is
+    a file or a dangling link, in the way of the run's snapshots or checkpoints; or None.
+    Serial."""
     for name in RUN_DIRS:
         path = os.path.join(outdir, name)
-        if os.path.islink(path) or os.path.isfile(path):
-            os.remove(path)
-        elif os.path.isdir(path):
-            shutil.rmtree(path)
+        if os.path.lexists(path) and not os.path.isdir(path):
+            what = "a file, not a directory" if os.path.isfile(path) else "not a directory"
+            return f"{outdir}: cannot use as output directory: {path} is {what}"
+    return None
 
 
-def prepare_output_dir(comm, outdir: str, overwrite: bool, restart: bool = False) -> None:
+def _remove_run(outdir: str) -> None:
+    """Remove the files a run wrote in ``outdir`` (``RUN_FILES`` and their ``.tmp``,
+    ``RUN_DIR_FILES``), then ``RUN_DIRS`` if that left them empty (--overwrite)."""
+    for name in RUN_FILES:
+        for path in (os.path.join(outdir, name), os.path.join(outdir, name + ".tmp")):
+            if os.path.lexists(path):
+                os.remove(path)
+    for name, pattern in RUN_DIR_FILES.items():
+        directory = os.path.join(outdir, name)
+        if not os.path.isdir(directory):
+            continue   # a file in its way is refused by blocked_run_dir, not removed
+        for entry in os.listdir(directory):
+            path = os.path.join(directory, entry)
+            if pattern.match(entry) and not os.path.isdir(path):
+                os.remove(path)
+        if not os.path.islink(directory) and not os.listdir(directory):
+            os.rmdir(directory)   # a link to a directory elsewhere is the user's: kept
+
+
+def prepare_output_dir(comm, outdir: str, overwrite: bool, restart: str | None = None) -> None:
     """Create ``outdir`` and ``outdir/snapshots`` for a new run.  Collective.
 
     Raises ``OutputError`` on every rank if ``outdir`` already holds a run
     (a ``diagnostics.csv``, ``summary.json``, ``snapshots/step_*.h5`` or
     ``checkpoints/step_*.h5``) and
     ``overwrite`` is false, or if the directory cannot be created or written.
-    With ``overwrite`` the previous run's files (``RUN_FILES``, ``RUN_DIRS``)
-    are removed first; any other file in ``outdir`` is left alone.  With
-    ``restart`` (``--restart``: the run continues where a checkpoint left it)
-    an existing run is kept as it is; checkpoint.py trims what came after.
+    With ``overwrite`` the previous run's files (``RUN_FILES``, ``RUN_DIR_FILES``)
+    are removed first; any other file in ``outdir`` or its ``RUN_DIRS`` is left alone.  ``restart``
+    (``--restart``: the run continues where a checkpoint left it) is the run
+    directory of the checkpoint: the run there is kept as it is (checkpoint.py
+    trims what came after), a different run in ``outdir`` is refused.
     """
     if overwrite and restart:
         raise ValueError("prepare_output_dir: overwrite and restart exclude each other")
 
     def prepare() -> None:
-        if os.path.isdir(outdir) and holds_run(outdir) and not restart:
+        if restart:
+            if holds_other_run(outdir, restart):
+                raise OutputError(other_run_message(outdir, restart))
+        elif os.path.isdir(outdir) and holds_run(outdir):
             if not overwrite:
                 raise OutputError(existing_run_message(outdir))
             _remove_run(outdir)
+        blocked = blocked_run_dir(outdir)
+        if blocked:
+            raise OutputError(blocked)
         os.makedirs(os.path.join(outdir, "snapshots"), exist_ok=True)
         # Permission bits say nothing for root or on read-only mounts: try it.
         probe = os.path.join(outdir, f".mpisph-write-test-{os.getpid()}")
@@ -383,6 +436,7 @@ class DiagnosticsWriter:
         self.columns = list(columns)
         self._file = None
         self._writer = None
+        self._failed = False   # a row could not be written (and its error was raised)
         if len(set(self.columns)) != len(self.columns):
             raise ValueError(f"diagnostics columns repeat a name: {self.columns}")
 
@@ -421,23 +475,44 @@ class DiagnosticsWriter:
                 raise ValueError(f"unknown diagnostics columns: {sorted(unknown)}")
             if self._writer is None:
                 raise OutputError(f"{self.path}: diagnostics writer is closed")
-            self._writer.writerow([_format_value(values.get(c)) for c in self.columns])
-            self._file.flush()
+            try:
+                self._writer.writerow([_format_value(values.get(c)) for c in self.columns])
+                self._file.flush()
+            except OSError:
+                self._failed = True
+                raise
 
         _on_root(self.comm, write, f"{self.path}: cannot write diagnostics")
 
     def close(self) -> None:
-        """Close the file (rank 0); later ``write_row`` calls raise."""
-        if self._file is not None:
-            self._file.close()
-            self._file = None
-            self._writer = None
+        """Close the file (rank 0); later ``write_row`` calls raise.
+
+        Every row was flushed as it was written, so the close has nothing to write
+        unless a row failed: the retry of its bytes fails again (a full disk) and is
+        not reported twice.  Any other failure (a full disk that a network file
+        system reports only at close) raises OutputError on rank 0 alone.
+        """
+        if self._file is None:
+            return
+        stream, self._file, self._writer = self._file, None, None
+        try:
+            stream.close()   # closed even if its flush raises
+        except OSError as exc:
+            if self._failed:
+                return
+            error = OutputError(f"{self.path}: cannot write diagnostics: {_reason(exc)}")
+            error.collective = False   # the other ranks hold no file: rank 0 alone knows
+            raise error from None
 
     def __enter__(self) -> "DiagnosticsWriter":
         return self
 
-    def __exit__(self, *exc_info) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            self.close()
+        except OutputError:
+            if exc is None:
+                raise   # else the error unwinding is the one to report, not the close's
 
 
 # -- JSON --------------------------------------------------------------------

@@ -23,7 +23,7 @@ from . import io
 from . import metrics
 from .decomposition import Decomposition, global_rows
 from .case import DT_FLOOR_FRACTION
-from .errors import CaseError, MpisphError, SolverError
+from .errors import CaseError, MpisphError, OutputError, SolverError
 from .integrator import Neighbourhood, prescribed_step, projection_step, warm_up_kernels
 from .kernel import SUPPORT
 from .parallel import first_failure, global_count, global_max_norm, global_min, global_sum
@@ -256,7 +256,8 @@ class Simulation:
                 self.viscosity = ImplicitViscosity(comm, PETSc, {
                     "ksp_type": v.ksp_type, "pc_type": v.pc_type, "ksp_rtol": v.rtol,
                     "ksp_max_it": v.max_it, **v.options}, timers=self.timers)
-            io.prepare_output_dir(comm, outdir, overwrite, restart=restart is not None)
+            io.prepare_output_dir(comm, outdir, overwrite, restart=(
+                None if restart is None else checkpoint.run_directory(restart.path)))
             if restart is not None:
                 checkpoint.trim_run(comm, outdir, restart.step)   # drop what came after it
             self.diagnostics = io.DiagnosticsWriter(comm, f"{outdir}/diagnostics.csv",
@@ -914,12 +915,16 @@ class Simulation:
         return self
 
     def __exit__(self, exc_type, exc, tb):
-        if exc is not None and not (isinstance(exc, MpisphError) and exc.collective):
-            # this rank alone failed (the run is about to be aborted): destroying the
-            # PETSc objects is collective and could wait for the others for ever
-            self.diagnostics.close()
-            return
-        self.close()
+        try:
+            if exc is not None and not (isinstance(exc, MpisphError) and exc.collective):
+                # this rank alone failed (the run is about to be aborted): destroying the
+                # PETSc objects is collective and could wait for the others for ever
+                self.diagnostics.close()
+                return
+            self.close()
+        except OutputError:
+            if exc is None:
+                raise   # else the error unwinding is the one to report, not the close's
 
 
 def _poiseuille_metrics(sim: "Simulation") -> dict:

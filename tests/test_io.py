@@ -77,6 +77,27 @@ def test_prepare_refuses_existing_run(comm, mpi_tmp_path, marker):
     assert os.path.exists(os.path.join(outdir, marker))  # nothing removed
 
 
+def test_prepare_for_a_restart_refuses_another_run(comm, mpi_tmp_path):
+    """A restart (``restart``: the checkpoint's run directory) continues the run there,
+    takes an empty directory, and refuses one that holds another run."""
+    own, other = os.path.join(mpi_tmp_path, "own"), os.path.join(mpi_tmp_path, "other")
+    if comm.rank == 0:
+        for outdir in (own, other):
+            os.makedirs(os.path.join(outdir, "checkpoints"))
+            with open(os.path.join(outdir, "diagnostics.csv"), "w") as f:
+                f.write("step\n1\n")
+    comm.barrier()
+    prepare_output_dir(comm, own, overwrite=False, restart=own)
+    prepare_output_dir(comm, os.path.join(mpi_tmp_path, "new"), overwrite=False, restart=own)
+    with pytest.raises(OutputError) as info:
+        prepare_output_dir(comm, other, overwrite=False, restart=own)
+    assert str(info.value) == (f"{other}: already holds a run other than the checkpoint's "
+                               f"({own}); restart into {own} (leave out -o) or into a new or "
+                               "empty directory")
+    assert info.value.exit_code == 4
+    assert open(os.path.join(other, "diagnostics.csv")).read() == "step\n1\n"
+
+
 def test_prepare_overwrite_removes_only_run_files(comm, mpi_tmp_path):
     outdir = os.path.join(mpi_tmp_path, "run")
     old = ["diagnostics.csv", "summary.json", "particles.xdmf",
@@ -97,6 +118,58 @@ def test_prepare_overwrite_removes_only_run_files(comm, mpi_tmp_path):
     assert sorted(os.listdir(outdir)) == ["case.toml", "notes", "snapshots"]
     assert os.listdir(os.path.join(outdir, "snapshots")) == []
     assert os.path.exists(os.path.join(outdir, "notes", "todo.txt"))
+
+
+@pytest.mark.parametrize("name", ["snapshots", "checkpoints"])
+def test_prepare_names_a_file_in_the_way_of_the_run_directories(comm, mpi_tmp_path, name):
+    """A plain file OUTDIR/snapshots gave 'OUTDIR: cannot use as output directory: File
+    exists' (and OUTDIR/checkpoints failed only at the first checkpoint); --check, which
+    does not create the directories, passed: both now name the file."""
+    from mpisph.check import output_refusal
+    outdir = os.path.join(mpi_tmp_path, "run")
+    blocker = os.path.join(outdir, name)
+    if comm.rank == 0:
+        os.makedirs(outdir)
+        with open(blocker, "w") as f:
+            f.write("mine\n")
+    comm.barrier()
+    expected = f"{outdir}: cannot use as output directory: {blocker} is a file, not a directory"
+    for overwrite in (False, True):
+        with pytest.raises(OutputError) as info:
+            prepare_output_dir(comm, outdir, overwrite=overwrite)
+        assert str(info.value) == expected and info.value.exit_code == 4
+        assert output_refusal(outdir, overwrite) == expected
+    assert open(blocker).read() == "mine\n"
+
+
+def test_prepare_overwrite_keeps_the_users_files_in_the_run_directories(comm, mpi_tmp_path):
+    """--overwrite removed snapshots/ and checkpoints/ whole, a user's files in them too,
+    though the README says it removes only the run's own files."""
+    outdir = os.path.join(mpi_tmp_path, "run")
+    written = ["diagnostics.csv", "summary.json.tmp", "particles.xdmf.tmp",
+               os.path.join("snapshots", "step_0000010.h5"),
+               os.path.join("snapshots", "failure_step_0000011.h5"),
+               os.path.join("snapshots", "polyvertex_100.h5"),
+               os.path.join("snapshots", "polyvertex_100.h5.tmp"),
+               os.path.join("checkpoints", "step_0000010.h5"),
+               os.path.join("checkpoints", "step_0000020.h5.tmp")]
+    mine = [os.path.join("snapshots", "step_0000010.h5.bak"),
+            os.path.join("snapshots", "notes.txt"),
+            os.path.join("checkpoints", "step_0000010-before-the-fix.h5"),
+            os.path.join("checkpoints", "keep", "step_0000030.h5")]
+    if comm.rank == 0:
+        os.makedirs(os.path.join(outdir, "checkpoints", "keep"))
+        os.makedirs(os.path.join(outdir, "snapshots"))
+        for name in written + mine:
+            with open(os.path.join(outdir, name), "w") as f:
+                f.write("x\n")
+    comm.barrier()
+    prepare_output_dir(comm, outdir, overwrite=True)
+    for name in written:
+        assert not os.path.exists(os.path.join(outdir, name)), name
+    for name in mine:
+        assert open(os.path.join(outdir, name)).read() == "x\n", name
+    assert sorted(os.listdir(outdir)) == ["checkpoints", "snapshots"]
 
 
 def test_prepare_unusable_path_raises_on_every_rank(comm, mpi_tmp_path):
@@ -283,6 +356,31 @@ def test_diagnostics_unwritable_raises_on_every_rank(comm, mpi_tmp_path):
         DiagnosticsWriter(comm, path, ["step"])
     assert str(info.value).startswith(path)
     assert _same_on_all_ranks(comm, str(info.value))
+
+
+def _fill_the_disk(writer: DiagnosticsWriter) -> None:
+    """From here on rank 0's rows go to /dev/full: ENOSPC on the flush, as on a full disk."""
+    if writer.comm.rank == 0:
+        writer._file.close()
+        writer._file = open("/dev/full", "w", newline="")
+        writer._writer = csv.writer(writer._file, lineterminator="\n")
+
+
+def test_diagnostics_full_disk_raises_on_every_rank_and_the_close_does_not_mask_it(
+        comm, mpi_tmp_path):
+    """The row that met the full disk stays in the file's buffer, and the close's flush
+    failed on it again: an OSError out of close() (and of the with block) on rank 0 hid
+    the OutputError, which became an internal error and MPI_Abort (exit 1, not 4)."""
+    path = os.path.join(mpi_tmp_path, "diagnostics.csv")
+    with pytest.raises(OutputError) as info:
+        with DiagnosticsWriter(comm, path, ["step"]) as writer:
+            writer.write_row({"step": 1})
+            _fill_the_disk(writer)
+            writer.write_row({"step": 2})
+    assert str(info.value) == f"{path}: cannot write diagnostics: No space left on device"
+    assert info.value.exit_code == 4 and info.value.collective
+    writer.close()                     # closed already: nothing to do, nothing raised
+    assert open(path).read() == "step\n1\n"
 
 
 # -- JSON --------------------------------------------------------------------
