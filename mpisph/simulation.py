@@ -557,14 +557,22 @@ class Simulation:
             io.write_snapshot(self.comm, io.snapshot_path(self.outdir, self.step), fields, attrs)
             self.xdmf.append(self.step, self.time, fields)   # rank 0 rewrites particles.xdmf
 
+    def fraction_done(self, step: int, time: float) -> float:
+        """The share of the run done at ``step``, ``time``: of whichever limit ends it
+        first, the end time (or its fixed step count) or ``time.max_steps``."""
+        n = self.n_fixed_steps()
+        fraction = step / n if n else time / self.case.time.end
+        if self.case.time.max_steps:
+            fraction = max(fraction, step / self.case.time.max_steps)
+        return fraction
+
     def progress(self, dt: float, iterations: int, started: float) -> None:
         if self.comm.rank != 0:
             return
         elapsed = wallclock.perf_counter() - started
-        n = self.n_fixed_steps()
-        fraction = self.step / n if n else self.time / self.case.time.end
+        fraction = self.fraction_done(self.step, self.time)
         if self.restart is not None:   # this segment's share: it began at the checkpoint
-            begun = self.restart.step / n if n else self.restart.time / self.case.time.end
+            begun = self.fraction_done(self.restart.step, self.restart.time)
             fraction = (fraction - begun) / (1 - begun) if begun < 1 else 1.0
         eta = elapsed * (1 - fraction) / fraction if fraction > 0 else float("nan")
         print(f"step {self.step:7d}  t = {self.time:.6g}  dt = {dt:.3e}  ksp = {iterations:3d}  "

@@ -256,3 +256,14 @@ def test_numerical_failure_leaves_a_diagnostic_snapshot(tmp_path):
     snap = read_snapshot(str(out / "snapshots" / "failure_step_0000001.h5"))
     assert snap["attrs"]["step"] == 1 and len(snap["id"]) == 400
     assert (out / "snapshots" / "step_0000000.h5").exists()      # the last good output is kept
+
+
+def test_progress_eta_is_zero_on_the_last_step_of_max_steps(tmp_path):
+    """time.max_steps ends this run 400 x before time.end would: the ETA is of the step
+    limit, so the last progress line (printed as the run finishes) shows 0:00:00."""
+    result = mpisph(CASE, "-o", str(tmp_path / "eta"), "--set", "particles.spacing=0.1",
+                    "--set", "time.max_steps=3", "--set", "output.progress_seconds=1e9")
+    assert result.returncode == 0, result.stderr
+    progress = [line for line in result.stdout.splitlines() if line.startswith("step ")]
+    assert len(progress) == 1 and progress[0].startswith("step       3"), result.stdout
+    assert progress[0].endswith("ETA 0:00:00"), progress[0]
