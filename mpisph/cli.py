@@ -159,15 +159,42 @@ def _print_error(message: str) -> None:
     print(f"mpisph: error: {message}", file=sys.stderr, flush=True)
 
 
+LAUNCHER_RANK_VARIABLES = ("OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "SLURM_PROCID")
+"""Where Open MPI's mpirun, MPICH's mpiexec (hydra), PMIx launchers and srun put this
+process's rank, read before MPI starts."""
+
+
+def launcher_rank() -> int:
+    """This process's rank as its launcher gives it (0 outside a launcher)."""
+    for name in LAUNCHER_RANK_VARIABLES:
+        value = os.environ.get(name, "").strip()
+        if value.isdigit():
+            return int(value)
+    return 0
+
+
+def early_error(err: MpisphError, prog: str = "mpisph") -> int:
+    """Report an error found before MPI starts (in argv) and return this rank's exit code.
+
+    Every rank parses the same argv and fails alike; rank 0 prints the line and exits
+    with the error's code, the other ranks print nothing and exit 0, leaving the job's
+    status to rank 0.  Were they to exit nonzero, mpirun would end the job, rank 0
+    included, as soon as the first of them did: a rank 0 slower to start (a loaded
+    machine) was killed before it printed, about 1 run in 10 on 3 ranks.  A rank
+    exiting 0 before MPI starts ends nothing, so rank 0 always prints, however late,
+    and mpirun's (or srun's) exit status is still rank 0's code."""
+    if launcher_rank() != 0:
+        return 0
+    print(f"{prog}: error: {err}", file=sys.stderr, flush=True)
+    return err.exit_code
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         args = parse_arguments(argv)
     except CaseError as err:
-        # every rank parses the same argv: print once, from rank 0
-        if os.environ.get("OMPI_COMM_WORLD_RANK", os.environ.get("PMI_RANK", "0")) == "0":
-            _print_error(str(err))
-        return err.exit_code
+        return early_error(err)
     if args.help:
         print(USAGE)
         return 0

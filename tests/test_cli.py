@@ -83,6 +83,27 @@ def test_broken_command_line(tmp_path, args, fragment):
     assert not (tmp_path / "out").exists()
 
 
+def test_command_line_error_under_mpirun_is_printed_once_every_time():
+    """Under mpirun each rank finds the argv error before MPI starts; the line must come
+    out once, from rank 0, even when rank 0 is the last to get there (it used to be
+    killed by mpirun as soon as another rank exited nonzero: no line, 1 run in 10 on 3
+    ranks).  A rank 0 started a second late (MPMD: ``sh -c 'sleep 1; exec ...'``) makes
+    that certain; the plain runs repeat the ordinary case."""
+    mpisph_argv = [PYTHON, "-m", "mpisph", CASE]
+    late_rank_0 = ["sh", "-c", 'sleep 1; exec "$@"', "sh"]
+    runs = [(["-n", "1", *late_rank_0, *mpisph_argv, "--ovewrite", ":", "-n", str(n - 1),
+              *mpisph_argv, "--ovewrite"], "unknown option --ovewrite") for n in (2, 3)]
+    runs.append((["-n", "1", *late_rank_0, *mpisph_argv, "--set", ":", "-n", "2",
+                  *mpisph_argv, "--set"], "--set needs KEY=VALUE"))
+    runs += [(["-n", "3", *mpisph_argv, "--ovewrite"], "unknown option --ovewrite")] * 8
+    for mpirun_args, fragment in runs:
+        result = subprocess.run(["mpirun", *mpirun_args], capture_output=True, text=True,
+                                cwd=REPO, timeout=60, env=dict(os.environ, **MPI_ENV))
+        assert result.returncode == 2, (mpirun_args, result.stderr)
+        errors = [line for line in result.stderr.splitlines() if "mpisph: error:" in line]
+        assert len(errors) == 1 and fragment in errors[0], (mpirun_args, result.stderr)
+
+
 def test_help_documents_options():
     result = mpisph("--help")
     assert result.returncode == 0
