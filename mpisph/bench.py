@@ -54,9 +54,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import CaseError, MpisphError, OutputError
 from .parallel import temporary_directory
 from .timing import OTHER, PHASES, fractions, max_over_ranks
 
+PROG = "mpisph.bench"
+"""The name that starts the benchmark's error lines (``mpisph.bench: error: ...``)."""
 RUNS = Path(__file__).resolve().parent.parent / "runs"
 TWO_PHASE = "two_phase"
 CASE_FILES = {2: RUNS / "taylor_green.toml", 3: RUNS / "taylor_green_3d.toml",
@@ -268,6 +271,35 @@ def markdown_table(results: list[dict], shares: str = "phase_fractions") -> str:
     return "\n".join(lines)
 
 
+REPORT_KEYS = ("case", "particles", "ranks", "seconds_per_step",
+               "particle_steps_per_second_per_rank", "phase_fractions", "ksp_iterations_per_step")
+"""The keys of a result that ``scaling_report`` reads."""
+
+
+def read_results(path: str) -> list[dict]:
+    """The ``results`` of a ``--json`` file; OutputError naming the file (exit 4, as for
+    an unreadable checkpoint) if it cannot be read or is not a benchmark's report."""
+    try:
+        with open(path) as stream:
+            report = json.load(stream)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot read benchmark results: "
+                          f"{exc.strerror or exc}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise OutputError(f"{path}: cannot read benchmark results: not JSON ({exc})") from None
+    results = report.get("results") if isinstance(report, dict) else None
+    if not isinstance(results, list):
+        raise OutputError(f"{path}: cannot read benchmark results: no 'results' list "
+                          f"(not a file written by {PROG} --json)")
+    for k, r in enumerate(results):
+        missing = [key for key in REPORT_KEYS if not isinstance(r, dict) or key not in r]
+        if missing or not isinstance(r["phase_fractions"], dict) \
+                or "halo_exchange" not in r["phase_fractions"]:
+            what = f"no {missing[0]!r}" if missing else "no phase_fractions.halo_exchange"
+            raise OutputError(f"{path}: cannot read benchmark results: result {k} has {what}")
+    return results
+
+
 def scaling_report(paths: list[str]) -> str:
     """Parallel efficiency and halo share from bench JSON files at several rank counts.
 
@@ -281,15 +313,14 @@ def scaling_report(paths: list[str]) -> str:
     strong: dict[tuple[str, int], dict[int, dict]] = {}
     weak: dict[tuple[str, float], dict[int, dict]] = {}
     for path in paths:
-        with open(path) as stream:
-            for r in json.load(stream)["results"]:
-                per_rank = r.get("particles_per_rank_target")
-                group = (strong.setdefault((r["case"], r["particles"]), {}) if per_rank is None
-                         else weak.setdefault((r["case"], per_rank), {}))
-                known = group.get(r["ranks"])
-                # several files of one configuration (repeats): keep the fastest
-                if known is None or r["seconds_per_step"] < known["seconds_per_step"]:
-                    group[r["ranks"]] = r
+        for r in read_results(path):
+            per_rank = r.get("particles_per_rank_target")
+            group = (strong.setdefault((r["case"], r["particles"]), {}) if per_rank is None
+                     else weak.setdefault((r["case"], per_rank), {}))
+            known = group.get(r["ranks"])
+            # several files of one configuration (repeats): keep the fastest
+            if known is None or r["seconds_per_step"] < known["seconds_per_step"]:
+                group[r["ranks"]] = r
     nan = float("nan")
 
     def rate(r: dict, cpu: bool) -> float:
@@ -336,8 +367,17 @@ def _size(text: str) -> float:
     return value
 
 
+class _ArgumentParser(argparse.ArgumentParser):
+    """argparse whose errors are raised (CaseError), for ``main`` to print once, from
+    rank 0 (argparse prints its usage and the error on every rank)."""
+
+    def error(self, message: str):
+        raise CaseError(message)
+
+
 def parse_arguments(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
-    parser = argparse.ArgumentParser(
+    """Split argv into the benchmark's options and PETSc's; CaseError on misuse."""
+    parser = _ArgumentParser(
         prog="python -m mpisph.bench",
         description="Taylor-Green throughput benchmark (run under mpirun for several ranks). "
                     "Unknown options starting with '-' go to PETSc (e.g. -log_view).")
@@ -375,11 +415,63 @@ def parse_arguments(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     return args, rest
 
 
+def check_sizes(sizes: dict, steps: int, ranks: int, overrides: tuple[str, ...] = (),
+                per_rank: bool = False) -> None:
+    """Load every case the benchmark would run (as ``measure`` does, without building
+    anything): a CaseError before the first run, naming ``--set`` for the user's own
+    overrides and ``--sizes`` for what the benchmark derives from a size (the spacing
+    and the box), so that a bad size or key is not found after minutes of runs."""
+    from .case import load_case
+
+    for dim, dim_sizes in sizes.items():
+        base = load_case(str(CASE_FILES[dim]))
+        if overrides:
+            load_case(str(CASE_FILES[dim]), list(overrides))   # "--set: ..." is the user's
+        for size in dim_sizes:
+            lattice, _ = (tiled_lattice if dim != TWO_PHASE else refined_lattice)(
+                base, size * ranks if per_rank else size)
+            try:
+                load_case(str(CASE_FILES[dim]),
+                          lattice + run_overrides(base, steps) + list(overrides))
+            except CaseError as err:
+                reason = str(err).removeprefix("--set: ")
+                keys = " and ".join(item.partition("=")[0] for item in lattice)
+                per = f" a rank on {ranks} rank(s)" if per_rank else ""
+                raise CaseError(f"--sizes {size:g}: no {base.name} case of {size:g} particles"
+                                f"{per} ({keys} are set from the size): {reason}") from None
+
+
+def json_refusal(path: str) -> str | None:
+    """Why ``--json PATH`` could not be written after the runs (checked before them),
+    or None."""
+    if os.path.isdir(path):
+        return f"{path}: cannot write --json results: a directory"
+    if os.path.exists(path):
+        return None if os.access(path, os.W_OK) else f"{path}: cannot write --json results: not writable"
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        return f"{path}: cannot write --json results: no directory {parent}"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"{path}: cannot write --json results: {parent} is not writable"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    args, petsc_args = parse_arguments(list(sys.argv[1:] if argv is None else argv))
-    if args.scaling_report:
-        print(scaling_report(args.scaling_report))
-        return 0
+    """The benchmark's command line.  Errors end it with one line ``mpisph.bench: error:``
+    from rank 0 and mpisph's exit codes (errors.py): those of the command line before MPI
+    starts as ``cli.early_error``; bad sizes, keys and --json paths before the first
+    run, on every rank alike (no MPI_Abort); a failure during a run as ``python -m
+    mpisph`` ends one."""
+    from .cli import early_error
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args, petsc_args = parse_arguments(argv)
+        if args.scaling_report:
+            print(scaling_report(args.scaling_report))
+            return 0
+    except MpisphError as err:
+        return early_error(err, PROG)
     dims = args.dim or ([] if args.two_phase else [2] if args.sizes else [2, 3])
     if args.two_phase:
         dims = [*dims, TWO_PHASE]
@@ -388,15 +480,31 @@ def main(argv: list[str] | None = None) -> int:
     from ._deps import init_petsc, mpi
     PETSc = init_petsc(petsc_args)
     comm = mpi().COMM_WORLD
-    if comm.rank == 0:
-        print(table_header(), flush=True)
     try:
+        # collective: every rank loads the same cases; rank 0 alone writes the JSON
+        check_sizes(sizes, args.steps, comm.size, tuple(args.set), args.per_rank)
+        refusal = comm.bcast(json_refusal(args.json) if args.json and comm.rank == 0
+                             else None, root=0)
+        if refusal is not None:
+            raise OutputError(refusal)
+        if comm.rank == 0:
+            print(table_header(), flush=True)
         report = run_benchmark(comm, PETSc, sizes, args.steps, args.repeat,
                                overrides=tuple(args.set), per_rank=args.per_rank)
+    except MpisphError as err:
+        if getattr(err, "collective", True):
+            if comm.rank == 0:
+                print(f"{PROG}: error: {err}", file=sys.stderr, flush=True)
+            return err.exit_code
+        # on this rank alone: the others may be waiting in a collective
+        print(f"{PROG}: error: rank {comm.rank}: {err}", file=sys.stderr, flush=True)
+        comm.Abort(err.exit_code)
+        return err.exit_code
     except Exception as err:
         # a failure on some ranks only would leave the others waiting in a collective
-        print(f"mpisph.bench: rank {comm.rank}: {type(err).__name__}: {err}", file=sys.stderr,
-              flush=True)
+        first = str(err).splitlines()[0] if str(err) else ""
+        print(f"{PROG}: error: rank {comm.rank}: internal error: {type(err).__name__}: {first}",
+              file=sys.stderr, flush=True)
         comm.Abort(1)
         return 1
     report["command_line"] = " ".join(["python", "-m", "mpisph.bench", *(argv or sys.argv[1:])])
@@ -406,9 +514,15 @@ def main(argv: list[str] | None = None) -> int:
             print("\nphase shares of CPU time:\n"
                   + markdown_table(report["results"], "phase_cpu_fractions"))
         if args.json:
-            with open(args.json, "w") as stream:
-                json.dump(report, stream, indent=2)
-                stream.write("\n")
+            try:
+                with open(args.json, "w") as stream:
+                    json.dump(report, stream, indent=2)
+                    stream.write("\n")
+            except OSError as exc:   # checked before the runs: a full disk, a race
+                print(f"{PROG}: error: {args.json}: cannot write --json results: "
+                      f"{exc.strerror or exc} (the table above has the results)",
+                      file=sys.stderr, flush=True)
+                return OutputError.exit_code
     return 0
 
 

@@ -13,6 +13,7 @@ import pytest
 from conftest import COMM, PETSc, PYTHON, REPO
 from mpisph import bench
 from mpisph.case import load_case
+from mpisph.errors import CaseError
 from mpisph.timing import OTHER, PHASES, Timers
 
 RESULT_KEYS = {"particles", "ranks", "seconds_per_step", "particle_steps_per_second_per_rank",
@@ -212,5 +213,56 @@ def test_petsc_options_pass_through_including_help():
                                          "-log_view"])
     assert args.sizes == [1e4]
     assert petsc == ["-help", "-pc_type", "hypre", "-log_view"]
-    with pytest.raises(SystemExit):
+    with pytest.raises(CaseError, match="unknown option --no-such-option"):
         bench.parse_arguments(["--no-such-option"])
+
+
+def _bench(*args, ranks=None):
+    from conftest import MPI_ENV
+    launch = ["mpirun", "-n", str(ranks)] if ranks else []
+    return subprocess.run([*launch, PYTHON, "-m", "mpisph.bench", *args], cwd=REPO,
+                          capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, **MPI_ENV))
+
+
+BAD_BENCH_ARGS = [
+    (["--sizes", "10", "--steps", "1"], 2, "--sizes 10: no taylor_green case of 10 particles "
+     "(particles.spacing and domain.upper are set from the size): key 'particles.spacing'"),
+    (["--sizes", "1e99"], 2, "--sizes 1e+99: no taylor_green case"),
+    (["--sizes", "400", "--set", "time.foo=1"], 2, "--set: unknown key 'time.foo'"),
+    (["--set", "bad"], 2, "--set 'bad': expected KEY=VALUE"),
+    (["--steps", "0"], 2, "--steps and --repeat must be at least 1"),
+    (["--scaling-report", "nope.json"], 4, "nope.json: cannot read benchmark results: No such file"),
+    (["--scaling-report", "NORESULTS"], 4, "cannot read benchmark results: no 'results' list"),
+    (["--scaling-report", "NOTJSON"], 4, "cannot read benchmark results: not JSON"),
+    (["--sizes", "400", "--steps", "1", "--json", "/nonexistent/x.json"], 4,
+     "/nonexistent/x.json: cannot write --json results: no directory /nonexistent"),
+]
+
+
+@pytest.mark.serial
+@pytest.mark.parametrize("args,code,fragment", BAD_BENCH_ARGS,
+                         ids=[" ".join(a[0]) for a in BAD_BENCH_ARGS])
+def test_bad_benchmark_arguments_end_with_one_line_before_any_run(tmp_path, args, code, fragment):
+    """Bad sizes, keys and files: one line ``mpisph.bench: error:``, mpisph's exit code
+    (2 usage/case, 4 files), and before the first run (no table: an unwritable --json
+    used to be found after the whole benchmark)."""
+    (tmp_path / "NORESULTS").write_text('{"benchmark": "mpisph.bench"}\n')
+    (tmp_path / "NOTJSON").write_text("case ranks particles\n")
+    args = [str(tmp_path / a) if a in ("NORESULTS", "NOTJSON", "nope.json") else a for a in args]
+    result = _bench(*args)
+    assert result.returncode == code, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mpisph.bench: error: "), result.stderr
+    assert fragment in lines[0], lines[0]
+    assert "ranks" not in result.stdout          # no run started: not even the table header
+
+
+@pytest.mark.serial
+def test_bad_benchmark_size_on_two_ranks_is_one_line_without_mpi_abort():
+    result = _bench("--sizes", "10", "--steps", "1", ranks=2)
+    assert result.returncode == 2, result.stderr
+    errors = [line for line in result.stderr.splitlines() if "error" in line.lower()]
+    assert len(errors) == 1 and errors[0].startswith("mpisph.bench: error: --sizes 10:"), \
+        result.stderr
+    assert "MPI_ABORT" not in result.stderr and "ORTE_ERROR_LOG" not in result.stderr
