@@ -17,6 +17,7 @@ tolerance.
 """
 from __future__ import annotations
 
+import time
 from typing import NamedTuple
 
 import numpy as np
@@ -258,6 +259,27 @@ BOOMERAMG_DEFAULTS: dict[int, dict[str, object]] = {
 """BoomerAMG options by dimension, used where neither the case nor the command line sets them."""
 
 
+OPTION_ERRORS = {56: "not supported", 86: "unknown type",
+                 92: "no factorisation of this matrix type: MatGetFactor failed"}
+"""PETSc error codes (petscerror.h, PETSc 3.18: PETSC_ERR_SUP, PETSC_ERR_ARG_UNKNOWN_TYPE,
+PETSC_ERR_MISSING_FACTOR) that, in the first preconditioner set-up, say the options ask
+for what PETSc cannot do with this matrix on these ranks (``-pc_type icc`` on several
+ranks: 92), not that the particle field blew up: a usage error, exit 2."""
+
+SETUP_AGREEMENT_SECONDS = 10.0
+"""How long a rank whose first set-up failed with an ``OPTION_ERRORS`` code waits for the
+others to say how theirs went (they arrive as soon as their own set-up ends); past it,
+one of them is taken to be stuck inside the set-up and the run is aborted instead."""
+
+
+def _unsupported(name: str, section: str, ierr: int, stage: str, in_effect: str) -> CaseError:
+    """The one-line CaseError of options PETSc refused (``stage``: where), naming the
+    options ``in_effect``."""
+    meaning = f"{OPTION_ERRORS[ierr]}, " if ierr in OPTION_ERRORS else ""
+    return CaseError(f"the {name} solver's options are not accepted by PETSc (error {ierr}, "
+                     f"{meaning}{stage}; {in_effect}): check [{section}] and the PETSc options")
+
+
 class PressureSolver:
     """KSP for eq. (12), created once per run; ``solve`` takes each step's matrix.
 
@@ -280,6 +302,7 @@ class PressureSolver:
         self.PETSc = PETSc
         self.timers = timers if timers is not None else Timers(comm, PETSc)
         self.name = name
+        self.section = section
         self.assembly_phase, self.setup_phase, self.solve_phase = phases
         db = PETSc.Options()
         inserted = []
@@ -294,14 +317,21 @@ class PressureSolver:
             if prefix:
                 self.ksp.setOptionsPrefix(prefix)
             self.ksp.setInitialGuessNonzero(True)   # previous pressure as the guess
+            # the type options as PETSc reads them (the command line's over the case's)
+            self.type_options = _type_options(db, prefix)
             try:
                 self.ksp.setFromOptions()
             except PETSc.Error as exc:
                 # every rank has the same options, so every rank fails here alike
                 self.ksp.destroy()
-                names = ", ".join(f"{k}={v}" for k, v in options.items() if k.startswith(("ksp_type", "pc_type")))
-                raise CaseError(f"the {name} solver's options are not accepted by PETSc "
-                                f"(error {exc.ierr}; {names}): check [{section}] and the PETSc options") from None
+                raise _unsupported(name, section, exc.ierr, "while reading them",
+                                   self.type_options) from None
+            rtol = self.ksp.getTolerances()[0]
+            if not 0.0 < rtol < 1.0:
+                # the case's rtol is checked in (0, 1); -ksp_rtol overrides it unchecked
+                self.ksp.destroy()
+                raise CaseError(f"the {name} solver's relative tolerance in effect, {rtol:g} "
+                                f"(-{prefix}ksp_rtol or [{section}] rtol), must be in (0, 1)")
         finally:
             # the options database is global: take the case's options out again so
             # that they neither outlive this solver nor pose as command-line options
@@ -327,6 +357,7 @@ class PressureSolver:
         self._setup_ids = None       # the row ids at the last set-up
         self._prepared = False       # prepare() ran for the coming matrix
         self._broken = False         # an error inside PETSc: the KSP is unusable
+        self._setup_agreed = False   # the ranks compared their first set-up (_agree)
 
     def set_matrix(self, csr, n_global: int, row_ids: np.ndarray | None = None,
                    first_row: int | None = None, preconditioner=None) -> None:
@@ -494,10 +525,18 @@ class PressureSolver:
     def _solve(self, rhs_local: np.ndarray, guess_local: np.ndarray, step: int) -> tuple[int, int]:
         stage = "preconditioner set-up"
         try:
-            with self.timers.phase(self.setup_phase):
-                # the PC set-up (AMG hierarchy), timed apart from the solve; a no-op
-                # when the preconditioner is reused
-                self.ksp.setUp()
+            try:
+                with self.timers.phase(self.setup_phase):
+                    # the PC set-up (AMG hierarchy), timed apart from the solve; a no-op
+                    # when the preconditioner is reused
+                    self.ksp.setUp()
+            except self.PETSc.Error as exc:
+                if self._setup_agreed or exc.ierr not in OPTION_ERRORS:
+                    raise
+                self._broken = True
+                self._first_setup_failed(exc.ierr)
+            if not self._setup_agreed:
+                self._first_setup_failed(0)
             stage = "solve"
             with self.timers.phase(self.solve_phase):
                 self.rhs.array[:] = rhs_local
@@ -522,6 +561,44 @@ class PressureSolver:
             error.collective = not alone
             raise error from None
         return self.ksp.getConvergedReason(), self.ksp.getIterationNumber()
+
+    def _first_setup_failed(self, ierr: int) -> None:
+        """After the run's first preconditioner set-up, ended on this rank with ``ierr``
+        (0: done, else an ``OPTION_ERRORS`` code): the ranks compare theirs (collective,
+        once) and, if one failed so, all raise the same CaseError (rank 0 prints it, no
+        MPI_Abort).  A rank whose set-up failed otherwise (a blow-up's hypre error) does
+        not come: it raises its own SolverError and aborts the run."""
+        self._setup_agreed = True
+        codes = self._agree(ierr)
+        failed = [int(c) for c in codes if c] if codes is not None else [ierr]
+        if not failed:
+            return
+        in_effect = (f"KSP {self.ksp.getType()}, PC {self.ksp.getPC().getType()} on "
+                     f"{self.comm.size} rank(s); {self.type_options}")
+        error = _unsupported(self.name, self.section, failed[0],
+                             "in the first preconditioner set-up", in_effect)
+        # without the others' word (one is stuck inside the set-up): this rank alone
+        error.collective = codes is not None
+        raise error
+
+    def _agree(self, ierr: int):
+        """Every rank's ``ierr`` (an allgather), or None if this rank, having failed, heard
+        from the others within ``SETUP_AGREEMENT_SECONDS``; a rank whose set-up succeeded
+        waits (a failed rank that gives up aborts the run)."""
+        if self.comm.size == 1:
+            return [ierr]
+        codes = np.zeros(self.comm.size, dtype=np.int64)
+        request = self.comm.Iallgather(np.array([ierr], dtype=np.int64), codes)
+        if ierr == 0:
+            request.Wait()
+            return codes
+        deadline = time.monotonic() + SETUP_AGREEMENT_SECONDS
+        while not request.Test():
+            if time.monotonic() > deadline:
+                self._pending_agreement = (request, codes)   # MPI may still write codes
+                return None
+            time.sleep(0.01)
+        return codes
 
     def close(self) -> None:
         """Destroy the PETSc objects (collective).  After an error inside PETSc the
@@ -567,6 +644,16 @@ def _mpisph_option(PETSc, db, name: str, default, get, valid, requirement: str):
     if not valid(value):
         raise CaseError(f"{message}, got {value}")
     return value
+
+
+def _type_options(db, prefix: str) -> str:
+    """'ksp_type=cg, pc_type=hypre' and any other ``*_type`` option of this solver's
+    KSP or PC in PETSc's options database (as the KSP will read them)."""
+    names = {name[len(prefix):]: value for name, value in db.getAll().items()
+             if name.startswith(prefix) and name[len(prefix):].startswith(("ksp_", "pc_"))
+             and name.endswith("_type")}
+    first = [k for k in ("ksp_type", "pc_type") if k in names]
+    return ", ".join(f"{k}={names[k]}" for k in first + sorted(set(names) - set(first)))
 
 
 def _mpi_land():

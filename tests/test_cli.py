@@ -70,6 +70,10 @@ BROKEN_COMMAND_LINES = [
     (["CASE", "-o"], "needs a directory"),
     (["CASE", "other.toml"], "one case file only"),
     (["CASE", "--check", "--restart", "latest"], "--restart latest: no checkpoint in"),
+    # PETSc's options as in effect: the command line's foo, not the case's cg
+    (["CASE", "-ksp_type", "foo"], "(error 86, unknown type, while reading them; ksp_type=foo, "
+                                   "pc_type=hypre)"),
+    (["CASE", "-ksp_rtol", "5"], "relative tolerance in effect, 5 (-ksp_rtol or [solver] rtol)"),
 ]
 
 
@@ -234,6 +238,21 @@ def test_check_finds_what_only_the_set_up_finds(tmp_path):
     assert result.returncode in (2, 3), result.stderr
     assert "NaN" in result.stderr or "non-finite" in result.stderr
     assert not (tmp_path / "n").exists()
+
+
+def test_unsupported_preconditioner_on_two_ranks_is_one_usage_error(tmp_path):
+    """ICC has no factorisation of a parallel matrix (PETSc error 92 in the first set-up):
+    a usage error (exit 2) printed once, not a blow-up (exit 3) printed by every rank
+    with MPI_Abort; serially the same options run."""
+    result = mpirun(2, CASE, "-o", str(tmp_path / "icc"), "--set", "particles.spacing=0.1",
+                    "--set", "time.max_steps=3", "-pc_type", "icc", timeout=60)
+    assert result.returncode == 2, result.stderr
+    errors = [line for line in result.stderr.splitlines() if "error" in line.lower()]
+    assert len(errors) == 1, result.stderr
+    assert errors[0].startswith("mpisph: error: the pressure solver's options are not accepted "
+                                "by PETSc (error 92"), errors[0]
+    assert "KSP cg, PC icc on 2 rank(s); ksp_type=cg, pc_type=icc" in errors[0]
+    assert "MPI_ABORT" not in result.stderr and "blown up" not in result.stderr
 
 
 def test_fault_on_one_rank_ends_the_job(tmp_path):

@@ -285,3 +285,103 @@ def test_an_error_inside_petsc_is_a_solver_error_naming_the_stage(comm):
             solver.ksp = real
         assert err.value.collective == (comm.size == 1)
         assert ("no failure snapshot" in str(err.value)) == (comm.size > 1)
+
+
+class _SetUpFailsOnRankZero:
+    """A KSP whose set-up fails on rank 0 alone with PETSc error ``ierr``; on the other
+    ranks it does nothing (no PETSc collective), or ``then`` (e.g. a barrier: a rank
+    held inside its set-up)."""
+
+    def __init__(self, ksp, PETSc, comm, ierr, then=None):
+        self._ksp, self._PETSc, self._comm, self._ierr, self._then = ksp, PETSc, comm, ierr, then
+
+    def setUp(self):
+        if self._comm.rank == 0:
+            raise self._PETSc.Error(self._ierr)
+        if self._then is not None:
+            self._then()
+
+    def __getattr__(self, name):
+        return getattr(self._ksp, name)
+
+
+def _laplacian(comm):
+    c = periodic_cloud(comm, 2, 16)
+    coefficients = ops.pressure_laplacian_coefficients(c.geometry, c.volume, np.ones(len(c.x)))
+    return c, assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
+
+
+@pytest.mark.mpi3
+def test_options_petsc_cannot_set_up_are_a_collective_case_error(comm):
+    """A first set-up that fails for the options (no factorisation: error 92) is a usage
+    error raised on every rank alike (rank 0 prints it, no MPI_Abort), naming the
+    options in effect, not a blow-up (SolverError, exit 3)."""
+    from mpisph.errors import CaseError
+    c, csr = _laplacian(comm)
+    options = {**SOLVER, "pc_type": "lu", "pc_factor_mat_solver_type": "nosuch"}
+    with PressureSolver(comm, PETSc, options, null_space=True) as solver:
+        solver.set_matrix(csr, c.n_global)
+        with pytest.raises(CaseError, match=r"error 92, no factorisation .* first preconditioner "
+                                            r"set-up; KSP cg, PC lu on \d rank\(s\); ksp_type=cg, "
+                                            r"pc_type=lu, pc_factor_mat_solver_type=nosuch\)") as err:
+            solver.solve(np.zeros(c.n_owned), np.zeros(c.n_owned), step=1)
+        assert err.value.collective and err.value.exit_code == 2
+
+
+@pytest.mark.mpi3
+def test_options_failure_on_one_rank_is_learnt_by_every_rank(comm):
+    """Rank 0's set-up fails (error 56), the others' succeeds: all raise the same CaseError."""
+    from mpisph.errors import CaseError
+    c, csr = _laplacian(comm)
+    with PressureSolver(comm, PETSc, {**SOLVER, "pc_type": "none"}, null_space=True) as solver:
+        solver.set_matrix(csr, c.n_global)
+        solver.ksp = _SetUpFailsOnRankZero(solver.ksp, PETSc, comm, 56)
+        with pytest.raises(CaseError, match=r"error 56, not supported, in the first "
+                                            r"preconditioner set-up; KSP cg, PC none") as err:
+            solver.solve(np.zeros(c.n_owned), np.zeros(c.n_owned), step=1)
+        solver.ksp = solver.ksp._ksp
+        assert err.value.collective
+
+
+@pytest.mark.mpi3
+def test_options_failure_with_a_rank_held_in_its_set_up_aborts(comm, monkeypatch):
+    """The others do not come within SETUP_AGREEMENT_SECONDS (held inside their set-up):
+    rank 0's error is its own (collective False: the CLI prints it and aborts), no hang."""
+    from mpisph import ppe
+    from mpisph.errors import CaseError
+    if comm.size == 1:
+        pytest.skip("needs other ranks")
+    monkeypatch.setattr(ppe, "SETUP_AGREEMENT_SECONDS", 0.5)
+    c, csr = _laplacian(comm)
+    with PressureSolver(comm, PETSc, {**SOLVER, "pc_type": "none"}, null_space=True) as solver:
+        solver.set_matrix(csr, c.n_global)
+        solver.ksp = _SetUpFailsOnRankZero(solver.ksp, PETSc, comm, 92, then=comm.barrier)
+        with pytest.raises(CaseError, match="error 92") as err:
+            solver.solve(np.zeros(c.n_owned), np.zeros(c.n_owned), step=1)
+        if comm.rank == 0:
+            comm.barrier()    # now let the others out of their set-up
+        solver.ksp = solver.ksp._ksp
+        # they then hear of rank 0's failure: theirs is the collective error
+        assert err.value.collective == (comm.rank != 0)
+
+
+def test_the_options_in_effect_are_named_and_rtol_checked(comm):
+    """Command-line options (here set in the database as ``-ksp_type foo`` would) beat the
+    case's: the error names them, and an rtol outside (0, 1) is refused as the case's is."""
+    from mpisph.errors import CaseError
+    db = PETSc.Options()
+    try:
+        db.setValue("ksp_type", "foo")
+        with pytest.raises(CaseError, match=r"error 86, unknown type, while reading them; "
+                                            r"ksp_type=foo, pc_type=hypre\)"):
+            PressureSolver(comm, PETSc, SOLVER, null_space=True)
+        db.delValue("ksp_type")
+        db.setValue("ksp_rtol", "5")
+        with pytest.raises(CaseError, match=r"relative tolerance in effect, 5 \(-ksp_rtol or "
+                                            r"\[solver\] rtol\), must be in \(0, 1\)"):
+            PressureSolver(comm, PETSc, SOLVER, null_space=True)
+    finally:
+        for name in ("ksp_type", "ksp_rtol"):
+            if db.hasName(name):
+                db.delValue(name)
+    assert not db.hasName("pc_type")   # the case's options left the database again
