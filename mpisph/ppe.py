@@ -582,9 +582,9 @@ class PressureSolver:
         raise error
 
     def _agree(self, ierr: int):
-        """Every rank's ``ierr`` (an allgather), or None if this rank, having failed, heard
-        from the others within ``SETUP_AGREEMENT_SECONDS``; a rank whose set-up succeeded
-        waits (a failed rank that gives up aborts the run)."""
+        """Every rank's ``ierr`` (an allgather), or None if this rank, having failed, did
+        not hear from every other rank within ``SETUP_AGREEMENT_SECONDS``; a rank whose
+        set-up succeeded waits (a failed rank that gives up aborts the run)."""
         if self.comm.size == 1:
             return [ierr]
         codes = np.zeros(self.comm.size, dtype=np.int64)
