@@ -70,6 +70,10 @@ BROKEN_COMMAND_LINES = [
     (["CASE", "-o"], "needs a directory"),
     (["CASE", "other.toml"], "one case file only"),
     (["CASE", "--check", "--restart", "latest"], "--restart latest: no checkpoint in"),
+    # PETSc's options as in effect: the command line's foo, not the case's cg
+    (["CASE", "-ksp_type", "foo"], "(error 86, unknown type, while reading them; ksp_type=foo, "
+                                   "pc_type=hypre)"),
+    (["CASE", "-ksp_rtol", "5"], "relative tolerance in effect, 5 (-ksp_rtol or [solver] rtol)"),
 ]
 
 
@@ -81,6 +85,27 @@ def test_broken_command_line(tmp_path, args, fragment):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and fragment in lines[0], result.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_command_line_error_under_mpirun_is_printed_once_every_time():
+    """Under mpirun each rank finds the argv error before MPI starts; the line must come
+    out once, from rank 0, even when rank 0 is the last to get there (it used to be
+    killed by mpirun as soon as another rank exited nonzero: no line, 1 run in 10 on 3
+    ranks).  A rank 0 started a second late (MPMD: ``sh -c 'sleep 1; exec ...'``) makes
+    that certain; the plain runs repeat the ordinary case."""
+    mpisph_argv = [PYTHON, "-m", "mpisph", CASE]
+    late_rank_0 = ["sh", "-c", 'sleep 1; exec "$@"', "sh"]
+    runs = [(["-n", "1", *late_rank_0, *mpisph_argv, "--ovewrite", ":", "-n", str(n - 1),
+              *mpisph_argv, "--ovewrite"], "unknown option --ovewrite") for n in (2, 3)]
+    runs.append((["-n", "1", *late_rank_0, *mpisph_argv, "--set", ":", "-n", "2",
+                  *mpisph_argv, "--set"], "--set needs KEY=VALUE"))
+    runs += [(["-n", "3", *mpisph_argv, "--ovewrite"], "unknown option --ovewrite")] * 8
+    for mpirun_args, fragment in runs:
+        result = subprocess.run(["mpirun", *mpirun_args], capture_output=True, text=True,
+                                cwd=REPO, timeout=60, env=dict(os.environ, **MPI_ENV))
+        assert result.returncode == 2, (mpirun_args, result.stderr)
+        errors = [line for line in result.stderr.splitlines() if "mpisph: error:" in line]
+        assert len(errors) == 1 and fragment in errors[0], (mpirun_args, result.stderr)
 
 
 def test_help_documents_options():
@@ -228,6 +253,21 @@ def test_check_finds_what_only_the_set_up_finds(tmp_path):
     assert not (tmp_path / "n").exists()
 
 
+def test_unsupported_preconditioner_on_two_ranks_is_one_usage_error(tmp_path):
+    """ICC has no factorisation of a parallel matrix (PETSc error 92 in the first set-up):
+    a usage error (exit 2) printed once, not a blow-up (exit 3) printed by every rank
+    with MPI_Abort; serially the same options run."""
+    result = mpirun(2, CASE, "-o", str(tmp_path / "icc"), "--set", "particles.spacing=0.1",
+                    "--set", "time.max_steps=3", "-pc_type", "icc", timeout=60)
+    assert result.returncode == 2, result.stderr
+    errors = [line for line in result.stderr.splitlines() if "error" in line.lower()]
+    assert len(errors) == 1, result.stderr
+    assert errors[0].startswith("mpisph: error: the pressure solver's options are not accepted "
+                                "by PETSc (error 92"), errors[0]
+    assert "KSP cg, PC icc on 2 rank(s); ksp_type=cg, pc_type=icc" in errors[0]
+    assert "MPI_ABORT" not in result.stderr and "blown up" not in result.stderr
+
+
 def test_fault_on_one_rank_ends_the_job(tmp_path):
     started = time.monotonic()
     result = mpirun(2, CASE, "-o", str(tmp_path / "f"), "--set", "time.end=0.05",
@@ -269,3 +309,14 @@ def test_numerical_failure_leaves_a_diagnostic_snapshot(tmp_path):
     snap = read_snapshot(str(out / "snapshots" / "failure_step_0000001.h5"))
     assert snap["attrs"]["step"] == 1 and len(snap["id"]) == 400
     assert (out / "snapshots" / "step_0000000.h5").exists()      # the last good output is kept
+
+
+def test_progress_eta_is_zero_on_the_last_step_of_max_steps(tmp_path):
+    """time.max_steps ends this run 400 x before time.end would: the ETA is of the step
+    limit, so the last progress line (printed as the run finishes) shows 0:00:00."""
+    result = mpisph(CASE, "-o", str(tmp_path / "eta"), "--set", "particles.spacing=0.1",
+                    "--set", "time.max_steps=3", "--set", "output.progress_seconds=1e9")
+    assert result.returncode == 0, result.stderr
+    progress = [line for line in result.stdout.splitlines() if line.startswith("step ")]
+    assert len(progress) == 1 and progress[0].startswith("step       3"), result.stdout
+    assert progress[0].endswith("ETA 0:00:00"), progress[0]
