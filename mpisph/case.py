@@ -318,9 +318,14 @@ def _check_petsc_option_name(name: str) -> str | None:
     return None
 
 
+_PATH_ALIASES = (".", "..")
+"""Names made of the allowed characters that still are no directory of their own: the
+default output directory out/<name> would be out/ itself or the current directory."""
+
+
 def _default_case_name(context: "_Validator") -> str:
-    stem = re.sub(r"[^A-Za-z0-9_.+-]+", "_", context.stem) or "case"
-    return stem
+    stem = re.sub(r"[^A-Za-z0-9_.+-]+", "_", context.stem)
+    return stem if stem and stem not in _PATH_ALIASES else "case"
 
 
 def _check_case_name(sections, fail) -> None:
@@ -328,6 +333,9 @@ def _check_case_name(sections, fail) -> None:
     if not _CASE_NAME.match(name):
         raise fail("case.name",
                    f"must use letters, digits, '_', '.', '+', '-' only, got {_describe(name)}")
+    if name in _PATH_ALIASES:
+        raise fail("case.name", f"must name a directory of its own (out/<name> is the default "
+                   f"output directory), got {_describe(name)}")
 
 
 def _check_domain(sections, fail) -> None:
@@ -381,7 +389,9 @@ SCHEMA: dict[str, Section] = {
     "case": Section(
         "Identity and dimension of the case.",
         {
-            "name": Key("str", "name used in output files", default=_default_case_name,
+            "name": Key("str", "name used in output files and the default output directory "
+                        "out/<name>: letters, digits, '_', '.', '+', '-', not \".\" or \"..\"",
+                        default=_default_case_name,
                         default_doc="the file's stem"),
             "dimension": Key("int", "number of space dimensions", choices=(2, 3)),
         },

@@ -200,6 +200,11 @@ def test_overrides_are_applied_and_recorded(tmp_path):
     assert case.text == TAYLOR_GREEN  # the file text is what was read
 
 
+def test_default_name_of_a_dot_file_is_a_directory_of_its_own(tmp_path):
+    # the stem of "..toml" is ".": out/. would be out/ itself
+    assert load_case(write_case(tmp_path, TAYLOR_GREEN, "..toml")).name == "case"
+
+
 def test_override_may_add_a_phase(tmp_path):
     case = load_case(write_case(tmp_path, TAYLOR_GREEN),
                      ["phases.oil.density=0.9", "phases.oil.viscosity=0.1"])
@@ -312,6 +317,13 @@ BROKEN_CASES = [
      "--set 'time.end.x=3': 'time.end' is not a table"),
     ("--set bad expression", TAYLOR_GREEN, ["initial.pressure=open('f')"],
      "--set: initial.pressure: function 'open' is not allowed"),
+    ("case name ..", TAYLOR_GREEN, ['case.name=".."'],
+     "--set: key 'case.name' must name a directory of its own (out/<name> is the default "
+     "output directory), got string \"..\""),
+    ("case name .", "[case]\nname = \".\"\n" + edited("[case]\n", ""), [],
+     "key 'case.name' must name a directory of its own"),
+    ("case name with a slash", TAYLOR_GREEN, ['case.name="a/b"'],
+     "--set: key 'case.name' must use letters, digits"),
 ]
 
 
