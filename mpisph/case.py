@@ -48,6 +48,10 @@ FICKIAN_DEFAULT = 0.5
 MIN_CELLS_PER_BOX = 4
 """Every box length must hold at least this many particle spacings."""
 
+FIXED_STEPS_TOLERANCE = 1e-9
+"""How far end/dt may be from a whole number (relative) for a fixed time.dt: round-off
+(0.3 / 0.01 = 29.999999999999996), not a partial step."""
+
 OVERRIDE_SOURCE = "--set"
 """How error messages name a value that came from the command line."""
 
@@ -374,6 +378,28 @@ def _check_time(sections, fail) -> None:
         raise fail("time.dt", f"must be <= time.end ({_number(time.end)}), got {_number(time.dt)}")
     if time.dt is not None and time.dt_min is not None and time.dt < time.dt_min:
         raise fail("time.dt", f"= {_number(time.dt)} is below time.dt_min = {_number(time.dt_min)}")
+    if time.dt is not None:
+        _check_fixed_steps(time, fail)
+
+
+def _check_fixed_steps(time, fail) -> None:
+    """A fixed step must divide time.end: the run takes round(end/dt) steps, so any other
+    dt ends it short of time.end or past it (end = 1, dt = 0.4: at t = 0.8).  Not when
+    time.max_steps stops the run first, at or before time.end."""
+    steps = time.end / time.dt
+    if not math.isfinite(steps):
+        raise fail("time.dt", f"= {_number(time.dt)} is too small for time.end = "
+                   f"{_number(time.end)}: end/dt is not a finite number of steps")
+    whole = round(steps)
+    if abs(steps - whole) <= FIXED_STEPS_TOLERANCE * steps:
+        return
+    if time.max_steps and time.max_steps <= math.floor(steps):
+        return
+    shorter, longer = time.end / math.ceil(steps), time.end / math.floor(steps)
+    raise fail("time.dt", f"= {_number(time.dt)} does not divide time.end = {_number(time.end)} "
+               f"(end/dt = {steps:.6g}): the run would stop after {whole} steps at t = "
+               f"{whole * time.dt:.6g}; use time.dt = time.end / N (e.g. {_number(shorter)} or "
+               f"{_number(longer)}), or time.max_steps <= {math.floor(steps)} to stop earlier")
 
 
 def _check_phases(sections, fail) -> None:
@@ -453,8 +479,9 @@ SCHEMA: dict[str, Section] = {
         "Time stepping.",
         {
             "end": Key("float", "final time", range=POSITIVE, fixed=True),
-            "dt": Key("float", "fixed time step (<= end); unset: from the CFL, viscous and "
-                      "force limits", default=None, range=POSITIVE, fixed=True,
+            "dt": Key("float", "fixed time step (<= end, dividing it: end/dt a whole number "
+                      "to 1e-9, unless time.max_steps stops the run first); unset: from the "
+                      "CFL, viscous and force limits", default=None, range=POSITIVE, fixed=True,
                       default_doc="unset"),
             "cfl": Key("float", "CFL factor of the adaptive step", default=0.25,
                        range=UNIT_INTERVAL),

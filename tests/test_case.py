@@ -205,6 +205,16 @@ def test_default_name_of_a_dot_file_is_a_directory_of_its_own(tmp_path):
     assert load_case(write_case(tmp_path, TAYLOR_GREEN, "..toml")).name == "case"
 
 
+@pytest.mark.parametrize("overrides", [
+    ["time.end=0.3", "time.dt=0.01"],          # 29.999999999999996 steps: round-off
+    ["time.end=0.7", "time.dt=0.005"],         # 139.99999999999997
+    ["time.dt=0.3", "time.max_steps=3"],       # stopped at t = 0.9 by time.max_steps
+    ["time.dt=0.25"],
+])
+def test_fixed_dt_dividing_end_or_stopped_by_max_steps_is_valid(tmp_path, overrides):
+    assert load_case(write_case(tmp_path, TAYLOR_GREEN), overrides).time.dt is not None
+
+
 def test_override_may_add_a_phase(tmp_path):
     case = load_case(write_case(tmp_path, TAYLOR_GREEN),
                      ["phases.oil.density=0.9", "phases.oil.viscosity=0.1"])
@@ -286,6 +296,15 @@ BROKEN_CASES = [
      "key 'shifting.coefficient' must be in (0, 0.5], got 0.0"),
     ("dt larger than end", edited("end = 1.0", "end = 1.0\ndt = 2.0"), [],
      "key 'time.dt' must be <= time.end (1), got 2"),
+    ("dt ends the run short of end", edited("end = 1.0", "end = 1.0\ndt = 0.4"), [],
+     "key 'time.dt' = 0.4 does not divide time.end = 1 (end/dt = 2.5): the run would stop "
+     "after 2 steps at t = 0.8; use time.dt = time.end / N (e.g. 0.3333333333333333 or 0.5), "
+     "or time.max_steps <= 2 to stop earlier"),
+    ("--set dt runs past end", TAYLOR_GREEN, ["time.dt=0.6"],
+     "--set: key 'time.dt' = 0.6 does not divide time.end = 1 (end/dt = 1.66667): the run "
+     "would stop after 2 steps at t = 1.2"),
+    ("max_steps past a dt that does not divide end", TAYLOR_GREEN,
+     ["time.dt=0.3", "time.max_steps=4"], "key 'time.dt' = 0.3 does not divide time.end = 1"),
     ("dimension 4", edited("dimension = 2", "dimension = 4"), [],
      "key 'case.dimension' must be one of 2, 3, got 4"),
     ("missing dimension", edited("dimension = 2", ""), [], "missing required key 'case.dimension'"),

@@ -813,8 +813,10 @@ def test_two_ranks_nan_initial_expression_is_refused_before_any_output(tmp_path)
 def test_two_ranks_a_particle_through_a_wall_names_it(tmp_path):
     # no-slip plates at y = 0 and 1; the fluid is carried down at speed 1, unshifted:
     # the lowest row (y = 0.05) crosses y = 0 during step 5 (dt = 0.012), to y = -0.01
+    # (time.max_steps: 0.012 does not divide the case's time.end)
     failure = fail_on_two_ranks(tmp_path, *TINY, "--set", "domain.upper=[1.0, 1.0]",
-                                "--set", "time.dt=0.012", "--set", "shifting.enabled=false",
+                                "--set", "time.dt=0.012", "--set", "time.max_steps=10",
+                                "--set", "shifting.enabled=false",
                                 "--set", "flow.prescribed=true", "--set", 'flow.velocity=["0", "-1"]',
                                 case=POISEUILLE)
     step = failed_step(failure, 3, r"^mpisph: error: particle id (?P<id>\d+) left the box through "
