@@ -35,6 +35,7 @@ import numpy as np
 from mpisph.errors import CaseError
 from mpisph.expressions import (
     CONSTANTS, COORDINATES, FUNCTIONS, RESERVED_NAMES, Expression, compile_expression)
+from mpisph.kernel import SUPPORT
 
 MAX_PARTICLES = 2e9
 """Largest particle count a case may ask for (box volume / spacing**dimension)."""
@@ -47,6 +48,17 @@ FICKIAN_DEFAULT = 0.5
 
 MIN_CELLS_PER_BOX = 4
 """Every box length must hold at least this many particle spacings."""
+
+SEARCH_SKIN = 0.5
+"""The pair search's skin, in units of h: it finds the pairs within (SUPPORT +
+SEARCH_SKIN) h, so that the pairs stay valid while particles move less than half of it."""
+
+
+def halo_width(h: float) -> float:
+    """The decomposition's halo width: the pair search's radius, kernel support + skin.
+    A periodic box length must be at least twice it (a particle's images on both sides
+    of the box must not overlap: decomposition.Decomposition)."""
+    return SUPPORT * h + SEARCH_SKIN * h
 
 FIXED_STEPS_TOLERANCE = 1e-9
 """How far end/dt may be from a whole number (relative) for a fixed time.dt: round-off
@@ -364,6 +376,18 @@ def _check_particles(sections, fail) -> None:
                        f"= {_number(spacing)} is too large for the box: every box length must be "
                        f"at least {MIN_CELLS_PER_BOX} * spacing = {_number(minimum)}, "
                        f"got {_number(float(length))} along {COORDINATES[axis]}")
+    h_over_dx = sections["particles"].h_over_dx
+    halo = halo_width(h_over_dx * spacing)
+    for axis, (length, periodic) in enumerate(zip(lengths, sections["domain"].periodic)):
+        if periodic and length < 2.0 * halo:
+            largest = float(length) / (2.0 * halo_width(h_over_dx))
+            raise fail("particles.spacing",
+                       f"= {_number(spacing)} with particles.h_over_dx = {_number(h_over_dx)} is "
+                       f"too large for the box: a periodic box length must be at least twice the "
+                       f"halo width {SUPPORT + SEARCH_SKIN:g} h = {halo:.6g} (kernel support "
+                       f"{SUPPORT:g} h + search skin {SEARCH_SKIN:g} h), got {_number(float(length))} "
+                       f"along {COORDINATES[axis]}: spacing must be <= {largest:.6g} at this "
+                       f"h_over_dx")
     count = float(np.prod(lengths / spacing))
     if not count <= MAX_PARTICLES:
         raise fail("particles.spacing",
@@ -440,7 +464,10 @@ SCHEMA: dict[str, Section] = {
         "Initial lattice and smoothing length.",
         {
             "spacing": Key("float", "initial lattice spacing dx; every box length must be "
-                           f">= {MIN_CELLS_PER_BOX} * spacing", range=POSITIVE, fixed=True),
+                           f">= {MIN_CELLS_PER_BOX} * spacing, and every periodic one >= twice "
+                           f"the halo width {SUPPORT + SEARCH_SKIN:g} h (kernel support + search "
+                           f"skin): {2 * (SUPPORT + SEARCH_SKIN):g} * h_over_dx * spacing",
+                           range=POSITIVE, fixed=True),
             "h_over_dx": Key("float", "smoothing length h = h_over_dx * spacing", default=1.0,
                              range=Range(0.5, 3.0)),
             "lattice_offset": Key("float", "where the lattice sits in its cells, as a fraction "

@@ -22,10 +22,9 @@ from . import interface as two_phase
 from . import io
 from . import metrics
 from .decomposition import Decomposition, global_rows
-from .case import DT_FLOOR_FRACTION
+from .case import DT_FLOOR_FRACTION, SEARCH_SKIN, halo_width
 from .errors import CaseError, MpisphError, SolverError
 from .integrator import Neighbourhood, prescribed_step, projection_step, warm_up_kernels
-from .kernel import SUPPORT
 from .parallel import first_failure, global_count, global_max_norm, global_min, global_sum
 from .particles import ParticleSet
 from .ppe import BOOMERAMG_DEFAULTS, PressureSolver
@@ -217,8 +216,8 @@ class Simulation:
         self.timers = Timers(comm, PETSc)   # wall seconds per phase, PETSc log events
         self.metadata = checkpoint.run_metadata(comm, PETSc, case, command_line)
 
-        halo_width = SUPPORT * self.h + self._max_skin()
-        self.decomposition = Decomposition(comm, self.box, halo_width, walls=self.walls,
+        # as wide as the pair search (case.py refuses a periodic box narrower than twice it)
+        self.decomposition = Decomposition(comm, self.box, halo_width(self.h), walls=self.walls,
                                            imbalance=case.decomposition.imbalance,
                                            min_width=case.particles.spacing)
         check_memory(comm, case, self._max_skin())   # refuse before allocating
@@ -309,7 +308,7 @@ class Simulation:
 
     def _max_skin(self) -> float:
         # the halo is as wide as the pair search: support + the largest skin used
-        return 0.5 * self.h
+        return SEARCH_SKIN * self.h
 
     # -- time step --------------------------------------------------------------
     def n_fixed_steps(self) -> int | None:

@@ -215,6 +215,19 @@ def test_fixed_dt_dividing_end_or_stopped_by_max_steps_is_valid(tmp_path, overri
     assert load_case(write_case(tmp_path, TAYLOR_GREEN), overrides).time.dt is not None
 
 
+def test_halo_limit_is_the_decompositions_and_only_on_periodic_axes(tmp_path):
+    path = write_case(tmp_path, TAYLOR_GREEN)
+    # 2 x 3.5 h = 1 exactly: the decomposition accepts it, so must the case
+    case = load_case(path, [f"particles.spacing={1 / 7!r}"])
+    assert 2 * case_module.halo_width(case.h) <= case.box.length[0]
+    from mpisph.decomposition import Decomposition
+    Decomposition(None, case.box, case_module.halo_width(case.h))
+    # walls on every face: no periodic images, 4 spacings per box length suffice
+    assert load_case(path, ["particles.spacing=0.25", "domain.periodic=[false, false]"])
+    with pytest.raises(CaseError, match="got 1 along y"):
+        load_case(path, ["particles.spacing=0.25", "domain.periodic=[false, true]"])
+
+
 def test_override_may_add_a_phase(tmp_path):
     case = load_case(write_case(tmp_path, TAYLOR_GREEN),
                      ["phases.oil.density=0.9", "phases.oil.viscosity=0.1"])
@@ -261,6 +274,14 @@ BROKEN_CASES = [
      "key 'particles.spacing' must be > 0, got -0.02"),
     ("spacing larger than the box", edited("spacing = 0.02", "spacing = 0.5"), [],
      "key 'particles.spacing' = 0.5 is too large for the box"),
+    ("spacing too large for a periodic box", edited("spacing = 0.02", "spacing = 0.25"), [],
+     "key 'particles.spacing' = 0.25 with particles.h_over_dx = 1 is too large for the box: a "
+     "periodic box length must be at least twice the halo width 3.5 h = 0.875 (kernel support "
+     "3 h + search skin 0.5 h), got 1 along x: spacing must be <= 0.142857 at this h_over_dx"),
+    ("--set h_over_dx too large for a periodic box", TAYLOR_GREEN,
+     ["particles.spacing=0.1", "particles.h_over_dx=3"],
+     "--set: key 'particles.spacing' = 0.1 with particles.h_over_dx = 3 is too large for the "
+     "box: a periodic box length must be at least twice the halo width 3.5 h = 1.05"),
     ("too many particles", edited("spacing = 0.02", "spacing = 1e-5"), [],
      "more than the limit of 2e+09"),
     ("upper below lower", edited("upper = [1.0, 1.0]", "upper = [1.0, -1.0]"), [],
