@@ -22,6 +22,7 @@ import difflib
 import json
 import keyword
 import math
+import os
 import re
 import sys
 import textwrap
@@ -296,6 +297,11 @@ class Case:
         """Smoothing length h = h_over_dx * spacing."""
         return self.sections["particles"].h_over_dx * self.sections["particles"].spacing
 
+    def data_path(self, name: str) -> str:
+        """The path of a data file the case names (analytic.reference, interface.points):
+        a relative one is relative to the case file's directory."""
+        return os.path.join(os.path.dirname(os.path.abspath(self.path)), name)
+
     @property
     def box(self):
         """The computational box as :class:`mpisph.domain.Box`."""
@@ -387,7 +393,7 @@ def _check_particles(sections, fail) -> None:
                        f"halo width {SUPPORT + SEARCH_SKIN:g} h = {halo:.6g} (kernel support "
                        f"{SUPPORT:g} h + search skin {SEARCH_SKIN:g} h), got {_number(float(length))} "
                        f"along {COORDINATES[axis]}: spacing must be <= {largest:.6g} at this "
-                       f"h_over_dx")
+                       f"h_over_dx", also=("particles.h_over_dx", "domain"))
     count = float(np.prod(lengths / spacing))
     if not count <= MAX_PARTICLES:
         raise fail("particles.spacing",
@@ -423,12 +429,67 @@ def _check_fixed_steps(time, fail) -> None:
     raise fail("time.dt", f"= {_number(time.dt)} does not divide time.end = {_number(time.end)} "
                f"(end/dt = {steps:.6g}): the run would stop after {whole} steps at t = "
                f"{whole * time.dt:.6g}; use time.dt = time.end / N (e.g. {_number(shorter)} or "
-               f"{_number(longer)}), or time.max_steps <= {math.floor(steps)} to stop earlier")
+               f"{_number(longer)}), or time.max_steps <= {math.floor(steps)} to stop earlier",
+               also=("time.end", "time.max_steps"))
 
 
 def _check_phases(sections, fail) -> None:
     if not sections["phases"]:
         raise fail("phases", "needs at least one [phases.<name>] table")
+
+
+REFERENCE_COLUMNS = {"lid_driven_cavity": ("y", "u", "x", "v"), "dam_break": ("T", "Z")}
+"""analytic.kind -> the columns its analytic.reference file must have (the benchmarks
+that read one; simulation.read_reference checks the file before the first step)."""
+
+_PLATE_KINDS = ("poiseuille", "two_layer_poiseuille")      # plates normal to y, force along x
+_GRAVITY_KINDS = ("hydrostatic", "rayleigh_taylor", "dam_break")
+_TWO_PHASE_KINDS = ("two_layer_poiseuille", "rayleigh_taylor", "dam_break")
+
+
+def _check_analytic(sections, fail) -> None:
+    """What each analytic.kind needs of the case, checked here rather than when its
+    metrics are computed, after the whole run (or, as a division by zero, not at all)."""
+    analytic = sections["analytic"]
+    if analytic is None:
+        return
+    kind = analytic.kind
+    if analytic.reference is not None and kind not in REFERENCE_COLUMNS:
+        raise fail("analytic.reference", "is only used with analytic.kind = "
+                   + " or ".join(json.dumps(k) for k in REFERENCE_COLUMNS)
+                   + (f", not {json.dumps(kind)}" if kind is not None else ""),
+                   also=("analytic.kind",))
+    if kind is None:
+        return
+    needs = f"= {json.dumps(kind)} needs"
+    force = sections["forces"].acceleration
+    if kind == "lid_driven_cavity":
+        if analytic.reference is None:
+            raise fail("analytic.kind", f"{needs} analytic.reference (the table of Ghia et al. "
+                       f"1982: columns {', '.join(REFERENCE_COLUMNS[kind])})",
+                       also=("analytic.reference",))
+        if sections["case"].dimension != 2:
+            raise fail("analytic.kind", f"{needs} a 2D case (the centrelines of a square "
+                       f"cavity), got dimension = {sections['case'].dimension}",
+                       also=("case.dimension",))
+    if kind in _PLATE_KINDS:
+        if sections["domain"].periodic[1]:
+            raise fail("analytic.kind", f"{needs} plates normal to y: walls on the y faces "
+                       "(domain.periodic[1] = false)", also=("domain.periodic",))
+        if force[0] == 0.0:
+            raise fail("analytic.kind", f"{needs} a body force along x driving the flow "
+                       "between the plates (forces.acceleration[0] != 0)",
+                       also=("forces.acceleration",))
+    if kind == "poiseuille" and sections["phases"][0].viscosity == 0.0:
+        raise fail("analytic.kind", f"{needs} a viscous fluid (phases."
+                   f"{sections['phases'][0].name}.viscosity > 0)", also=("phases",))
+    if kind in _GRAVITY_KINDS and not np.any(force):
+        raise fail("analytic.kind", f"{needs} a body force (forces.acceleration)",
+                   also=("forces.acceleration",))
+    interface = sections["interface"]
+    if kind in _TWO_PHASE_KINDS and interface.level_set is None and interface.points is None:
+        raise fail("analytic.kind", f"{needs} two phases and interface.level_set (or "
+                   "interface.points)", also=("interface", "phases"))
 
 
 # ---------------------------------------------------------------------------
@@ -629,7 +690,7 @@ SCHEMA: dict[str, Section] = {
                                     "summary.json", default=None, range=POSITIVE,
                                     default_doc="unset (the final time only)"),
         },
-        optional=True),
+        optional=True, checks=(_check_analytic,)),
 }
 """Every section of a case file, validated in this order (so a section may
 rely on earlier ones: expressions use ``[parameters]``)."""
@@ -973,9 +1034,14 @@ class _Validator:
     def key_error(self, path: Sequence[str | int], problem: str) -> CaseError:
         return self.error(path, f"key '{_dotted(path)}' {problem}")
 
-    def fail(self, dotted: str, problem: str) -> CaseError:
-        """For checks: ``fail('time.dt', 'must be ...')``."""
-        return self.key_error(tuple(dotted.split(".")), problem)
+    def fail(self, dotted: str, problem: str, also: Sequence[str] = ()) -> CaseError:
+        """For checks: ``fail('time.dt', 'must be ...')``.  ``also``: the other keys the
+        problem comes from; the message names --set if any of them came from it (the
+        change that broke the case), else the file."""
+        path = tuple(dotted.split("."))
+        if any(self.label(tuple(key.split("."))) == OVERRIDE_SOURCE for key in also):
+            return CaseError(_one_line(f"{OVERRIDE_SOURCE}: key '{_dotted(path)}' {problem}"))
+        return self.key_error(path, problem)
 
     # -- the whole table -----------------------------------------------------
 

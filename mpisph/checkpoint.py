@@ -154,7 +154,9 @@ def run_metadata(comm, PETSc, case, command_line: str) -> dict[str, Any]:
         "python_version": sys.version.split()[0],
         "ranks": comm.size,
         "command_line": command_line,
-        "case_path": case.path,
+        # absolute: a restart from another directory finds the case's data files
+        # (analytic.reference, interface.points, relative to the case file)
+        "case_path": os.path.abspath(case.path),
         "case_overrides": list(case.overrides),
         "case_text": case.text,
     }
@@ -414,7 +416,7 @@ def simulation_state(sim, dt: float) -> tuple[dict, dict, dict]:
         "steady_change": getattr(sim, "steady_change", None),
         "wall_seconds": float(sim.checkpoints.wall_seconds()),
         "restarts": list(sim.checkpoints.restarts),
-        "case_path": sim.case.path,
+        "case_path": os.path.abspath(sim.case.path),   # see run_metadata
         "case_overrides": list(sim.case.overrides),
         "case_raw": sim.case.raw,
         "metadata": {k: v for k, v in sim.metadata.items() if k != "case_text"},

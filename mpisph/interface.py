@@ -19,7 +19,6 @@ communicate say "Collective" and take the communicator first.
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -125,9 +124,7 @@ def initial_level_set(case, x: np.ndarray) -> np.ndarray:
         columns = [x[:, a] for a in range(x.shape[1])]
         return np.broadcast_to(np.asarray(interface.level_set(*columns), dtype=np.float64),
                                (len(x),)).copy()
-    path = interface.points
-    if not os.path.isabs(path):
-        path = os.path.join(os.path.dirname(os.path.abspath(case.path)), path)
+    path = case.data_path(interface.points)
     points, normals = load_interface_points(path, x.shape[1])
     return level_set_from_points(x, points, normals, case.box)
 

@@ -137,12 +137,26 @@ def shepard_interpolate(comm, points: np.ndarray, x: np.ndarray, values: np.ndar
 
 
 def read_columns(path: str) -> dict[str, np.ndarray]:
-    """A CSV file with '#' comment lines and one header row, as named float columns."""
+    """A CSV file with '#' comment lines and one header row, as named float columns (an
+    empty field is NaN).  OSError if it cannot be read; ValueError naming the line if it
+    is not such a table."""
     with open(path) as stream:
-        lines = [ln.strip() for ln in stream if ln.strip() and not ln.lstrip().startswith("#")]
-    names = [c.strip() for c in lines[0].split(",")]
-    rows = [[float(c) if c.strip() else np.nan for c in ln.split(",")] for ln in lines[1:]]
-    data = np.array(rows, dtype=np.float64)
+        lines = [(number, ln.strip()) for number, ln in enumerate(stream, 1)
+                 if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        raise ValueError("no header row")
+    names = [c.strip() for c in lines[0][1].split(",")]
+    rows = []
+    for number, line in lines[1:]:
+        fields = line.split(",")
+        if len(fields) != len(names):
+            raise ValueError(f"line {number} has {len(fields)} fields, the header {len(names)}")
+        try:
+            rows.append([float(c) if c.strip() else np.nan for c in fields])
+        except ValueError:
+            raise ValueError(f"line {number} holds a field that is not a number: "
+                             f"{line[:60]!r}") from None
+    data = np.array(rows, dtype=np.float64).reshape(len(rows), len(names))
     return {name: data[:, i] for i, name in enumerate(names)}
 
 

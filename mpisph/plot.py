@@ -190,8 +190,7 @@ def dam_break_figure(outdir: str, path: str, case) -> None:
     ax = axes[-1]
     ax.plot(T, Z, label="mpisph: front / a")
     if case.analytic.reference is not None:
-        ref = read_columns(os.path.join(os.path.dirname(os.path.abspath(case.path)),
-                                        case.analytic.reference))
+        ref = read_columns(case.data_path(case.analytic.reference))
         keep = ref["T"] <= T[-1] * 1.05
         ax.plot(ref["T"][keep], ref["Z"][keep], "ko", ms=4, label="Martin & Moyce (1952)")
     ax.set_xlabel("T = t sqrt(2 g / a)")

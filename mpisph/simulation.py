@@ -22,7 +22,7 @@ from . import interface as two_phase
 from . import io
 from . import metrics
 from .decomposition import Decomposition, global_rows
-from .case import DT_FLOOR_FRACTION, SEARCH_SKIN, halo_width
+from .case import DT_FLOOR_FRACTION, REFERENCE_COLUMNS, SEARCH_SKIN, halo_width
 from .errors import CaseError, MpisphError, SolverError
 from .integrator import Neighbourhood, prescribed_step, projection_step, warm_up_kernels
 from .parallel import first_failure, global_count, global_max_norm, global_min, global_sum
@@ -221,12 +221,16 @@ class Simulation:
                                            imbalance=case.decomposition.imbalance,
                                            min_width=case.particles.spacing)
         check_memory(comm, case, self._max_skin())   # refuse before allocating
+        # the benchmark's inputs, checked here rather than by its metrics after the run
+        self.reference = read_reference(comm, case)
         if restart is None:
             particles = collective_initial_particles(comm, case)
             self.decomposition.partition(particles["x"])
             self.particles = self.decomposition.migrate(particles)
         else:
             self.particles = restart.read_particles(comm, self.decomposition)
+        self.interface_height = (two_layer_interface_height(case)
+                                 if _benchmark(case) == "two_layer_poiseuille" else None)
         self.n_global = global_count(comm, len(self.particles))
         self.interface = self._start_interface()
 
@@ -669,7 +673,7 @@ class Simulation:
                 self.progress(dt, report.ksp_iterations, started)
                 last_progress = now
         wall = wallclock.perf_counter() - started
-        summary = self.summary(wall)
+        summary = finite_or_null(self.summary(wall))
         io.write_json(self.comm, f"{self.outdir}/summary.json", summary)
         return summary
 
@@ -760,8 +764,22 @@ class Simulation:
             return None
         model = two_phase.PhaseModel.from_case(self.case, lattice_cell_volume(self.case))
         model.start(self.comm, self.particles["phase"], self.particles["mass"])
+        if self.restart is None:
+            self._check_phases_filled(model.initial_counts)
         self.phase_counts = model.initial_counts.copy()
         return model
+
+    def _check_phases_filled(self, counts: np.ndarray) -> None:
+        """CaseError (every rank: the counts are global) when the initial interface leaves
+        a phase without particles: its volume and mass are zero, and every per-phase
+        figure divides by them."""
+        where = _interface_source(self.case)
+        for k, count in enumerate(counts):
+            if count == 0:
+                name = self.case.phases[k].name
+                side = "phi < 0" if k == 0 else "phi >= 0"
+                raise CaseError(f"{where}: no particle of phase {k} ({name}, where {side}) at "
+                                f"t = 0: the initial interface must leave particles in both phases")
 
     def _probe_module(self):
         """The module whose ``probe`` records a row a step (``instability`` for
@@ -928,15 +946,64 @@ def _poiseuille_metrics(sim: "Simulation") -> dict:
                                      float(box.lower[1]), float(box.length[1]))
 
 
+def _benchmark(case) -> str | None:
+    """analytic.kind, or None."""
+    return case.analytic.kind if case.analytic is not None else None
+
+
+def read_reference(comm, case) -> dict[str, np.ndarray] | None:
+    """Collective: the analytic.reference table of the case's benchmark (None without
+    one), read on rank 0 before the first step: a missing, unreadable or malformed file,
+    or one without the benchmark's columns (case.REFERENCE_COLUMNS), is a CaseError on
+    every rank, before any output."""
+    if case.analytic is None or case.analytic.reference is None:
+        return None
+    table, message = None, None
+    if comm.rank == 0:
+        try:
+            table = _reference_table(case.data_path(case.analytic.reference), case.analytic.kind)
+        except CaseError as err:
+            message = str(err)
+    table, message = comm.bcast((table, message), root=0)
+    if message is not None:
+        raise CaseError(message)
+    return table
+
+
+# the tabulated position and value columns of each reference, and where a position is usable
+_REFERENCE_ROWS = {"lid_driven_cavity": (("y", "u", "inside (0, 1)"), ("x", "v", "inside (0, 1)")),
+                   "dam_break": (("T", "Z", "finite"),)}
+
+
+def _reference_table(path: str, kind: str) -> dict[str, np.ndarray]:
+    where = f"{path}: analytic.reference"
+    try:
+        table = metrics.read_columns(path)
+    except OSError as exc:
+        raise CaseError(f"{where} cannot be read: {exc.strerror or exc}") from None
+    except ValueError as exc:   # also a file that is not UTF-8 text
+        raise CaseError(" ".join(f"{where} is not a CSV table of numbers: {exc}".split())) from None
+    needed = REFERENCE_COLUMNS[kind]
+    missing = [name for name in needed if name not in table]
+    if missing:
+        raise CaseError(f"{where} of analytic.kind = \"{kind}\" needs the columns "
+                        f"{', '.join(needed)}; {', '.join(missing)} missing (header: "
+                        f"{', '.join(table)})")
+    for position, value, usable in _REFERENCE_ROWS[kind]:
+        at = table[position]
+        rows = np.isfinite(at) & np.isfinite(table[value])
+        if usable != "finite":
+            rows &= (at > 0) & (at < 1)
+        if not rows.any():
+            raise CaseError(f"{where} has no row with {position} {usable} and a number "
+                            f"for {value}")
+    return table
+
+
 def _cavity_metrics(sim: "Simulation") -> dict:
     """Centreline deviations from analytic.reference (Ghia et al. 1982), Shepard-interpolated."""
-    reference = sim.case.analytic.reference
-    if reference is None:
-        raise CaseError(f"{sim.case.path}: analytic.kind = \"lid_driven_cavity\" needs "
-                        "analytic.reference (the Ghia et al. table)")
-    path = os.path.join(os.path.dirname(os.path.abspath(sim.case.path)), reference)
     x, v, volume = _with_wall_ghosts(sim)
-    out = metrics.cavity_errors(sim.comm, x, v, volume, sim.h, metrics.read_columns(path),
+    out = metrics.cavity_errors(sim.comm, x, v, volume, sim.h, sim.reference,
                                 sim.box.lower, sim.box.length)
     out["steady_relative_change"] = sim.steady_change
     out["steady"] = bool(sim.steady)
@@ -963,13 +1030,37 @@ def _with_wall_ghosts(sim: "Simulation") -> tuple[np.ndarray, np.ndarray, np.nda
 def _hydrostatic_metrics(sim: "Simulation") -> dict:
     """A fluid at rest under gravity: the largest speed over the run over sqrt(|F| H),
     H the box height along the force (the pressure errors come from analytic.pressure)."""
-    force = sim.body_force
-    if not np.any(force):
-        raise CaseError(f"{sim.case.path}: analytic.kind = \"hydrostatic\" needs a body force "
-                        "(forces.acceleration)")
+    force = sim.body_force   # non-zero: case.py checks
     axis = int(np.argmax(np.abs(force)))
     scale = math.sqrt(float(np.linalg.norm(force)) * float(sim.box.length[axis]))
     return {"max_speed_over_run": sim.peak_speed, "max_speed_over_run_relative": sim.peak_speed / scale}
+
+
+def _interface_source(case) -> str:
+    """Where the initial interface comes from, for messages: "FILE: interface.level_set"
+    or "--set: interface.level_set" (the expression's own label), or the points key."""
+    if case.interface.level_set is not None:
+        return case.interface.level_set.where
+    return f"{case.path}: interface.points"
+
+
+def two_layer_interface_height(case) -> float:
+    """Where the initial level set crosses zero on the channel's mid-line x = const, above
+    the lower plate; CaseError (before the first step) unless the first phase lies below
+    one interface (analytic.kind = "two_layer_poiseuille", case.py checks the rest)."""
+    box = case.box
+    y = np.linspace(box.lower[1], box.upper[1], 100001)
+    line = np.zeros((len(y), case.dimension))
+    line[:] = box.lower + 0.5 * box.length
+    line[:, 1] = y
+    phi = two_phase.initial_level_set(case, line)
+    crossing = np.flatnonzero(np.diff(phi < 0))
+    if len(crossing) != 1 or phi[0] >= 0:
+        raise CaseError(f"{_interface_source(case)}: analytic.kind = \"two_layer_poiseuille\" "
+                        "needs the first phase below one flat interface (phi < 0 at the lower "
+                        "plate)")
+    k = int(crossing[0])
+    return float(y[k] - phi[k] * (y[k + 1] - y[k]) / (phi[k + 1] - phi[k])) - box.lower[1]
 
 
 def _two_layer_poiseuille_metrics(sim: "Simulation") -> dict:
@@ -977,20 +1068,7 @@ def _two_layer_poiseuille_metrics(sim: "Simulation") -> dict:
     metrics.two_layer_poiseuille_velocity, the interface height where the initial level
     set crosses zero on the channel's mid-line x = const."""
     case, box = sim.case, sim.box
-    if not two_phase.has_interface(case):
-        raise CaseError(f"{case.path}: analytic.kind = \"two_layer_poiseuille\" needs two "
-                        "phases and interface.level_set")
-    y = np.linspace(box.lower[1], box.upper[1], 100001)
-    line = np.zeros((len(y), sim.dim))
-    line[:] = box.lower + 0.5 * box.length
-    line[:, 1] = y
-    phi = two_phase.initial_level_set(case, line)
-    crossing = np.flatnonzero(np.diff(phi < 0))
-    if len(crossing) != 1 or phi[0] >= 0:
-        raise CaseError(f"{case.path}: analytic.kind = \"two_layer_poiseuille\" needs the "
-                        "first phase below one flat interface (phi < 0 at the lower plate)")
-    k = int(crossing[0])
-    height = float(y[k] - phi[k] * (y[k + 1] - y[k]) / (phi[k + 1] - phi[k])) - box.lower[1]
+    height = sim.interface_height
     lower, upper = case.phases
     exact = metrics.two_layer_poiseuille_velocity(
         sim.particles["x"][:, 1] - box.lower[1], float(sim.body_force[0]), float(box.length[1]),
@@ -1008,10 +1086,7 @@ def _rayleigh_taylor_metrics(sim: "Simulation") -> dict:
     analytic.growth_fit_start/end, the fitted growth rate of the fundamental mode against
     instability.linear_growth_rate (equal kinematic viscosities; A, g, k from the case)."""
     case, box = sim.case, sim.box
-    history = np.array(sim.history_probe)
-    if sim.interface is None or not len(history):
-        raise CaseError(f"{case.path}: analytic.kind = \"rayleigh_taylor\" needs two phases "
-                        "and interface.level_set")
+    history = np.array(sim.history_probe)   # from step 0: case.py checks the interface
     out = instability.tips_at(history, range(1, int(math.floor(sim.time + 1e-9)) + 1))
     out["bubble_tip_final"], out["spike_tip_final"] = float(history[-1, 1]), float(history[-1, 2])
     out["history_time"] = history[:, 0].tolist()
@@ -1045,21 +1120,14 @@ def _dam_break_metrics(sim: "Simulation") -> dict:
     rows: Martin & Moyce 1952), Z and its relative error at each reference T the run
     covers; a, the column's width, is the front at t = 0, g the body force's size."""
     case = sim.case
-    history = np.array(sim.history_probe)
-    if sim.interface is None or not len(history):
-        raise CaseError(f"{case.path}: analytic.kind = \"dam_break\" needs two phases "
-                        "and interface.level_set")
+    history = np.array(sim.history_probe)   # from step 0: case.py checks the interface
     lower = float(sim.box.lower[0])
     width = float(history[0, 1]) - lower
     gravity = float(np.linalg.norm(sim.body_force))
     out = {"column_width": width, "front_final": float(history[-1, 1]),
            "history_time": history[:, 0].tolist(), "history_front": history[:, 1].tolist()}
-    if case.analytic.reference is not None and gravity > 0:
-        path = os.path.join(os.path.dirname(os.path.abspath(case.path)), case.analytic.reference)
-        columns = metrics.read_columns(path)
-        if not {"T", "Z"} <= set(columns):
-            raise CaseError(f"{path}: analytic.reference of a dam break needs columns T and Z")
-        reference = np.column_stack((columns["T"], columns["Z"]))
+    if sim.reference is not None:
+        reference = np.column_stack((sim.reference["T"], sim.reference["Z"]))
         out.update(dam_break.front_errors(history, reference, width, gravity, lower,
                                           float(sim.box.upper[0]), case.particles.spacing))
     return out
@@ -1073,6 +1141,19 @@ BENCHMARKS = {"poiseuille": _poiseuille_metrics, "lid_driven_cavity": _cavity_me
 
 TIME_DEPENDENT_BENCHMARKS = {"poiseuille"}
 """Benchmarks with an exact solution at every t: also in metrics.error_history."""
+
+
+def finite_or_null(value):
+    """``value`` with each NaN or infinite float replaced by None: summary.json is strict
+    JSON (null), where json.dumps would write NaN or Infinity that JSON readers refuse.
+    A non-finite metric has no value (e.g. a relative error against an exact zero)."""
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: finite_or_null(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [finite_or_null(item) for item in value]
+    return value
 
 
 def _hms(seconds: float) -> str:

@@ -228,6 +228,22 @@ def test_halo_limit_is_the_decompositions_and_only_on_periodic_axes(tmp_path):
         load_case(path, ["particles.spacing=0.25", "domain.periodic=[false, true]"])
 
 
+def test_a_requirement_broken_by_set_names_set(tmp_path):
+    # the file asks for the benchmark; --set removes the force it needs
+    path = write_case(tmp_path, edited("[analytic]", '[analytic]\nkind = "hydrostatic"')
+                      + "\n[forces]\nacceleration = [0.0, -1.0]\n")
+    assert load_case(path).analytic.kind == "hydrostatic"
+    with pytest.raises(CaseError, match=r"^--set: key 'analytic.kind' = \"hydrostatic\" needs"):
+        load_case(path, ["forces.acceleration=[0.0, 0.0]"])
+    with pytest.raises(CaseError, match=r"^--set: key 'time.dt' = 0.3 does not divide"):
+        load_case(path, ["time.dt=0.3"])
+    with pytest.raises(CaseError, match=f"^{path}: key 'time.dt' = 0.4 does not divide"):
+        load_case(write_case(tmp_path, TAYLOR_GREEN.replace("end = 1.0", "end = 1.0\ndt = 0.4")))
+    with pytest.raises(CaseError, match=r"^--set: key 'time.dt' = 0.1 does not divide"):
+        load_case(write_case(tmp_path, TAYLOR_GREEN.replace("end = 1.0", "end = 1.0\ndt = 0.1")),
+                  ["time.end=0.95"])
+
+
 def test_override_may_add_a_phase(tmp_path):
     case = load_case(write_case(tmp_path, TAYLOR_GREEN),
                      ["phases.oil.density=0.9", "phases.oil.viscosity=0.1"])
@@ -357,6 +373,28 @@ BROKEN_CASES = [
      "--set 'time.end.x=3': 'time.end' is not a table"),
     ("--set bad expression", TAYLOR_GREEN, ["initial.pressure=open('f')"],
      "--set: initial.pressure: function 'open' is not allowed"),
+    ("hydrostatic without a body force", TAYLOR_GREEN, ['analytic.kind="hydrostatic"'],
+     "--set: key 'analytic.kind' = \"hydrostatic\" needs a body force (forces.acceleration)"),
+    ("poiseuille without plates", TAYLOR_GREEN,
+     ['analytic.kind="poiseuille"', "forces.acceleration=[1.0, 0.0]"],
+     "key 'analytic.kind' = \"poiseuille\" needs plates normal to y: walls on the y faces"),
+    ("poiseuille without a force along x", TAYLOR_GREEN,
+     ['analytic.kind="poiseuille"', "domain.periodic=[true, false]",
+      "forces.acceleration=[0.0, 1.0]"],
+     "key 'analytic.kind' = \"poiseuille\" needs a body force along x"),
+    ("poiseuille of an inviscid fluid", TAYLOR_GREEN,
+     ['analytic.kind="poiseuille"', "domain.periodic=[true, false]",
+      "forces.acceleration=[1.0, 0.0]", "phases.water.viscosity=0"],
+     "key 'analytic.kind' = \"poiseuille\" needs a viscous fluid (phases.water.viscosity > 0)"),
+    ("two layers without an interface", TAYLOR_GREEN,
+     ['analytic.kind="two_layer_poiseuille"', "domain.periodic=[true, false]",
+      "forces.acceleration=[1.0, 0.0]"],
+     "= \"two_layer_poiseuille\" needs two phases and interface.level_set"),
+    ("cavity without a reference", TAYLOR_GREEN, ['analytic.kind="lid_driven_cavity"'],
+     "key 'analytic.kind' = \"lid_driven_cavity\" needs analytic.reference"),
+    ("a reference no benchmark reads", TAYLOR_GREEN, ['analytic.reference="a.csv"'],
+     "--set: key 'analytic.reference' is only used with analytic.kind = \"lid_driven_cavity\" "
+     "or \"dam_break\""),
     ("case name ..", TAYLOR_GREEN, ['case.name=".."'],
      "--set: key 'case.name' must name a directory of its own (out/<name> is the default "
      "output directory), got string \"..\""),
