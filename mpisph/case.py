@@ -22,6 +22,7 @@ import difflib
 import json
 import keyword
 import math
+import os
 import re
 import sys
 import textwrap
@@ -35,6 +36,7 @@ import numpy as np
 from mpisph.errors import CaseError
 from mpisph.expressions import (
     CONSTANTS, COORDINATES, FUNCTIONS, RESERVED_NAMES, Expression, compile_expression)
+from mpisph.kernel import SUPPORT
 
 MAX_PARTICLES = 2e9
 """Largest particle count a case may ask for (box volume / spacing**dimension)."""
@@ -47,6 +49,21 @@ FICKIAN_DEFAULT = 0.5
 
 MIN_CELLS_PER_BOX = 4
 """Every box length must hold at least this many particle spacings."""
+
+SEARCH_SKIN = 0.5
+"""The pair search's skin, in units of h: it finds the pairs within (SUPPORT +
+SEARCH_SKIN) h, so that the pairs stay valid while particles move less than half of it."""
+
+
+def halo_width(h: float) -> float:
+    """The decomposition's halo width: the pair search's radius, kernel support + skin.
+    A periodic box length must be at least twice it (a particle's images on both sides
+    of the box must not overlap: decomposition.Decomposition)."""
+    return SUPPORT * h + SEARCH_SKIN * h
+
+FIXED_STEPS_TOLERANCE = 1e-9
+"""How far end/dt may be from a whole number (relative) for a fixed time.dt: round-off
+(0.3 / 0.01 = 29.999999999999996), not a partial step."""
 
 OVERRIDE_SOURCE = "--set"
 """How error messages name a value that came from the command line."""
@@ -280,6 +297,11 @@ class Case:
         """Smoothing length h = h_over_dx * spacing."""
         return self.sections["particles"].h_over_dx * self.sections["particles"].spacing
 
+    def data_path(self, name: str) -> str:
+        """The path of a data file the case names (analytic.reference, interface.points):
+        a relative one is relative to the case file's directory."""
+        return os.path.join(os.path.dirname(os.path.abspath(self.path)), name)
+
     @property
     def box(self):
         """The computational box as :class:`mpisph.domain.Box`."""
@@ -318,9 +340,14 @@ def _check_petsc_option_name(name: str) -> str | None:
     return None
 
 
+_PATH_ALIASES = (".", "..")
+"""Names made of the allowed characters that still are no directory of their own: the
+default output directory out/<name> would be out/ itself or the current directory."""
+
+
 def _default_case_name(context: "_Validator") -> str:
-    stem = re.sub(r"[^A-Za-z0-9_.+-]+", "_", context.stem) or "case"
-    return stem
+    stem = re.sub(r"[^A-Za-z0-9_.+-]+", "_", context.stem)
+    return stem if stem and stem not in _PATH_ALIASES else "case"
 
 
 def _check_case_name(sections, fail) -> None:
@@ -328,6 +355,9 @@ def _check_case_name(sections, fail) -> None:
     if not _CASE_NAME.match(name):
         raise fail("case.name",
                    f"must use letters, digits, '_', '.', '+', '-' only, got {_describe(name)}")
+    if name in _PATH_ALIASES:
+        raise fail("case.name", f"must name a directory of its own (out/<name> is the default "
+                   f"output directory), got {_describe(name)}")
 
 
 def _check_domain(sections, fail) -> None:
@@ -352,6 +382,18 @@ def _check_particles(sections, fail) -> None:
                        f"= {_number(spacing)} is too large for the box: every box length must be "
                        f"at least {MIN_CELLS_PER_BOX} * spacing = {_number(minimum)}, "
                        f"got {_number(float(length))} along {COORDINATES[axis]}")
+    h_over_dx = sections["particles"].h_over_dx
+    halo = halo_width(h_over_dx * spacing)
+    for axis, (length, periodic) in enumerate(zip(lengths, sections["domain"].periodic)):
+        if periodic and length < 2.0 * halo:
+            largest = float(length) / (2.0 * halo_width(h_over_dx))
+            raise fail("particles.spacing",
+                       f"= {_number(spacing)} with particles.h_over_dx = {_number(h_over_dx)} is "
+                       f"too large for the box: a periodic box length must be at least twice the "
+                       f"halo width {SUPPORT + SEARCH_SKIN:g} h = {halo:.6g} (kernel support "
+                       f"{SUPPORT:g} h + search skin {SEARCH_SKIN:g} h), got {_number(float(length))} "
+                       f"along {COORDINATES[axis]}: spacing must be <= {largest:.6g} at this "
+                       f"h_over_dx", also=("particles.h_over_dx", "domain"))
     count = float(np.prod(lengths / spacing))
     if not count <= MAX_PARTICLES:
         raise fail("particles.spacing",
@@ -366,11 +408,88 @@ def _check_time(sections, fail) -> None:
         raise fail("time.dt", f"must be <= time.end ({_number(time.end)}), got {_number(time.dt)}")
     if time.dt is not None and time.dt_min is not None and time.dt < time.dt_min:
         raise fail("time.dt", f"= {_number(time.dt)} is below time.dt_min = {_number(time.dt_min)}")
+    if time.dt is not None:
+        _check_fixed_steps(time, fail)
+
+
+def _check_fixed_steps(time, fail) -> None:
+    """A fixed step must divide time.end: the run takes round(end/dt) steps, so any other
+    dt ends it short of time.end or past it (end = 1, dt = 0.4: at t = 0.8).  Not when
+    time.max_steps stops the run first, at or before time.end."""
+    steps = time.end / time.dt
+    if not math.isfinite(steps):
+        raise fail("time.dt", f"= {_number(time.dt)} is too small for time.end = "
+                   f"{_number(time.end)}: end/dt is not a finite number of steps")
+    whole = round(steps)
+    if abs(steps - whole) <= FIXED_STEPS_TOLERANCE * steps:
+        return
+    if time.max_steps and time.max_steps <= math.floor(steps):
+        return
+    shorter, longer = time.end / math.ceil(steps), time.end / math.floor(steps)
+    raise fail("time.dt", f"= {_number(time.dt)} does not divide time.end = {_number(time.end)} "
+               f"(end/dt = {steps:.6g}): the run would stop after {whole} steps at t = "
+               f"{whole * time.dt:.6g}; use time.dt = time.end / N (e.g. {_number(shorter)} or "
+               f"{_number(longer)}), or time.max_steps <= {math.floor(steps)} to stop earlier",
+               also=("time.end", "time.max_steps"))
 
 
 def _check_phases(sections, fail) -> None:
     if not sections["phases"]:
         raise fail("phases", "needs at least one [phases.<name>] table")
+
+
+REFERENCE_COLUMNS = {"lid_driven_cavity": ("y", "u", "x", "v"), "dam_break": ("T", "Z")}
+"""analytic.kind -> the columns its analytic.reference file must have (the benchmarks
+that read one; simulation.read_reference checks the file before the first step)."""
+
+_PLATE_KINDS = ("poiseuille", "two_layer_poiseuille")      # plates normal to y, force along x
+_GRAVITY_KINDS = ("hydrostatic", "rayleigh_taylor", "dam_break")
+_TWO_PHASE_KINDS = ("two_layer_poiseuille", "rayleigh_taylor", "dam_break")
+
+
+def _check_analytic(sections, fail) -> None:
+    """What each analytic.kind needs of the case, checked here rather than when its
+    metrics are computed, after the whole run (or, as a division by zero, not at all)."""
+    analytic = sections["analytic"]
+    if analytic is None:
+        return
+    kind = analytic.kind
+    if analytic.reference is not None and kind not in REFERENCE_COLUMNS:
+        raise fail("analytic.reference", "is only used with analytic.kind = "
+                   + " or ".join(json.dumps(k) for k in REFERENCE_COLUMNS)
+                   + (f", not {json.dumps(kind)}" if kind is not None else ""),
+                   also=("analytic.kind",))
+    if kind is None:
+        return
+    needs = f"= {json.dumps(kind)} needs"
+    force = sections["forces"].acceleration
+    if kind == "lid_driven_cavity":
+        if analytic.reference is None:
+            raise fail("analytic.kind", f"{needs} analytic.reference (the table of Ghia et al. "
+                       f"1982: columns {', '.join(REFERENCE_COLUMNS[kind])})",
+                       also=("analytic.reference",))
+        if sections["case"].dimension != 2:
+            raise fail("analytic.kind", f"{needs} a 2D case (the centrelines of a square "
+                       f"cavity), got dimension = {sections['case'].dimension}",
+                       also=("case.dimension",))
+    if kind in _PLATE_KINDS:
+        if sections["domain"].periodic[1]:
+            raise fail("analytic.kind", f"{needs} plates normal to y: walls on the y faces "
+                       "(domain.periodic[1] = false)", also=("domain.periodic",))
+        if force[0] == 0.0:
+            raise fail("analytic.kind", f"{needs} a body force along x driving the flow "
+                       "between the plates (forces.acceleration[0] != 0)",
+                       also=("forces.acceleration",))
+    if kind == "poiseuille" and sections["phases"][0].viscosity == 0.0:
+        raise fail("analytic.kind", f"{needs} a viscous fluid (phases."
+                   f"{sections['phases'][0].name}.viscosity > 0)", also=("phases",))
+    if kind in _GRAVITY_KINDS and not np.any(force):
+        raise fail("analytic.kind", f"{needs} a body force (forces.acceleration)",
+                   also=("forces.acceleration",))
+    interface = sections["interface"]
+    if kind in _TWO_PHASE_KINDS and interface.level_set is None and interface.points is None:
+        raise fail("analytic.kind", f"{needs} two phases and interface.level_set (or "
+                   "interface.points)", also=("interface", "phases"))
 
 
 # ---------------------------------------------------------------------------
@@ -381,7 +500,9 @@ SCHEMA: dict[str, Section] = {
     "case": Section(
         "Identity and dimension of the case.",
         {
-            "name": Key("str", "name used in output files", default=_default_case_name,
+            "name": Key("str", "name used in output files and the default output directory "
+                        "out/<name>: letters, digits, '_', '.', '+', '-', not \".\" or \"..\"",
+                        default=_default_case_name,
                         default_doc="the file's stem"),
             "dimension": Key("int", "number of space dimensions", choices=(2, 3)),
         },
@@ -404,7 +525,10 @@ SCHEMA: dict[str, Section] = {
         "Initial lattice and smoothing length.",
         {
             "spacing": Key("float", "initial lattice spacing dx; every box length must be "
-                           f">= {MIN_CELLS_PER_BOX} * spacing", range=POSITIVE, fixed=True),
+                           f">= {MIN_CELLS_PER_BOX} * spacing, and every periodic one >= twice "
+                           f"the halo width {SUPPORT + SEARCH_SKIN:g} h (kernel support + search "
+                           f"skin): {2 * (SUPPORT + SEARCH_SKIN):g} * h_over_dx * spacing",
+                           range=POSITIVE, fixed=True),
             "h_over_dx": Key("float", "smoothing length h = h_over_dx * spacing", default=1.0,
                              range=Range(0.5, 3.0)),
             "lattice_offset": Key("float", "where the lattice sits in its cells, as a fraction "
@@ -443,8 +567,9 @@ SCHEMA: dict[str, Section] = {
         "Time stepping.",
         {
             "end": Key("float", "final time", range=POSITIVE, fixed=True),
-            "dt": Key("float", "fixed time step (<= end); unset: from the CFL, viscous and "
-                      "force limits", default=None, range=POSITIVE, fixed=True,
+            "dt": Key("float", "fixed time step (<= end, dividing it: end/dt a whole number "
+                      "to 1e-9, unless time.max_steps stops the run first); unset: from the "
+                      "CFL, viscous and force limits", default=None, range=POSITIVE, fixed=True,
                       default_doc="unset"),
             "cfl": Key("float", "CFL factor of the adaptive step", default=0.25,
                        range=UNIT_INTERVAL),
@@ -571,7 +696,7 @@ SCHEMA: dict[str, Section] = {
                                     "summary.json", default=None, range=POSITIVE,
                                     default_doc="unset (the final time only)"),
         },
-        optional=True),
+        optional=True, checks=(_check_analytic,)),
 }
 """Every section of a case file, validated in this order (so a section may
 rely on earlier ones: expressions use ``[parameters]``)."""
@@ -915,9 +1040,14 @@ class _Validator:
     def key_error(self, path: Sequence[str | int], problem: str) -> CaseError:
         return self.error(path, f"key '{_dotted(path)}' {problem}")
 
-    def fail(self, dotted: str, problem: str) -> CaseError:
-        """For checks: ``fail('time.dt', 'must be ...')``."""
-        return self.key_error(tuple(dotted.split(".")), problem)
+    def fail(self, dotted: str, problem: str, also: Sequence[str] = ()) -> CaseError:
+        """For checks: ``fail('time.dt', 'must be ...')``.  ``also``: the other keys the
+        problem comes from; the message names --set if any of them came from it (the
+        change that broke the case), else the file."""
+        path = tuple(dotted.split("."))
+        if any(self.label(tuple(key.split("."))) == OVERRIDE_SOURCE for key in also):
+            return CaseError(_one_line(f"{OVERRIDE_SOURCE}: key '{_dotted(path)}' {problem}"))
+        return self.key_error(path, problem)
 
     # -- the whole table -----------------------------------------------------
 

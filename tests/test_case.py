@@ -200,6 +200,50 @@ def test_overrides_are_applied_and_recorded(tmp_path):
     assert case.text == TAYLOR_GREEN  # the file text is what was read
 
 
+def test_default_name_of_a_dot_file_is_a_directory_of_its_own(tmp_path):
+    # the stem of "..toml" is ".": out/. would be out/ itself
+    assert load_case(write_case(tmp_path, TAYLOR_GREEN, "..toml")).name == "case"
+
+
+@pytest.mark.parametrize("overrides", [
+    ["time.end=0.3", "time.dt=0.01"],          # 29.999999999999996 steps: round-off
+    ["time.end=0.7", "time.dt=0.005"],         # 139.99999999999997
+    ["time.dt=0.3", "time.max_steps=3"],       # stopped at t = 0.9 by time.max_steps
+    ["time.dt=0.25"],
+])
+def test_fixed_dt_dividing_end_or_stopped_by_max_steps_is_valid(tmp_path, overrides):
+    assert load_case(write_case(tmp_path, TAYLOR_GREEN), overrides).time.dt is not None
+
+
+def test_halo_limit_is_the_decompositions_and_only_on_periodic_axes(tmp_path):
+    path = write_case(tmp_path, TAYLOR_GREEN)
+    # 2 x 3.5 h = 1 exactly: the decomposition accepts it, so must the case
+    case = load_case(path, [f"particles.spacing={1 / 7!r}"])
+    assert 2 * case_module.halo_width(case.h) <= case.box.length[0]
+    from mpisph.decomposition import Decomposition
+    Decomposition(None, case.box, case_module.halo_width(case.h))
+    # walls on every face: no periodic images, 4 spacings per box length suffice
+    assert load_case(path, ["particles.spacing=0.25", "domain.periodic=[false, false]"])
+    with pytest.raises(CaseError, match="got 1 along y"):
+        load_case(path, ["particles.spacing=0.25", "domain.periodic=[false, true]"])
+
+
+def test_a_requirement_broken_by_set_names_set(tmp_path):
+    # the file asks for the benchmark; --set removes the force it needs
+    path = write_case(tmp_path, edited("[analytic]", '[analytic]\nkind = "hydrostatic"')
+                      + "\n[forces]\nacceleration = [0.0, -1.0]\n")
+    assert load_case(path).analytic.kind == "hydrostatic"
+    with pytest.raises(CaseError, match=r"^--set: key 'analytic.kind' = \"hydrostatic\" needs"):
+        load_case(path, ["forces.acceleration=[0.0, 0.0]"])
+    with pytest.raises(CaseError, match=r"^--set: key 'time.dt' = 0.3 does not divide"):
+        load_case(path, ["time.dt=0.3"])
+    with pytest.raises(CaseError, match=f"^{path}: key 'time.dt' = 0.4 does not divide"):
+        load_case(write_case(tmp_path, TAYLOR_GREEN.replace("end = 1.0", "end = 1.0\ndt = 0.4")))
+    with pytest.raises(CaseError, match=r"^--set: key 'time.dt' = 0.1 does not divide"):
+        load_case(write_case(tmp_path, TAYLOR_GREEN.replace("end = 1.0", "end = 1.0\ndt = 0.1")),
+                  ["time.end=0.95"])
+
+
 def test_override_may_add_a_phase(tmp_path):
     case = load_case(write_case(tmp_path, TAYLOR_GREEN),
                      ["phases.oil.density=0.9", "phases.oil.viscosity=0.1"])
@@ -246,6 +290,14 @@ BROKEN_CASES = [
      "key 'particles.spacing' must be > 0, got -0.02"),
     ("spacing larger than the box", edited("spacing = 0.02", "spacing = 0.5"), [],
      "key 'particles.spacing' = 0.5 is too large for the box"),
+    ("spacing too large for a periodic box", edited("spacing = 0.02", "spacing = 0.25"), [],
+     "key 'particles.spacing' = 0.25 with particles.h_over_dx = 1 is too large for the box: a "
+     "periodic box length must be at least twice the halo width 3.5 h = 0.875 (kernel support "
+     "3 h + search skin 0.5 h), got 1 along x: spacing must be <= 0.142857 at this h_over_dx"),
+    ("--set h_over_dx too large for a periodic box", TAYLOR_GREEN,
+     ["particles.spacing=0.1", "particles.h_over_dx=3"],
+     "--set: key 'particles.spacing' = 0.1 with particles.h_over_dx = 3 is too large for the "
+     "box: a periodic box length must be at least twice the halo width 3.5 h = 1.05"),
     ("too many particles", edited("spacing = 0.02", "spacing = 1e-5"), [],
      "more than the limit of 2e+09"),
     ("upper below lower", edited("upper = [1.0, 1.0]", "upper = [1.0, -1.0]"), [],
@@ -281,6 +333,15 @@ BROKEN_CASES = [
      "key 'shifting.coefficient' must be in (0, 0.5], got 0.0"),
     ("dt larger than end", edited("end = 1.0", "end = 1.0\ndt = 2.0"), [],
      "key 'time.dt' must be <= time.end (1), got 2"),
+    ("dt ends the run short of end", edited("end = 1.0", "end = 1.0\ndt = 0.4"), [],
+     "key 'time.dt' = 0.4 does not divide time.end = 1 (end/dt = 2.5): the run would stop "
+     "after 2 steps at t = 0.8; use time.dt = time.end / N (e.g. 0.3333333333333333 or 0.5), "
+     "or time.max_steps <= 2 to stop earlier"),
+    ("--set dt runs past end", TAYLOR_GREEN, ["time.dt=0.6"],
+     "--set: key 'time.dt' = 0.6 does not divide time.end = 1 (end/dt = 1.66667): the run "
+     "would stop after 2 steps at t = 1.2"),
+    ("max_steps past a dt that does not divide end", TAYLOR_GREEN,
+     ["time.dt=0.3", "time.max_steps=4"], "key 'time.dt' = 0.3 does not divide time.end = 1"),
     ("dimension 4", edited("dimension = 2", "dimension = 4"), [],
      "key 'case.dimension' must be one of 2, 3, got 4"),
     ("missing dimension", edited("dimension = 2", ""), [], "missing required key 'case.dimension'"),
@@ -312,6 +373,35 @@ BROKEN_CASES = [
      "--set 'time.end.x=3': 'time.end' is not a table"),
     ("--set bad expression", TAYLOR_GREEN, ["initial.pressure=open('f')"],
      "--set: initial.pressure: function 'open' is not allowed"),
+    ("hydrostatic without a body force", TAYLOR_GREEN, ['analytic.kind="hydrostatic"'],
+     "--set: key 'analytic.kind' = \"hydrostatic\" needs a body force (forces.acceleration)"),
+    ("poiseuille without plates", TAYLOR_GREEN,
+     ['analytic.kind="poiseuille"', "forces.acceleration=[1.0, 0.0]"],
+     "key 'analytic.kind' = \"poiseuille\" needs plates normal to y: walls on the y faces"),
+    ("poiseuille without a force along x", TAYLOR_GREEN,
+     ['analytic.kind="poiseuille"', "domain.periodic=[true, false]",
+      "forces.acceleration=[0.0, 1.0]"],
+     "key 'analytic.kind' = \"poiseuille\" needs a body force along x"),
+    ("poiseuille of an inviscid fluid", TAYLOR_GREEN,
+     ['analytic.kind="poiseuille"', "domain.periodic=[true, false]",
+      "forces.acceleration=[1.0, 0.0]", "phases.water.viscosity=0"],
+     "key 'analytic.kind' = \"poiseuille\" needs a viscous fluid (phases.water.viscosity > 0)"),
+    ("two layers without an interface", TAYLOR_GREEN,
+     ['analytic.kind="two_layer_poiseuille"', "domain.periodic=[true, false]",
+      "forces.acceleration=[1.0, 0.0]"],
+     "= \"two_layer_poiseuille\" needs two phases and interface.level_set"),
+    ("cavity without a reference", TAYLOR_GREEN, ['analytic.kind="lid_driven_cavity"'],
+     "key 'analytic.kind' = \"lid_driven_cavity\" needs analytic.reference"),
+    ("a reference no benchmark reads", TAYLOR_GREEN, ['analytic.reference="a.csv"'],
+     "--set: key 'analytic.reference' is only used with analytic.kind = \"lid_driven_cavity\" "
+     "or \"dam_break\""),
+    ("case name ..", TAYLOR_GREEN, ['case.name=".."'],
+     "--set: key 'case.name' must name a directory of its own (out/<name> is the default "
+     "output directory), got string \"..\""),
+    ("case name .", "[case]\nname = \".\"\n" + edited("[case]\n", ""), [],
+     "key 'case.name' must name a directory of its own"),
+    ("case name with a slash", TAYLOR_GREEN, ['case.name="a/b"'],
+     "--set: key 'case.name' must use letters, digits"),
 ]
 
 
