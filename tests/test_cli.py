@@ -278,15 +278,20 @@ def test_fault_on_one_rank_ends_the_job(tmp_path):
     assert "Traceback" not in result.stderr
 
 
-def test_unusable_rank_count_is_refused(tmp_path):
-    # a 8 x 8 lattice cannot be cut for 3 ranks with sub-boxes at least dx wide? it can;
-    # 80 ranks cannot share 64 particles: use a tiny case on 3 ranks with min width
+def test_a_periodic_box_too_small_for_the_halo_is_a_case_error(tmp_path):
+    """A periodic box shorter than twice the halo width is the case's fault, not the
+    rank count's: one line, exit 2, naming particles.spacing and its largest value (it
+    was exit 5 from the decomposition; the rank-count errors, exit 5, are
+    tests/test_decomposition.py's)."""
     case = tmp_path / "tiny.toml"
     case.write_text(VALID.replace("spacing = 0.02", "spacing = 0.25"))
     result = mpirun(3, str(case), "-o", str(tmp_path / "t"), "--set", "time.end=0.005",
                     timeout=60)
-    assert result.returncode in (2, 5), result.stderr
-    assert "cannot use 3 ranks" in result.stderr or "periodic" in result.stderr
+    assert result.returncode == 2, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.startswith("mpisph:")]
+    assert len(lines) == 1 and "particles.spacing" in lines[0], result.stderr
+    assert "spacing must be <= 0.142857" in lines[0]
+    assert not os.path.exists(tmp_path / "t")
 
 
 def test_nan_initial_field_is_refused(tmp_path):
