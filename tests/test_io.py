@@ -98,20 +98,25 @@ def test_prepare_for_a_restart_refuses_another_run(comm, mpi_tmp_path):
     assert open(os.path.join(other, "diagnostics.csv")).read() == "step\n1\n"
 
 
+def _write_files(comm, outdir: str, folders: list[str], names: list[str]) -> None:
+    """Rank 0 makes ``folders`` and writes "x" into each of ``names`` under ``outdir``."""
+    if comm.rank == 0:
+        for folder in folders:
+            os.makedirs(os.path.join(outdir, folder))
+        for name in names:
+            with open(os.path.join(outdir, name), "w") as f:
+                f.write("x\n")
+    comm.barrier()
+
+
 def test_prepare_overwrite_removes_only_run_files(comm, mpi_tmp_path):
     outdir = os.path.join(mpi_tmp_path, "run")
     old = ["diagnostics.csv", "summary.json", "particles.xdmf",
            os.path.join("snapshots", "step_0000000.h5"),
            os.path.join("snapshots", "step_0000100.h5.tmp"),
            os.path.join("checkpoints", "step_0000100.h5")]
-    if comm.rank == 0:
-        os.makedirs(os.path.join(outdir, "snapshots"))
-        os.makedirs(os.path.join(outdir, "checkpoints"))
-        os.makedirs(os.path.join(outdir, "notes"))
-        for name in old + ["case.toml", os.path.join("notes", "todo.txt")]:
-            with open(os.path.join(outdir, name), "w") as f:
-                f.write("x\n")
-    comm.barrier()
+    _write_files(comm, outdir, ["snapshots", "checkpoints", "notes"],
+                 old + ["case.toml", os.path.join("notes", "todo.txt")])
     prepare_output_dir(comm, outdir, overwrite=True)
     for name in old:
         assert not os.path.exists(os.path.join(outdir, name)), name
@@ -157,13 +162,8 @@ def test_prepare_overwrite_keeps_the_users_files_in_the_run_directories(comm, mp
             os.path.join("snapshots", "notes.txt"),
             os.path.join("checkpoints", "step_0000010-before-the-fix.h5"),
             os.path.join("checkpoints", "keep", "step_0000030.h5")]
-    if comm.rank == 0:
-        os.makedirs(os.path.join(outdir, "checkpoints", "keep"))
-        os.makedirs(os.path.join(outdir, "snapshots"))
-        for name in written + mine:
-            with open(os.path.join(outdir, name), "w") as f:
-                f.write("x\n")
-    comm.barrier()
+    _write_files(comm, outdir, [os.path.join("checkpoints", "keep"), "snapshots"],
+                 written + mine)
     prepare_output_dir(comm, outdir, overwrite=True)
     for name in written:
         assert not os.path.exists(os.path.join(outdir, name)), name
