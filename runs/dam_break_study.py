@@ -1,9 +1,10 @@
 """Dam break against Martin & Moyce (1952): runs runs/dam_break.toml at a/25 and a/50
 (the implicit viscous step it ships with), at a/25 with the paper's explicit one, and
-with no-slip walls (walls.no_slip_in "all" and "viscous"), and prints the README's table;
-the figure of the a/50 run goes to docs/figures/dam_break.png.
+with no-slip walls (the paper's Taylor correction at a/25; shifting.bounded_correction at
+a/25 and a/50), and prints the README's table; the figure of the a/50 run goes to
+docs/figures/dam_break.png.
 
-    .venv/bin/python runs/dam_break_study.py [--ranks N] [--out DIR]   # about 25 min on 1 rank
+    .venv/bin/python runs/dam_break_study.py [--ranks N] [--out DIR]   # about 40 min on 1 rank
 
 Each run is ``mpirun -n N python -m mpisph runs/dam_break.toml -o DIR/dam_break/<label>
 --set ...`` (``two_phase_study.run``);
@@ -34,12 +35,12 @@ VARIANTS = [
     ("a/25", []),
     ("a/50", ["particles.spacing=0.02"]),
     ("a/25, explicit viscous step (the paper's)", ['viscosity.scheme="explicit"']),
-    # no-slip walls, with the no-slip ghost velocity in every operator and in the viscous
-    # term only (walls.py): neither runs to the end, each failure is printed (README)
+    # no-slip walls: with the paper's Taylor correction (17) the toe of the surge runs away
+    # along the floor and the run fails (t = 2.31, printed); bounded, it runs (README)
     ("a/25, no-slip walls", NO_SLIP),
-    ("a/25, no-slip walls, viscous-only no-slip", NO_SLIP + ['walls.no_slip_in="viscous"']),
-    ("a/50, no-slip walls, viscous-only no-slip",
-     NO_SLIP + ['walls.no_slip_in="viscous"', "particles.spacing=0.02"]),
+    ("a/25, no-slip walls, bounded correction", NO_SLIP + ["shifting.bounded_correction=true"]),
+    ("a/50, no-slip walls, bounded correction",
+     NO_SLIP + ["shifting.bounded_correction=true", "particles.spacing=0.02"]),
 ]
 FIGURE_OF = "a/50"
 
