@@ -425,8 +425,8 @@ def check_sizes(sizes: dict, steps: int, ranks: int, overrides: tuple[str, ...] 
 
     for dim, dim_sizes in sizes.items():
         base = load_case(str(CASE_FILES[dim]))
-        if overrides:
-            load_case(str(CASE_FILES[dim]), list(overrides))   # "--set: ..." is the user's
+        if overrides:   # "--set: ..." is the user's; with the run's own stop, as measured
+            load_case(str(CASE_FILES[dim]), run_overrides(base, steps) + list(overrides))
         for size in dim_sizes:
             lattice, _ = (tiled_lattice if dim != TWO_PHASE else refined_lattice)(
                 base, size * ranks if per_rank else size)

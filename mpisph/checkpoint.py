@@ -125,6 +125,19 @@ def resolve(spec: str, outdir: str) -> str:
     return spec
 
 
+def recorded_case_path(record: Mapping[str, Any]) -> str:
+    """The case file's path from a checkpoint's attributes or a run's metadata, for its
+    data files: where it was (``case_directory``) if it is still there, else the path as
+    given then, from this directory (a moved project; records without the directory)."""
+    given = record.get("case_path") or "<case>"
+    directory = record.get("case_directory")
+    if directory:
+        where = os.path.join(directory, os.path.basename(given))
+        if os.path.exists(where):
+            return where
+    return given
+
+
 def run_directory(path: str) -> str:
     """The OUTDIR a checkpoint file belongs to (the parent of ``checkpoints/``)."""
     return os.path.dirname(os.path.dirname(os.path.abspath(path)))
@@ -169,9 +182,11 @@ def run_metadata(comm, PETSc, case, command_line: str) -> dict[str, Any]:
         "python_version": sys.version.split()[0],
         "ranks": comm.size,
         "command_line": command_line,
-        # absolute: a restart from another directory finds the case's data files
-        # (analytic.reference, interface.points, relative to the case file)
-        "case_path": os.path.abspath(case.path),
+        # as given, and where it was: a restart from another directory finds the case's
+        # data files (analytic.reference, interface.points, relative to the case file),
+        # and so does one in a moved project (recorded_case_path)
+        "case_path": case.path,
+        "case_directory": os.path.dirname(os.path.abspath(case.path)),
         "case_overrides": list(case.overrides),
         "case_text": case.text,
     }
@@ -431,7 +446,8 @@ def simulation_state(sim, dt: float) -> tuple[dict, dict, dict]:
         "steady_change": getattr(sim, "steady_change", None),
         "wall_seconds": float(sim.checkpoints.wall_seconds()),
         "restarts": list(sim.checkpoints.restarts),
-        "case_path": os.path.abspath(sim.case.path),   # see run_metadata
+        "case_path": sim.case.path,   # see run_metadata
+        "case_directory": os.path.dirname(os.path.abspath(sim.case.path)),
         "case_overrides": list(sim.case.overrides),
         "case_raw": sim.case.raw,
         "metadata": {k: v for k, v in sim.metadata.items() if k != "case_text"},

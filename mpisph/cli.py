@@ -269,7 +269,8 @@ def _open_restart(comm, args: Arguments, case, announce: bool = True):
     ckpt = checkpoint.Checkpoint.open(comm, path)
     if case is None:
         overrides = [*ckpt.attrs["case_overrides"], *args.overrides]
-        case = _collective_case(comm, lambda: parse_case(ckpt.case_text, ckpt.attrs["case_path"],
+        case = _collective_case(comm, lambda: parse_case(ckpt.case_text,
+                                                         checkpoint.recorded_case_path(ckpt.attrs),
                                                          overrides))
     ckpt.check_case(case)
     if announce and comm.rank == 0:

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import csv
 import errno
-import glob
 import json
 import os
 import re
@@ -114,9 +113,16 @@ def holds_run(outdir: str) -> bool:
     if any(os.path.exists(os.path.join(outdir, name))
            for name in ("diagnostics.csv", "summary.json")):
         return True
-    # checkpoints too: a new run among old ones would keep the stale newest (checkpoint.keep)
-    return any(glob.glob(os.path.join(outdir, directory, "step_*.h5"))
-               for directory in ("snapshots", "checkpoints"))
+    # checkpoints too: a new run among old ones would keep the stale newest (checkpoint.keep);
+    # a run's files by the names --overwrite removes (RUN_DIR_FILES), not a user's
+    # step_0000010-before-the-fix.h5
+    for name in ("snapshots", "checkpoints"):
+        directory = os.path.join(outdir, name)
+        if os.path.isdir(directory) and any(
+                RUN_DIR_FILES[name].match(entry) and not entry.endswith(".tmp")
+                for entry in os.listdir(directory)):
+            return True
+    return False
 
 
 def blocked_run_dir(outdir: str) -> str | None:
@@ -170,13 +176,13 @@ def prepare_output_dir(comm, outdir: str, overwrite: bool, restart: str | None =
         if restart:
             if holds_other_run(outdir, restart):
                 raise OutputError(other_run_message(outdir, restart))
-        elif os.path.isdir(outdir) and holds_run(outdir):
-            if not overwrite:
-                raise OutputError(existing_run_message(outdir))
-            _remove_run(outdir)
+        elif os.path.isdir(outdir) and holds_run(outdir) and not overwrite:
+            raise OutputError(existing_run_message(outdir))
         blocked = blocked_run_dir(outdir)
-        if blocked:
+        if blocked:   # before --overwrite removes anything: a refused run deletes nothing
             raise OutputError(blocked)
+        if overwrite and os.path.isdir(outdir) and holds_run(outdir):
+            _remove_run(outdir)
         os.makedirs(os.path.join(outdir, "snapshots"), exist_ok=True)
         # Permission bits say nothing for root or on read-only mounts: try it.
         probe = os.path.join(outdir, f".mpisph-write-test-{os.getpid()}")

@@ -114,7 +114,8 @@ def _run_case(outdir: str):
     from .case import parse_case
     with open(os.path.join(outdir, "summary.json")) as f:
         run = json.load(f)["run"]
-    return parse_case(run["case_text"], run.get("case_path") or "<case>", run.get("case_overrides") or ())
+    from .checkpoint import recorded_case_path
+    return parse_case(run["case_text"], recorded_case_path(run), run.get("case_overrides") or ())
 
 
 def snapshots_near(outdir: str, times) -> list[dict]:

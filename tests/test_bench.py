@@ -266,3 +266,12 @@ def test_bad_benchmark_size_on_two_ranks_is_one_line_without_mpi_abort():
     assert len(errors) == 1 and errors[0].startswith("mpisph.bench: error: --sizes 10:"), \
         result.stderr
     assert "MPI_ABORT" not in result.stderr and "ORTE_ERROR_LOG" not in result.stderr
+
+
+def test_size_check_takes_the_runs_own_stop():
+    """A fixed time.dt that does not divide the case's time.end is valid for the
+    benchmark, whose runs stop at time.max_steps (the check loads them as measured);
+    an unknown key is still refused before any run."""
+    bench.check_sizes({2: [1000]}, steps=2, ranks=1, overrides=("time.dt=0.003",))
+    with pytest.raises(CaseError, match="unknown key 'time.foo'"):
+        bench.check_sizes({2: [1000]}, steps=2, ranks=1, overrides=("time.foo=1",))

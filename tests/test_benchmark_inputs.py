@@ -138,7 +138,7 @@ def test_a_poiseuille_benchmark_without_its_force_is_refused_on_every_rank(tmp_p
 
 @pytest.mark.serial
 def test_a_restart_from_another_directory_reads_the_cases_reference(tmp_path):
-    """The checkpoint stores the case path absolute: a restart without CASE.toml from
+    """The checkpoint stores where the case file was: a restart without CASE.toml from
     another directory resolves analytic.reference against the case file's directory
     and rewrites the summary.json the restart removed; its NaN metric is null."""
     copy_runs(tmp_path)
@@ -154,6 +154,24 @@ def test_a_restart_from_another_directory_reads_the_cases_reference(tmp_path):
     assert summary["metrics"]["cavity_max_u_deviation"] > 0
     # no time.steady_tolerance: the relative change is NaN, written as null
     assert summary["metrics"]["steady_relative_change"] is None
+
+
+@pytest.mark.serial
+def test_a_restart_in_a_moved_project_reads_the_cases_reference(tmp_path):
+    """Where the case file was is gone once the project has moved: the case path as
+    given then, from the restart's directory, finds it (the absolute path alone did
+    not: 'analytic.reference cannot be read')."""
+    project = tmp_path / "project"
+    project.mkdir()
+    copy_runs(project)
+    first = mpisph("runs/lid_driven_cavity.toml", "-o", "cavity", *SMALL,
+                   "--set", "checkpoint.every=1", cwd=project)
+    assert first.returncode == 0, first.stderr
+    moved = tmp_path / "moved"
+    project.rename(moved)
+    again = mpisph("--restart", "cavity/checkpoints/step_0000002.h5", cwd=moved)
+    assert again.returncode == 0, again.stderr
+    assert strict_json(moved / "cavity" / "summary.json")["steps"] == 3
 
 
 def test_a_level_set_that_leaves_a_phase_empty_is_a_case_error(comm, mpi_tmp_path):

@@ -92,14 +92,15 @@ def test_command_line_error_under_mpirun_is_printed_once_every_time():
     out once, from rank 0, even when rank 0 is the last to get there (it used to be
     killed by mpirun as soon as another rank exited nonzero: no line, 1 run in 10 on 3
     ranks).  A rank 0 started a second late (MPMD: ``sh -c 'sleep 1; exec ...'``) makes
-    that certain; the plain runs repeat the ordinary case."""
+    that certain; a plain run checks the ordinary case."""
     mpisph_argv = [PYTHON, "-m", "mpisph", CASE]
     late_rank_0 = ["sh", "-c", 'sleep 1; exec "$@"', "sh"]
     runs = [(["-n", "1", *late_rank_0, *mpisph_argv, "--ovewrite", ":", "-n", str(n - 1),
               *mpisph_argv, "--ovewrite"], "unknown option --ovewrite") for n in (2, 3)]
     runs.append((["-n", "1", *late_rank_0, *mpisph_argv, "--set", ":", "-n", "2",
                   *mpisph_argv, "--set"], "--set needs KEY=VALUE"))
-    runs += [(["-n", "3", *mpisph_argv, "--ovewrite"], "unknown option --ovewrite")] * 8
+    # one plain run: the late rank 0 above is what makes the old race certain
+    runs.append((["-n", "3", *mpisph_argv, "--ovewrite"], "unknown option --ovewrite"))
     for mpirun_args, fragment in runs:
         result = subprocess.run(["mpirun", *mpirun_args], capture_output=True, text=True,
                                 cwd=REPO, timeout=60, env=dict(os.environ, **MPI_ENV))

@@ -147,6 +147,32 @@ def test_prepare_names_a_file_in_the_way_of_the_run_directories(comm, mpi_tmp_pa
     assert open(blocker).read() == "mine\n"
 
 
+def test_a_refused_overwrite_removes_nothing(comm, mpi_tmp_path):
+    """--overwrite onto a run whose snapshots/ is a plain file is refused; it removed the
+    old run's diagnostics and checkpoints first, then refused."""
+    outdir = os.path.join(mpi_tmp_path, "run")
+    kept = ["diagnostics.csv", os.path.join("checkpoints", "step_0000010.h5"), "snapshots"]
+    _write_files(comm, outdir, ["checkpoints"], kept)
+    with pytest.raises(OutputError, match="snapshots is a file, not a directory"):
+        prepare_output_dir(comm, outdir, overwrite=True)
+    for name in kept:
+        assert open(os.path.join(outdir, name)).read() == "x\n", name
+
+
+def test_a_users_file_among_the_run_directories_is_not_a_run(comm, mpi_tmp_path):
+    """holds_run knows a run's files by the names --overwrite removes: a user's
+    checkpoints/step_0000010-before-the-fix.h5, which --overwrite keeps, is not a run."""
+    from mpisph.io import holds_run
+    outdir = os.path.join(mpi_tmp_path, "run")
+    _write_files(comm, outdir, ["checkpoints", "snapshots"],
+                 [os.path.join("checkpoints", "step_0000010-before-the-fix.h5"),
+                  os.path.join("snapshots", "step_0000010.h5.tmp")])
+    assert not holds_run(outdir)
+    prepare_output_dir(comm, outdir, overwrite=False)   # a new run there is welcome
+    _write_files(comm, outdir, [], [os.path.join("checkpoints", "step_0000020.h5")])
+    assert holds_run(outdir)
+
+
 def test_prepare_overwrite_keeps_the_users_files_in_the_run_directories(comm, mpi_tmp_path):
     """--overwrite removed snapshots/ and checkpoints/ whole, a user's files in them too,
     though the README says it removes only the run's own files."""
