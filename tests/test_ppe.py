@@ -346,11 +346,10 @@ def test_options_failure_on_one_rank_is_learnt_by_every_rank(comm):
 @pytest.mark.mpi3
 def test_options_failure_with_a_rank_held_in_its_set_up_aborts(comm, monkeypatch):
     """The others do not come within SETUP_AGREEMENT_SECONDS (held inside their set-up):
-    rank 0's error is its own (collective False: the CLI prints it and aborts), no hang."""
+    rank 0's error is its own (collective False: the CLI prints it and aborts), no hang.
+    Alone, rank 0 has nobody to wait for: its error is the run's (collective)."""
     from mpisph import ppe
     from mpisph.errors import CaseError
-    if comm.size == 1:
-        pytest.skip("needs other ranks")
     monkeypatch.setattr(ppe, "SETUP_AGREEMENT_SECONDS", 0.5)
     c, csr = _laplacian(comm)
     with PressureSolver(comm, PETSc, {**SOLVER, "pc_type": "none"}, null_space=True) as solver:
@@ -362,7 +361,7 @@ def test_options_failure_with_a_rank_held_in_its_set_up_aborts(comm, monkeypatch
             comm.barrier()    # now let the others out of their set-up
         solver.ksp = solver.ksp._ksp
         # they then hear of rank 0's failure: theirs is the collective error
-        assert err.value.collective == (comm.rank != 0)
+        assert err.value.collective == (comm.size == 1 or comm.rank != 0)
 
 
 def test_the_options_in_effect_are_named_and_rtol_checked(comm):
