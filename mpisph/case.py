@@ -459,6 +459,21 @@ def _check_analytic(sections, fail) -> None:
                    + " or ".join(json.dumps(k) for k in REFERENCE_COLUMNS)
                    + (f", not {json.dumps(kind)}" if kind is not None else ""),
                    also=("analytic.kind",))
+    start, end = analytic.growth_fit_start, analytic.growth_fit_end
+    if (start is None) != (end is None):
+        given, missing = (("growth_fit_start", "growth_fit_end") if end is None
+                          else ("growth_fit_end", "growth_fit_start"))
+        raise fail(f"analytic.{given}", f"needs analytic.{missing} too (the fit's window)",
+                   also=(f"analytic.{missing}",))
+    if start is not None:
+        if kind != "rayleigh_taylor":
+            raise fail("analytic.growth_fit_start", "is only used with analytic.kind = "
+                       "\"rayleigh_taylor\"", also=("analytic.kind",))
+        if not start < end <= sections["time"].end:
+            # checked here: an empty window failed the fit after the whole run
+            raise fail("analytic.growth_fit_end", f"must lie after analytic.growth_fit_start "
+                       f"= {start:g} and not after time.end = {sections['time'].end:g}",
+                       also=("analytic.growth_fit_start", "time.end"))
     if kind is None:
         return
     needs = f"= {json.dumps(kind)} needs"
