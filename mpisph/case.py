@@ -34,6 +34,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from mpisph.errors import CaseError
+from mpisph.reference import REFERENCE_COLUMNS
 from mpisph.expressions import (
     CONSTANTS, COORDINATES, FUNCTIONS, RESERVED_NAMES, Expression, compile_expression)
 from mpisph.kernel import SUPPORT
@@ -438,9 +439,6 @@ def _check_phases(sections, fail) -> None:
         raise fail("phases", "needs at least one [phases.<name>] table")
 
 
-REFERENCE_COLUMNS = {"lid_driven_cavity": ("y", "u", "x", "v"), "dam_break": ("T", "Z")}
-"""analytic.kind -> the columns its analytic.reference file must have (the benchmarks
-that read one; simulation.read_reference checks the file before the first step)."""
 
 _PLATE_KINDS = ("poiseuille", "two_layer_poiseuille")      # plates normal to y, force along x
 _GRAVITY_KINDS = ("hydrostatic", "rayleigh_taylor", "dam_break")

@@ -21,8 +21,9 @@ from . import instability
 from . import interface as two_phase
 from . import io
 from . import metrics
+from . import reference
 from .decomposition import Decomposition, global_rows
-from .case import DT_FLOOR_FRACTION, REFERENCE_COLUMNS, SEARCH_SKIN, halo_width
+from .case import DT_FLOOR_FRACTION, SEARCH_SKIN, halo_width
 from .errors import CaseError, MpisphError, OutputError, SolverError
 from .integrator import Neighbourhood, prescribed_step, projection_step, warm_up_kernels
 from .parallel import first_failure, global_count, global_max_norm, global_min, global_sum
@@ -222,7 +223,7 @@ class Simulation:
                                            min_width=case.particles.spacing)
         check_memory(comm, case, self._max_skin())   # refuse before allocating
         # the benchmark's inputs, checked here rather than by its metrics after the run
-        self.reference = read_reference(comm, case)
+        self.reference = reference.read_reference(comm, case)
         if restart is None:
             particles = collective_initial_particles(comm, case)
             self.decomposition.partition(particles["x"])
@@ -963,55 +964,6 @@ def _poiseuille_metrics(sim: "Simulation") -> dict:
 def _benchmark(case) -> str | None:
     """analytic.kind, or None."""
     return case.analytic.kind if case.analytic is not None else None
-
-
-def read_reference(comm, case) -> dict[str, np.ndarray] | None:
-    """Collective: the analytic.reference table of the case's benchmark (None without
-    one), read on rank 0 before the first step: a missing, unreadable or malformed file,
-    or one without the benchmark's columns (case.REFERENCE_COLUMNS), is a CaseError on
-    every rank, before any output."""
-    if case.analytic is None or case.analytic.reference is None:
-        return None
-    table, message = None, None
-    if comm.rank == 0:
-        try:
-            table = _reference_table(case.data_path(case.analytic.reference), case.analytic.kind)
-        except CaseError as err:
-            message = str(err)
-    table, message = comm.bcast((table, message), root=0)
-    if message is not None:
-        raise CaseError(message)
-    return table
-
-
-# the tabulated position and value columns of each reference, and where a position is usable
-_REFERENCE_ROWS = {"lid_driven_cavity": (("y", "u", "inside (0, 1)"), ("x", "v", "inside (0, 1)")),
-                   "dam_break": (("T", "Z", "finite"),)}
-
-
-def _reference_table(path: str, kind: str) -> dict[str, np.ndarray]:
-    where = f"{path}: analytic.reference"
-    try:
-        table = metrics.read_columns(path)
-    except OSError as exc:
-        raise CaseError(f"{where} cannot be read: {exc.strerror or exc}") from None
-    except ValueError as exc:   # also a file that is not UTF-8 text
-        raise CaseError(" ".join(f"{where} is not a CSV table of numbers: {exc}".split())) from None
-    needed = REFERENCE_COLUMNS[kind]
-    missing = [name for name in needed if name not in table]
-    if missing:
-        raise CaseError(f"{where} of analytic.kind = \"{kind}\" needs the columns "
-                        f"{', '.join(needed)}; {', '.join(missing)} missing (header: "
-                        f"{', '.join(table)})")
-    for position, value, usable in _REFERENCE_ROWS[kind]:
-        at = table[position]
-        rows = np.isfinite(at) & np.isfinite(table[value])
-        if usable != "finite":
-            rows &= (at > 0) & (at < 1)
-        if not rows.any():
-            raise CaseError(f"{where} has no row with {position} {usable} and a number "
-                            f"for {value}")
-    return table
 
 
 def _cavity_metrics(sim: "Simulation") -> dict:
