@@ -148,11 +148,15 @@ def limited(delta: np.ndarray, limit: float | None) -> np.ndarray:
 
 def neighbour_range(pairs, x: np.ndarray, h: float,
                     f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(low, high), each (n_owned, k): the least and the greatest of each column of
-    ``f`` (owned + halo, (n_total, k)) over each owned particle and its neighbours
-    inside the support 3h, from the search ``pairs`` at ``x`` (compiled, one pass)."""
+    """(low, high), each (n_owned, dim): the least and the greatest of each component of
+    the vectors ``f`` (owned + halo, (n_total, dim): velocities) over each owned particle
+    and its neighbours inside the support 3h, from the search ``pairs`` at ``x``
+    (compiled, one pass)."""
+    if f.ndim != 2 or f.shape[1] != x.shape[1]:
+        raise ValueError(f"neighbour_range: vectors of the positions' dimension {x.shape[1]}, "
+                         f"got shape {f.shape}")
     return _compiled.neighbour_range(_f64(x), pairs.row_start, pairs.j, support_cutoff(h),
-                                     _f64(f.reshape(len(f), -1)))
+                                     _f64(f))
 
 
 def bounded(values: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:

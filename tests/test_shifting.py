@@ -259,17 +259,18 @@ def test_taylor_correction_matches_numpy():
 # -- the bounded Taylor correction (shifting.bounded_correction; not in the paper) --
 
 @pytest.mark.mpi3
-def test_neighbour_range_is_the_least_and_greatest_within_the_support(comm):
+@pytest.mark.parametrize("dim,n", [(2, 16), (3, 8)])
+def test_neighbour_range_is_the_least_and_greatest_within_the_support(comm, dim, n):
     """The compiled range over a particle and its neighbours inside 3h, on a perturbed
     periodic cloud decomposed over the ranks (halo copies included), against numpy on
     the pair geometry (whose pairs are exactly those inside the support)."""
-    c = periodic_cloud(comm, 2, 16, perturb=0.2)
-    f = np.random.default_rng(5).normal(size=(16 * 16, 3))[c.ids]   # by id: any rank count
+    c = periodic_cloud(comm, dim, n, perturb=0.2)
+    f = np.random.default_rng(5).normal(size=(n ** dim, dim))[c.ids]   # by id: any rank count
     pairs = find_pairs(c.x, c.n_owned, SUPPORT * c.dx + 0.5 * c.dx)   # a search radius with skin
     low, high = shifting.neighbour_range(pairs, c.x, c.dx, f)
     g = c.geometry
     expected_low, expected_high = f[:c.n_owned].copy(), f[:c.n_owned].copy()
-    for col in range(3):
+    for col in range(dim):
         np.minimum.at(expected_low[:, col], g.i, f[g.j, col])
         np.maximum.at(expected_high[:, col], g.i, f[g.j, col])
     np.testing.assert_array_equal(low, expected_low)
