@@ -211,6 +211,8 @@ def run_check(comm, PETSc, case, outdir: str, overwrite: bool, out, restart=None
     with temporary_directory(comm, prefix="mpisph-check-") as scratch, \
             open(os.devnull, "w") as quiet, \
             Simulation(comm, case, scratch, PETSc, out=quiet, restart=restart) as sim:
+        if continued and refusal is None and os.path.isdir(outdir):
+            sim.check_diagnostics_columns(outdir)   # the run's refusal, before the summary
         lines = summary(sim, outdir)
         if comm.rank == 0:
             if continued and refusal is None:   # a refused OUTDIR would lose nothing

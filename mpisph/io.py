@@ -425,6 +425,29 @@ def _format_value(value: Any) -> str:
     return str(value)
 
 
+def diagnostics_refusal(path: str, columns: list[str]) -> str | None:
+    """Why a restart could not append rows of ``columns`` to the diagnostics file
+    ``path`` (its header names other columns), or None.  Serial: rank 0 calls it before
+    the restart trims the run, so a refused restart has removed nothing."""
+    if not os.path.isfile(path) or os.path.getsize(path) == 0:
+        return None
+    try:
+        with open(path, newline="") as existing:
+            old_header = next(csv.reader(existing), [])
+    except (OSError, UnicodeDecodeError):
+        return None   # the writer reports an unreadable file as an output error
+    if old_header == list(columns):
+        return None
+    added = [name for name in columns if name not in old_header]
+    dropped = [name for name in old_header if name not in columns]
+    change = "; ".join(part for part in (
+        f"adds {', '.join(added)}" if added else "", f"drops {', '.join(dropped)}" if dropped else "")
+        if part) or "orders them otherwise"
+    return (f"{path}: the restart's case writes other columns than the run's ({change}): "
+            "viscosity.scheme, analytic.kind or the interface changed since the checkpoint; "
+            "restart under the checkpoint's settings")
+
+
 class DiagnosticsWriter:
     """One CSV row per diagnostics step, written by rank 0.
 

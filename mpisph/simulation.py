@@ -262,12 +262,13 @@ class Simulation:
                     "ksp_max_it": v.max_it, **v.options}, timers=self.timers)
             io.prepare_output_dir(comm, outdir, overwrite, restart=(
                 None if restart is None else checkpoint.run_directory(restart.path)))
+            self.diagnostic_columns = (DIAGNOSTIC_COLUMNS + self._viscous_columns()
+                                       + self._interface_columns() + self._probe_columns())
             if restart is not None:
+                self.check_diagnostics_columns(outdir)   # before the trim: a refusal keeps all
                 checkpoint.trim_run(comm, outdir, restart.step)   # drop what came after it
             self.diagnostics = io.DiagnosticsWriter(comm, f"{outdir}/diagnostics.csv",
-                                                    DIAGNOSTIC_COLUMNS + self._viscous_columns()
-                                                    + self._interface_columns()
-                                                    + self._probe_columns(),
+                                                    self.diagnostic_columns,
                                                     append=restart is not None)
         except BaseException:
             # a refused or unwritable output directory fails on every rank alike: the
@@ -823,6 +824,16 @@ class Simulation:
         if module is None or not two_phase.has_interface(self.case):
             return []
         return list(module.PROBE_COLUMNS[1:])
+
+    def check_diagnostics_columns(self, outdir: str) -> None:
+        """Collective: CaseError on every rank if ``outdir``'s diagnostics.csv has other
+        columns than this case writes (a restart under another viscosity.scheme,
+        analytic.kind or interface), found before the restart touches ``outdir``."""
+        path = os.path.join(outdir, "diagnostics.csv")
+        refusal = self.comm.bcast(io.diagnostics_refusal(path, self.diagnostic_columns)
+                                  if self.comm.rank == 0 else None, root=0)
+        if refusal is not None:
+            raise CaseError(refusal)
 
     def _viscous_columns(self) -> list[str]:
         """diagnostics.csv's column of the implicit viscous step (after the fixed ones)."""

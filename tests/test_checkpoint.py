@@ -217,7 +217,8 @@ def test_checkpoint_holds_every_field_and_refuses_other_particles(comm, mpi_tmp_
     assert ckpt.data["history/ksp_iterations"].tolist() == sim.ksp_iterations
     with pytest.raises(CaseError, match=r"\[particles\] differs"):
         ckpt.check_case(load_case(REVERSED_VORTEX, ["particles.spacing=0.05"]))
-    ckpt.check_case(load_case(REVERSED_VORTEX, [f"particles.spacing={1 / 30!r}", "time.end=0.5"]))
+    ckpt.check_case(load_case(REVERSED_VORTEX, [f"particles.spacing={1 / 30!r}", "time.end=0.5",
+                                                "time.dt=0.0025"]))
 
 
 # -- stopping: signals and the wall limit ----------------------------------------------
@@ -570,3 +571,40 @@ def test_a_file_that_is_no_checkpoint_is_refused(tmp_path, comm):
     path.write_bytes(b"not hdf5")
     with pytest.raises(OutputError, match="cannot read checkpoint"):
         checkpoint.Checkpoint.open(comm, str(path))
+
+
+@pytest.mark.mpi3
+def test_a_restart_under_another_time_step_is_refused(comm, mpi_tmp_path):
+    """A fixed step's time is step x dt and its step count end / dt, from step 0: a
+    restart with another time.dt made the time jump (t = 0.075 at step 30, then 0.155)
+    or run backwards (adaptive to fixed).  Refused before the restart touches OUTDIR."""
+    common = ["particles.spacing=0.1", "checkpoint.every=3", "output.every=3"]
+    _run_in_process(comm, mpi_tmp_path, load_case(TAYLOR_GREEN, [*common, "time.max_steps=6"]))
+    ckpt = checkpoint.Checkpoint.open(comm, checkpoint.checkpoint_path(mpi_tmp_path, 3))
+    ckpt.check_case(load_case(TAYLOR_GREEN, [*common, "time.max_steps=9"]))   # the same step
+    doubled = load_case(TAYLOR_GREEN, [*common, "time.dt=0.005", "time.max_steps=9"])
+    with pytest.raises(CaseError, match=r"time\.dt \(0\.005\) differs from the checkpoint's "
+                                        r"\(0\.0025\)") as info:
+        ckpt.check_case(doubled)
+    assert info.value.exit_code == 2
+
+
+@pytest.mark.mpi3
+def test_a_restart_writing_other_diagnostics_columns_is_refused_before_the_trim(comm, mpi_tmp_path):
+    """The implicit viscous step adds a diagnostics column: a restart under it was refused
+    only when the diagnostics were opened, after the trim had removed the finished
+    run's summary.json and the later snapshots and checkpoints.  Now it is refused
+    first (exit 2), the run as it was."""
+    common = ["particles.spacing=0.1", "checkpoint.every=3", "output.every=3",
+              "time.max_steps=6"]
+    _run_in_process(comm, mpi_tmp_path, load_case(TAYLOR_GREEN, common))
+    before = sorted(os.listdir(mpi_tmp_path)), sorted(os.listdir(f"{mpi_tmp_path}/snapshots"))
+    ckpt = checkpoint.Checkpoint.open(comm, checkpoint.checkpoint_path(mpi_tmp_path, 3))
+    implicit = load_case(TAYLOR_GREEN, [*common, 'viscosity.scheme="implicit"'])
+    ckpt.check_case(implicit)   # the particles could continue; the diagnostics could not
+    with pytest.raises(CaseError, match="viscous_iterations") as info:
+        _run_in_process(comm, mpi_tmp_path, implicit, restart=ckpt)
+    assert info.value.exit_code == 2
+    comm.barrier()
+    assert (sorted(os.listdir(mpi_tmp_path)), sorted(os.listdir(f"{mpi_tmp_path}/snapshots"))) == before
+    assert "summary.json" in before[0]
