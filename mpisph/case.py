@@ -658,7 +658,7 @@ SCHEMA: dict[str, Section] = {
     "output": Section(
         "Snapshots and progress.",
         {
-            "every": Key("int", "snapshot interval in steps (0: last step only)", default=0,
+            "every": Key("int", "snapshot interval in steps (0: the first and the last step only)", default=0,
                          range=NON_NEGATIVE, fixed=True),
             "min_distance_warning": Key("float", "warn once (rank 0) when two particles come "
                                         "closer than this many particles.spacing: particle "

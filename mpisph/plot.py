@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import csv
 import glob
+import json
 import os
 import sys
 
 import numpy as np
 
+from .errors import MpisphError
 from .io import read_snapshot
 
 PHASE_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:orange")
@@ -103,17 +105,26 @@ def history_figure(outdir: str, path: str) -> None:
                 ax.plot(d["time"][keep], area[keep] / area[keep][0], "--", color=colour,
                         label=f"geometric area {name}")
         ax.set_xlabel("t")
-        ax.set_ylabel("relative to t = 0")
+        # a restart into a new OUTDIR has rows from its checkpoint on: say which row
+        first = float(d["time"][0])
+        ax.set_ylabel("relative to t = 0" if first == 0.0 else f"relative to t = {first:.4g}")
         ax.legend(fontsize=8)
     _save(plt, fig, path)
 
 
+def _read_summary(outdir: str) -> dict:
+    path = os.path.join(outdir, "summary.json")
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not JSON ({err.msg}, line {err.lineno})") from None
+
+
 def _run_case(outdir: str):
     """The case of a run, rebuilt from the text and overrides summary.json records."""
-    import json
     from .case import parse_case
-    with open(os.path.join(outdir, "summary.json")) as f:
-        run = json.load(f)["run"]
+    run = _read_summary(outdir)["run"]
     from .checkpoint import recorded_case_path
     return parse_case(run["case_text"], recorded_case_path(run), run.get("case_overrides") or ())
 
@@ -170,16 +181,18 @@ def rayleigh_taylor_figure(outdir: str, path: str) -> None:
     _save(plt, fig, path)
 
 
-def dam_break_figure(outdir: str, path: str, case) -> None:
+def dam_break_figure(outdir: str, path: str, case, width: float | None = None) -> None:
     """The phases at the snapshots nearest T = t sqrt(2 g / a) = 1, 2, 4 and the front
-    Z = front / a against T (diagnostics.csv), beside analytic.reference's points."""
+    Z = front / a against T (diagnostics.csv), beside analytic.reference's points.
+    ``width``: the column's initial width a (summary.json's metrics.column_width; else
+    the first row's front, which is a only if the rows begin at t = 0)."""
     from .dam_break import scaled
     from .metrics import read_columns
     plt = _pyplot()
 
     d = read_diagnostics(outdir)
     lower = float(case.domain.lower[0])
-    width = d["front"][0] - lower
+    width = width if width is not None else d["front"][0] - lower
     T, Z = scaled(d["time"], d["front"], width, float(np.linalg.norm(case.forces.acceleration)),
                   lower)
     snaps = snapshots_near(outdir, np.interp((1.0, 2.0, 4.0), T, d["time"]))
@@ -262,6 +275,25 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mpisph.plot: error: {outdir}: no diagnostics.csv (not an mpisph output directory)",
               file=sys.stderr)
         return 2
+    try:
+        return _plot(outdir)
+    except (MpisphError, OSError, ValueError, KeyError) as err:
+        # a damaged or partial run directory: one line, not a traceback
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        if isinstance(err, KeyError):
+            reason = f"summary.json or diagnostics.csv lacks {err}"
+        elif isinstance(err, OSError) and err.filename:
+            reason = f"{err.filename}: {err.strerror or err}"
+        print(f"mpisph.plot: error: {outdir}: cannot plot: {reason}", file=sys.stderr)
+        return 4
+
+
+def _plot(outdir: str) -> int:
+    """The figures of the run in ``outdir`` (main's, after its checks)."""
+    if not read_diagnostics(outdir):
+        raise ValueError("diagnostics.csv has no rows (the run stopped before its first step)")
+    if not snapshot_paths(outdir):
+        raise ValueError("no snapshots in snapshots/")
     figures = os.path.join(outdir, "figures")
     os.makedirs(figures, exist_ok=True)
     particles_figure(outdir, os.path.join(figures, "particles.png"))
@@ -272,11 +304,12 @@ def main(argv: list[str] | None = None) -> int:
         written.append(f"{figures}/rayleigh_taylor.png")
     if os.path.exists(os.path.join(outdir, "summary.json")):
         case = _run_case(outdir)
+        width = _read_summary(outdir).get("metrics", {}).get("column_width")
         if case.analytic is not None and case.analytic.pressure is not None:
             pressure_profile_figure(outdir, os.path.join(figures, "pressure.png"), case)
             written.append(f"{figures}/pressure.png")
         if case.analytic is not None and case.analytic.kind == "dam_break":
-            dam_break_figure(outdir, os.path.join(figures, "dam_break.png"), case)
+            dam_break_figure(outdir, os.path.join(figures, "dam_break.png"), case, width)
             written.append(f"{figures}/dam_break.png")
         if case.analytic is not None and case.analytic.kind == "two_layer_poiseuille":
             two_layer_profile_figure(outdir, os.path.join(figures, "profile.png"), case)

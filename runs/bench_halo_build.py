@@ -6,7 +6,7 @@ not loaded), so oversubscribed runs on a small machine still time it:
 
     mpirun -n 64 --oversubscribe .venv/bin/python runs/bench_halo_build.py [PER_RANK]
 """
-import sys
+import argparse
 import time
 
 import numpy as np
@@ -43,4 +43,7 @@ def main(per_rank: int) -> None:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 20000)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("per_rank", nargs="?", type=int, default=20000,
+                        help="particles a rank (default 20000)")
+    main(parser.parse_args().per_rank)
