@@ -658,8 +658,8 @@ SCHEMA: dict[str, Section] = {
     "output": Section(
         "Snapshots and progress.",
         {
-            "every": Key("int", "snapshot interval in steps (0: the first and the last step only)", default=0,
-                         range=NON_NEGATIVE, fixed=True),
+            "every": Key("int", "snapshot interval in steps (0: the first and the last step "
+                         "only)", default=0, range=NON_NEGATIVE, fixed=True),
             "min_distance_warning": Key("float", "warn once (rank 0) when two particles come "
                                         "closer than this many particles.spacing: particle "
                                         "clustering (0: never); the ghosts of other particles "
