@@ -535,10 +535,11 @@ class Checkpoint:
         old_dt, new_dt = (saved.get("time") or {}).get("dt"), (case.raw.get("time") or {}).get("dt")
         if old_dt != new_dt:
             # a fixed step's time is step x dt and its step count end / dt, both from step 0
-            describe = lambda dt: "adaptive" if dt is None else f"{dt!r}"
-            raise CaseError(f"--restart {self.path}: the case's time.dt ({describe(new_dt)}) "
-                            f"differs from the checkpoint's ({describe(old_dt)}); a restart "
-                            "continues with the checkpoint's time step")
+            case_dt, checkpoint_dt = ("adaptive" if dt is None else repr(dt)
+                                      for dt in (new_dt, old_dt))
+            raise CaseError(f"--restart {self.path}: the case's time.dt ({case_dt}) differs "
+                            f"from the checkpoint's ({checkpoint_dt}); a restart continues "
+                            "with the checkpoint's time step")
         if case.dimension != int(self.attrs["dimension"]):
             raise CaseError(f"--restart {self.path}: the checkpoint is {self.attrs['dimension']}D, "
                             f"the case {case.dimension}D")
