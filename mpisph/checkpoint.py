@@ -532,7 +532,7 @@ class Checkpoint:
                 raise CaseError(f"--restart {self.path}: the case's [{section}] differs from the "
                                 f"checkpoint's ({new} != {old}); the particles cannot continue "
                                 "under it")
-        old_dt, new_dt = (saved.get("time") or {}).get("dt"), (case.raw.get("time") or {}).get("dt")
+        old_dt, new_dt = (saved.get("time") or {}).get("dt"), case.time.dt
         if old_dt != new_dt:
             # a fixed step's time is step x dt and its step count end / dt, both from step 0
             case_dt, checkpoint_dt = ("adaptive" if dt is None else repr(dt)

@@ -135,7 +135,11 @@ class Neighbourhood:
         """Pair geometry at new owned positions (collective: refreshes halo positions).
         ``in_scratch``: in the reused arrays of ``scratch``, valid until the next
         geometry built so (the caller drops it before)."""
-        x_all = self.positions(x_owned)
+        return self.geometry_at(self.positions(x_owned), in_scratch)
+
+    def geometry_at(self, x_all: np.ndarray, in_scratch: bool = False) -> ops.PairGeometry:
+        """Pair geometry at owned + halo positions ``x_all`` (``positions``' result, when
+        the caller needs the positions too); ``in_scratch`` as for ``geometry``."""
         with self.timers.phase("operators"):
             return ops.pair_geometry(self.pairs, x_all, self.h,
                                      self.scratch if in_scratch else None)
@@ -392,8 +396,7 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
         dim = x_new.shape[1]
         x_all = nb.positions(x_new)
         if not one_pass:
-            with timers.phase("operators"):   # in scratch: the x* geometry is gone (del above)
-                g = ops.pair_geometry(nb.pairs, x_all, nb.h, nb.scratch)
+            g = nb.geometry_at(x_all, in_scratch=True)   # the x* one is gone (del above)
         with timers.phase("shifting"):
             volume = nb.constants["mass"] / nb.constants["rho"]
             max_speed = global_max_norm(nb.comm, v_new)

@@ -173,15 +173,16 @@ def prepare_output_dir(comm, outdir: str, overwrite: bool, restart: str | None =
         raise ValueError("prepare_output_dir: overwrite and restart exclude each other")
 
     def prepare() -> None:
+        held = os.path.isdir(outdir) and holds_run(outdir)
         if restart:
             if holds_other_run(outdir, restart):
                 raise OutputError(other_run_message(outdir, restart))
-        elif os.path.isdir(outdir) and holds_run(outdir) and not overwrite:
+        elif held and not overwrite:
             raise OutputError(existing_run_message(outdir))
         blocked = blocked_run_dir(outdir)
         if blocked:   # before --overwrite removes anything: a refused run deletes nothing
             raise OutputError(blocked)
-        if overwrite and os.path.isdir(outdir) and holds_run(outdir):
+        if overwrite and held:
             _remove_run(outdir)
         os.makedirs(os.path.join(outdir, "snapshots"), exist_ok=True)
         # Permission bits say nothing for root or on read-only mounts: try it.
@@ -440,9 +441,9 @@ def diagnostics_refusal(path: str, columns: list[str]) -> str | None:
         return None
     added = [name for name in columns if name not in old_header]
     dropped = [name for name in old_header if name not in columns]
-    change = "; ".join(part for part in (
-        f"adds {', '.join(added)}" if added else "", f"drops {', '.join(dropped)}" if dropped else "")
-        if part) or "orders them otherwise"
+    parts = ([f"adds {', '.join(added)}"] if added else []) + (
+        [f"drops {', '.join(dropped)}"] if dropped else [])
+    change = "; ".join(parts) or "orders them otherwise"
     return (f"{path}: the restart's case writes other columns than the run's ({change}): "
             "viscosity.scheme, analytic.kind or the interface changed since the checkpoint; "
             "restart under the checkpoint's settings")

@@ -121,11 +121,11 @@ def _read_summary(outdir: str) -> dict:
         raise ValueError(f"{path}: not JSON ({err.msg}, line {err.lineno})") from None
 
 
-def _run_case(outdir: str):
-    """The case of a run, rebuilt from the text and overrides summary.json records."""
+def _run_case(summary: dict):
+    """The case of a run, rebuilt from the text and overrides its summary.json records."""
     from .case import parse_case
-    run = _read_summary(outdir)["run"]
     from .checkpoint import recorded_case_path
+    run = summary["run"]
     return parse_case(run["case_text"], recorded_case_path(run), run.get("case_overrides") or ())
 
 
@@ -303,8 +303,9 @@ def _plot(outdir: str) -> int:
         rayleigh_taylor_figure(outdir, os.path.join(figures, "rayleigh_taylor.png"))
         written.append(f"{figures}/rayleigh_taylor.png")
     if os.path.exists(os.path.join(outdir, "summary.json")):
-        case = _run_case(outdir)
-        width = _read_summary(outdir).get("metrics", {}).get("column_width")
+        summary = _read_summary(outdir)
+        case = _run_case(summary)
+        width = summary.get("metrics", {}).get("column_width")
         if case.analytic is not None and case.analytic.pressure is not None:
             pressure_profile_figure(outdir, os.path.join(figures, "pressure.png"), case)
             written.append(f"{figures}/pressure.png")

@@ -534,9 +534,9 @@ class PressureSolver:
                 if self._setup_agreed or exc.ierr not in OPTION_ERRORS:
                     raise
                 self._broken = True
-                self._first_setup_failed(exc.ierr)
+                self._compare_first_setup(exc.ierr)
             if not self._setup_agreed:
-                self._first_setup_failed(0)
+                self._compare_first_setup(0)
             stage = "solve"
             with self.timers.phase(self.solve_phase):
                 self.rhs.array[:] = rhs_local
@@ -562,7 +562,7 @@ class PressureSolver:
             raise error from None
         return self.ksp.getConvergedReason(), self.ksp.getIterationNumber()
 
-    def _first_setup_failed(self, ierr: int) -> None:
+    def _compare_first_setup(self, ierr: int) -> None:
         """After the run's first preconditioner set-up, ended on this rank with ``ierr``
         (0: done, else an ``OPTION_ERRORS`` code): the ranks compare theirs (collective,
         once) and, if one failed so, all raise the same CaseError (rank 0 prints it, no

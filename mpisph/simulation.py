@@ -796,9 +796,7 @@ class Simulation:
     def _probe_module(self):
         """The module whose ``probe`` records a row a step (``instability`` for
         Rayleigh-Taylor, ``dam_break``), or None."""
-        analytic = self.case.analytic
-        kind = analytic.kind if analytic is not None else None
-        return {"rayleigh_taylor": instability, "dam_break": dam_break}.get(kind)
+        return {"rayleigh_taylor": instability, "dam_break": dam_break}.get(_benchmark(self.case))
 
     def _record_probe(self) -> dict:
         """Collective: append this step's probe row (Rayleigh-Taylor and dam-break

@@ -31,6 +31,7 @@ from hypothesis import HealthCheck, given, note, settings
 from hypothesis import strategies as st
 
 from conftest import MPI_ENV, PYTHON, REPO
+from test_io import fill_the_disk
 from mpisph import resources
 from mpisph.case import SCHEMA, Key, load_case, parse_case
 from mpisph.errors import CaseError
@@ -892,7 +893,6 @@ def test_a_full_disk_at_the_diagnostics_ends_the_run_with_its_output_error(comm,
     OutputError (exit 4), not with the OSError of closing the file whose buffer still held
     the failed row, on rank 0 alone (measured on a 2 MB tmpfs: an internal error, exit 1);
     the rows written before are kept."""
-    import csv
     import io as textio
     from conftest import PETSc
     from mpisph.errors import OutputError
@@ -908,10 +908,8 @@ def test_a_full_disk_at_the_diagnostics_ends_the_run_with_its_output_error(comm,
 
             def write_then_fill(values):
                 write_row(values)
-                if values["step"] == 2 and comm.rank == 0:
-                    writer._file.close()
-                    writer._file = open("/dev/full", "w", newline="")
-                    writer._writer = csv.writer(writer._file, lineterminator="\n")
+                if values["step"] == 2:
+                    fill_the_disk(writer)   # rank 0's file
             writer.write_row = write_then_fill
             sim.run()
     assert str(info.value) == f"{path}: cannot write diagnostics: No space left on device"

@@ -384,7 +384,7 @@ def test_diagnostics_unwritable_raises_on_every_rank(comm, mpi_tmp_path):
     assert _same_on_all_ranks(comm, str(info.value))
 
 
-def _fill_the_disk(writer: DiagnosticsWriter) -> None:
+def fill_the_disk(writer: DiagnosticsWriter) -> None:
     """From here on rank 0's rows go to /dev/full: ENOSPC on the flush, as on a full disk."""
     if writer.comm.rank == 0:
         writer._file.close()
@@ -401,7 +401,7 @@ def test_diagnostics_full_disk_raises_on_every_rank_and_the_close_does_not_mask_
     with pytest.raises(OutputError) as info:
         with DiagnosticsWriter(comm, path, ["step"]) as writer:
             writer.write_row({"step": 1})
-            _fill_the_disk(writer)
+            fill_the_disk(writer)
             writer.write_row({"step": 2})
     assert str(info.value) == f"{path}: cannot write diagnostics: No space left on device"
     assert info.value.exit_code == 4 and info.value.collective
