@@ -1710,3 +1710,75 @@ def interface_distance(x, points, radius, origin):
                 d2 = min(d2, _segment_distance2(x, p, a, b, dim))
         out[p] = np.sqrt(d2)
     return out
+
+
+@njit(cache=True, inline="always")
+def _added_to_sorted_row(cols, vals, k, column, value):
+    """Add ``value`` at ``column`` to the sorted row ``cols[:k]`` / ``vals[:k]`` (a new
+    entry inserted in order if the column is not there); returns the new length."""
+    low, high = 0, k
+    while low < high:
+        middle = (low + high) // 2
+        if cols[middle] < column:
+            low = middle + 1
+        else:
+            high = middle
+    if low < k and cols[low] == column:
+        vals[low] += value
+        return k
+    for e in range(k, low, -1):
+        cols[e] = cols[e - 1]
+        vals[e] = vals[e - 1]
+    cols[low] = column
+    vals[low] = value
+    return k + 1
+
+
+@njit(cache=True)
+def coupled_viscous_rows(ptr, col, val, t_start, t_j, coefficients, sign, row_of, dt):
+    """The rows of the whole viscous stress's implicit step, the components coupled
+    (``viscous.coupled_rows``, whose numpy form is the reference): per owned particle i
+    and component a the row dim i + a holds component a's row of M (``ptr`` (dim, n + 1)
+    into ``col`` / ``val``, sorted global particle columns) at columns dim col + a, and
+    for the pairs p of row i (``t_start``, ``t_j``) -dt C[p,a,b] sign[j,b] at dim
+    row_of[j] + b and dt C[p,a,b] at dim row_of[i] + b, added into the sorted row (rows
+    without pairs, off the interface's band, are copied as they are).  Returns (indptr,
+    indices, values)."""
+    dim = ptr.shape[0]
+    n = ptr.shape[1] - 1
+    total = 0
+    longest = 0
+    for i in range(n):
+        t = 2 * dim * (t_start[i + 1] - t_start[i])
+        for a in range(dim):
+            length = ptr[a, i + 1] - ptr[a, i]
+            total += length + t
+            longest = max(longest, length + t)
+    out_ptr = np.empty(dim * n + 1, dtype=np.int64)
+    out_col = np.empty(total, dtype=np.int64)
+    out_val = np.empty(total)
+    row_col = np.empty(longest, dtype=np.int64)
+    row_val = np.empty(longest)
+    out_ptr[0] = 0
+    m = 0
+    for i in range(n):
+        own = row_of[i] * dim
+        for a in range(dim):
+            k = 0
+            for e in range(ptr[a, i], ptr[a, i + 1]):
+                row_col[k] = col[e] * dim + a
+                row_val[k] = val[e]
+                k += 1
+            for p in range(t_start[i], t_start[i + 1]):
+                q = t_j[p]
+                other = row_of[q] * dim
+                for b in range(dim):
+                    c = dt * coefficients[p, a, b]
+                    k = _added_to_sorted_row(row_col, row_val, k, other + b, -c * sign[q, b])
+                    k = _added_to_sorted_row(row_col, row_val, k, own + b, c)
+            for e in range(k):
+                out_col[m] = row_col[e]
+                out_val[m] = row_val[e]
+                m += 1
+            out_ptr[i * dim + a + 1] = m
+    return out_ptr, out_col[:m], out_val[:m]

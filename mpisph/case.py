@@ -969,12 +969,14 @@ register_section("viscosity", Section(
                       "\"full\": the divergence of the whole stress mu (grad v + grad v^T), "
                       "eq. (7) plus (1/rho) (grad v)^T grad mu (not in the paper; the same where "
                       "mu is uniform: it acts only where phases of different viscosity meet, "
-                      "taken explicitly in either scheme, README, rising bubble)",
+                      "explicit in the explicit scheme; in the implicit one implicit too, the "
+                      "velocity components then solved together, README, rising bubble)",
                       default="laplacian", choices=("laplacian", "full")),
         "scheme": Key("str", "\"explicit\": eq. (11), the paper's (the step obeys "
                       "time.viscous_factor h^2 / nu); \"implicit\": backward Euler of the term "
                       "(not in the paper; no viscous limit on the step: one linear solve per "
-                      "velocity component a step, README, implicit viscosity)",
+                      "velocity component a step, or one of all components with stress = "
+                      "\"full\" and two viscosities, README, implicit viscosity)",
                       default="explicit", choices=("explicit", "implicit")),
         "ksp_type": Key("str", "PETSc Krylov method of the implicit step (options prefix "
                         "viscous_: -viscous_ksp_type on the command line)", default="bcgs"),

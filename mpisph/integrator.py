@@ -22,7 +22,7 @@ from .parallel import global_count, global_max, global_max_norm
 from .ppe import PC_SUPPORT, PressureSolver, assemble_system, scale_rows
 from .scratch import Scratch
 from .timing import Timers
-from .viscous import system_rows
+from .viscous import coupled_rows, system_rows
 from .walls import NO_SLIP_VISCOUS, clip_shift
 
 
@@ -189,6 +189,10 @@ def warm_up_kernels(dim: int, implicit_viscosity: bool = False) -> None:
     assemble_system(pairs, x, h, ones, ones, rows, 0, None, PC_SUPPORT * h, velocity=v)
     for split in (None, n) if implicit_viscosity else ():   # whole and split rows
         system_rows(pairs, x, h, ones, ones, ones, ones, ones, v, 0.1, v, rows, 0, split)
+    if implicit_viscosity:   # the whole stress's coupled rows (two viscosities)
+        whole = system_rows(pairs, x, h, ones, ones, ones, ones, ones, v, 0.1, v, rows, 0)[0]
+        coupled_rows([whole] * dim, v, ops.viscous_transpose_coefficients(g, ones, ones, ones),
+                     np.ones((n, dim)), v, rows, 0.1)
     ops.divergence(g, ones, v)
     ops.pressure_acceleration(g, ones, ones, ones)
     ops.gradient(g, ones, np.column_stack((v, ones)))
@@ -215,6 +219,16 @@ def _viscous_transpose(nb: Neighbourhood, x_all: np.ndarray, v_all: np.ndarray) 
     band = ops.rows_meeting_another_value(nb.pairs, mu)
     gc = ops.corrected_gradients(ops.pair_geometry(band, x_all, nb.h), volume)
     return ops.viscous_transpose_acceleration(gc, volume, rho, mu, v_all)
+
+
+def _viscous_transpose_coefficients(nb: Neighbourhood, x_all: np.ndarray):
+    """``_viscous_transpose`` as a linear map of v (``ops.viscous_transpose_coefficients``,
+    on the same band rows), for the implicit viscous step."""
+    mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
+    volume = mass / rho
+    band = ops.rows_meeting_another_value(nb.pairs, mu)
+    gc = ops.corrected_gradients(ops.pair_geometry(band, x_all, nb.h), volume)
+    return ops.viscous_transpose_coefficients(gc, volume, rho, mu)
 
 
 def _interface_curvature(nb: Neighbourhood, x_all: np.ndarray,
@@ -310,8 +324,9 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     (12)'s right-hand side and the matching force in (13) (``surface_tension.py``).
     With ``full_stress`` (not in the paper; give it only where the viscosity varies)
     (11) takes the divergence of the whole viscous stress mu (grad v + grad v^T): (7)
-    plus (1/rho) (grad v)^T grad mu at x^n (``ops.viscous_transpose_acceleration``),
-    explicit in either scheme.
+    plus (1/rho) (grad v)^T grad mu at x^n (``ops.viscous_transpose_acceleration``):
+    explicit in the explicit scheme, in the implicit one implicit too, the components
+    then coupled in one system (``viscous.coupled_rows``).
     """
     x_n = state["x"]
     v_n = state["v"]
@@ -332,9 +347,9 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     with timers.phase("operators"):
         mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
         # v^n on owned + halo (an exchange) where an explicit term needs it
-        v_all_n = (nb.with_halo_velocity(v_n) if viscosity is None or full_stress
-                   else None)
-        transposed = (_viscous_transpose(nb, x_all, v_all_n) if full_stress else 0.0)
+        v_all_n = nb.with_halo_velocity(v_n) if viscosity is None else None
+        transposed = (_viscous_transpose(nb, x_all, v_all_n)
+                      if full_stress and viscosity is None else 0.0)
         # the clustering measure: the closest pair, not counting a particle's own ghost
         if viscosity is not None:
             sign, offset = nb.velocity_rule(n)
@@ -355,10 +370,15 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
                 # the matrix's rows go in the scratch arrays of the PPE's: the matrix is
                 # gone before the PPE is assembled (and the last PPE's rows are not in
                 # scratch when its matrix is kept for reuse)
+                # the whole stress's other term implicitly too, coupling the components
+                # (explicit beside the implicit (7) it is unstable at the step (7) allows)
+                transpose = (_viscous_transpose_coefficients(nb, x_all) if full_stress
+                             else None)
                 w = viscosity.predict(nb.pairs, x_all, nb.h, mass, rho, mu, scale,
-                                      v_n + dt * (driving + transposed), sign, offset, dt, row,
+                                      v_n + dt * driving, sign, offset, dt, row,
                                       int(row[0]) if n else 0, nb.n_global, step, nb.scratch,
-                                      guess=v_n)
+                                      guess=v_n, transpose=transpose)
+                del transpose
                 min_distance, closest = viscosity.closest   # found in the same pass
                 del sign, offset
             viscous_iterations = viscosity.iterations

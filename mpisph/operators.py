@@ -284,6 +284,23 @@ def viscous_transpose_acceleration(g: PairGeometry, volume: np.ndarray, rho: np.
             / rho[:n, None])
 
 
+def viscous_transpose_coefficients(g: PairGeometry, volume: np.ndarray, rho: np.ndarray,
+                                   mu: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The term of ``viscous_transpose_acceleration`` as a linear map of v, for an
+    implicit step: (i, j, C) per pair with
+
+    ((1/rho) (grad v)^T grad mu)_{i,a} = sum_pairs sum_b C[p, a, b] (v_{j,b} - v_{i,b}),
+    C[p, a, b] = V_j (grad_i W_ij)_a (grad mu)_{i,b} / rho_i,
+
+    grad mu in the form (6) on ``g`` (corrected gradients, as there); mu is a property
+    of the phases, fixed within a step, so only v is unknown."""
+    grad_mu = gradient(g, volume, mu)
+    i, j = g.i, g.j
+    coefficients = ((volume[j] / rho[i])[:, None, None] * g.grad_w[:, :, None]
+                    * grad_mu[i][:, None, :])
+    return i, j, coefficients
+
+
 def laplacian_normalisation(g: PairGeometry, volume: np.ndarray) -> np.ndarray:
     """s_i = d / sum_j V_j r_ij^2 (-x_ij . grad_i W_ij) / (r_ij^2 + eta^2), per owned particle.
 

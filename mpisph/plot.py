@@ -238,7 +238,11 @@ def rising_bubble_figure(outdir: str, path: str, case) -> None:
         keep = np.isfinite(d[column])
         ax.plot(t[keep], d[column][keep], label="mpisph")
         if point is not None and all(k in ref for k in point):
-            ax.plot(ref[point[0]][:1], ref[point[1]][:1], "ko", ms=5, label="Hysing et al. (2009)")
+            times, values = ref[point[0]][:1], ref[point[1]][:1]
+            if column == "rise_velocity" and "rise_velocity_max2" in ref:   # test case 2
+                times = np.append(times, ref["time_rise_velocity_max2"][:1])
+                values = np.append(values, ref["rise_velocity_max2"][:1])
+            ax.plot(times, values, "ko", ms=5, label="Hysing et al. (2009)")
         elif point is None and "centroid_t3" in ref:
             ax.plot([3.0], ref["centroid_t3"][:1], "ko", ms=5, label="Hysing et al. (2009)")
         ax.set_xlabel("t")

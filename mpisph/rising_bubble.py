@@ -111,6 +111,33 @@ def benchmark_figures(history: np.ndarray, end_time: float = 3.0) -> dict[str, f
     return out
 
 
+SECOND_MAXIMUM_BEFORE = 2.4
+"""Test case 2's rise velocity peaks twice; its second maximum is sought before this time,
+when the skirts break off and the reference groups part (Hysing et al. 2009)."""
+
+
+def second_maximum(t: np.ndarray, f: np.ndarray, dip_before: float,
+                   before: float = SECOND_MAXIMUM_BEFORE) -> tuple[float, float]:
+    """(value, time) of test case 2's second maximum of the rise velocity ``f``: the
+    greatest f before ``before`` after the dip, the least f between f's greatest value and
+    ``dip_before`` (the reference's time of the second maximum: after the second peak the
+    velocity falls again, below the dip at dx = 1/40); the vertex of the parabola through
+    it and its neighbours, as ``benchmark_figures``.  NaN, NaN when there is none (f
+    still falling after the dip, one peak only, or still rising where the search ends)."""
+    k = int(np.nanargmax(f))
+    between = np.flatnonzero((t > t[k]) & (t < dip_before))
+    if len(between) == 0:
+        return math.nan, math.nan
+    dip = between[int(np.nanargmin(f[between]))]
+    later = np.flatnonzero((t > t[dip]) & (t < before))
+    if len(later) == 0:
+        return math.nan, math.nan
+    peak = int(later[int(np.nanargmax(f[later]))])
+    if peak in (later[0], later[-1]):   # still falling after the dip, or rising at the end
+        return math.nan, math.nan
+    return _vertex(t, f, peak)
+
+
 def _vertex(t: np.ndarray, f: np.ndarray, k: int) -> tuple[float, float]:
     """(value, time) of the extremum at sample k: the parabola's vertex through samples
     k - 1, k, k + 1 when both exist and it lies between them, else sample k itself."""
@@ -127,12 +154,15 @@ def _vertex(t: np.ndarray, f: np.ndarray, k: int) -> tuple[float, float]:
 def reference_errors(figures: dict[str, float], reference: dict[str, np.ndarray],
                      end_time: float = 3.0) -> dict[str, float]:
     """Each benchmark quantity against the first row of ``reference`` (columns
-    REFERENCE_COLUMNS["rising_bubble"]): ``<quantity>_reference`` and the relative error
-    ``<quantity>_error``."""
+    REFERENCE_COLUMNS["rising_bubble"], and test case 2's second maximum of the rise
+    velocity where the table has it, ``rise_velocity_max2``, ``time_rise_velocity_max2``):
+    ``<quantity>_reference`` and the relative error ``<quantity>_error``."""
     names = {"circularity_min": "circularity_min",
              "time_circularity_min": "time_circularity_min",
              "rise_velocity_max": "rise_velocity_max",
              "time_rise_velocity_max": "time_rise_velocity_max",
+             "rise_velocity_max2": "rise_velocity_max2",
+             "time_rise_velocity_max2": "time_rise_velocity_max2",
              f"centroid_t{end_time:g}": "centroid_t3"}
     out: dict[str, float] = {}
     for mine, column in names.items():

@@ -1149,6 +1149,10 @@ def _rising_bubble_metrics(sim: "Simulation") -> dict:
     history = np.array(sim.history_probe)   # from step 0: case.py checks the interface
     out = rising_bubble.benchmark_figures(history)
     if sim.reference is not None:
+        if "rise_velocity_max2" in sim.reference:   # test case 2's second peak
+            out["rise_velocity_max2"], out["time_rise_velocity_max2"] = (
+                rising_bubble.second_maximum(history[:, 0], history[:, 2],
+                                             float(sim.reference["time_rise_velocity_max2"][0])))
         out.update(rising_bubble.reference_errors(out, sim.reference))
     measured = np.isfinite(history[:, 3])
     out["history_time"] = history[:, 0].tolist()

@@ -32,6 +32,13 @@ against 2.7e-5); with the whole force after it, a Poiseuille flow would slip by 
 the walls (measured: 4.9% off the parabola at dt = 0.005).  First
 order in time, as eq. (11); as dt -> 0 it tends to the explicit step
 (tests/test_viscous.py).
+
+With the whole viscous stress (``viscosity.stress = "full"``) and two viscosities, its
+other term (1/rho) (grad v)^T grad mu is implicit too: linear in v on the corrected
+gradients, it couples the components, and the step solves one system of dim N unknowns
+(``coupled_rows``: the components' rows of M with the term's pair entries added) instead
+of one per component.  Explicit beside the implicit (7) that term is as stiff as (7)
+where mu jumps, and it blew up Hysing's test case 2 (README, rising bubble).
 """
 from __future__ import annotations
 
@@ -87,6 +94,88 @@ def system_rows(pairs: PairList, x: np.ndarray, h: float, mass: np.ndarray, rho:
     return rows, rhs, ((float(r_min), int(where)) if where >= 0 else (float("inf"), -1))
 
 
+def coupled_rows(component_rows, rhs: np.ndarray, transpose, sign: np.ndarray,
+                 offset: np.ndarray, row_of: np.ndarray, dt: float):
+    """``coupled_rows_numpy`` in one compiled pass (``_compiled.coupled_viscous_rows``):
+    the same rows, the repeats summed in another order (the same to round-off)."""
+    n, dim = rhs.shape
+    i, j, coefficients = transpose
+    rhs = _coupled_rhs(rhs, transpose, offset, dt)
+    ptr = np.empty((dim, n + 1), dtype=np.int64)
+    cols, vals, base = [], [], 0
+    for a, (indptr, indices, values) in enumerate(component_rows):
+        ptr[a] = np.asarray(indptr, dtype=np.int64) - indptr[0] + base
+        base += len(indices)
+        cols.append(np.asarray(indices, dtype=np.int64))
+        vals.append(np.asarray(values, dtype=np.float64))
+    t_start = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(i, minlength=n), out=t_start[1:])   # i sorted: CSR pair order
+    csr = _compiled.coupled_viscous_rows(
+        ptr, np.concatenate(cols), np.concatenate(vals), t_start,
+        np.ascontiguousarray(j, dtype=np.int64), _f64(coefficients), _f64(sign),
+        np.ascontiguousarray(row_of, dtype=np.int64), float(dt))
+    return csr, rhs
+
+
+def _coupled_rhs(rhs: np.ndarray, transpose, offset: np.ndarray, dt: float) -> np.ndarray:
+    """The coupled system's right-hand side: each component's, plus T's part of the
+    halo rule's known offsets (a moving wall's ghosts), dt sum_p sum_b C[p,a,b] o_jb."""
+    i, j, coefficients = transpose
+    rhs = np.array(rhs, dtype=np.float64, copy=True)
+    if len(i) and np.any(offset):
+        for a in range(rhs.shape[1]):
+            rhs[:, a] += np.bincount(i, weights=dt * np.einsum(
+                "pb,pb->p", coefficients[:, a, :], offset[j]), minlength=len(rhs))
+    return rhs
+
+
+def coupled_rows_numpy(component_rows, rhs: np.ndarray, transpose, sign: np.ndarray,
+                       offset: np.ndarray, row_of: np.ndarray, dt: float):
+    """The rows and right-hand side of the backward-Euler step of the whole viscous
+    stress (``viscosity.stress = "full"``), the components coupled:
+
+    w - dt L(w) - dt T(w) = v_base,   T(v) = (1/rho) (grad v)^T grad mu,
+
+    unknown (particle r, component a) numbered dim r + a.  ``component_rows``: per
+    component k the whole CSR rows of M_k (``system_rows``: global particle columns);
+    ``rhs`` (owned, dim): each component's right-hand side; ``transpose``: (i, j, C) of
+    ``ops.viscous_transpose_coefficients``, T_{i,a} = sum_p sum_b C[p,a,b] (v_{j,b} -
+    v_{i,b}) with the halo's affine rule v_j = sign_j w_row(j) + offset_j.  T couples
+    the components and is as stiff as eq. (7) where mu jumps: explicit beside the
+    implicit (7) it blew up the bubble of Hysing's test case 2 (density 1, viscosity 0.1
+    in a liquid of 1000 and 10: README, rising bubble).  Returns ((indptr, indices,
+    values) of dim n rows, sorted, repeats summed, global columns; the right-hand side
+    (owned, dim))."""
+    dim = len(component_rows)
+    n = len(rhs)
+    rows, cols, vals = [], [], []
+    for a, (indptr, indices, values) in enumerate(component_rows):
+        rows.append(np.repeat(np.arange(n, dtype=np.int64) * dim + a, np.diff(indptr)))
+        cols.append(np.asarray(indices, dtype=np.int64) * dim + a)
+        vals.append(np.asarray(values, dtype=np.float64))
+    i, j, coefficients = transpose
+    rhs = _coupled_rhs(rhs, transpose, offset, dt)
+    if len(i):
+        own = np.asarray(row_of, dtype=np.int64)[i] * dim
+        other = np.asarray(row_of, dtype=np.int64)[j] * dim
+        for a in range(dim):
+            for b in range(dim):
+                c = dt * coefficients[:, a, b]
+                rows += [i * dim + a, i * dim + a]
+                cols += [other + b, own + b]
+                vals += [-c * sign[j, b], c]
+    rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+    order = np.lexsort((cols, rows))
+    rows, cols, vals = rows[order], cols[order], vals[order]
+    first = np.ones(len(rows), dtype=bool)
+    first[1:] = (rows[1:] != rows[:-1]) | (cols[1:] != cols[:-1])
+    starts = np.flatnonzero(first)
+    vals = np.add.reduceat(vals, starts) if len(starts) else vals
+    indptr = np.zeros(dim * n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows[starts], minlength=dim * n), out=indptr[1:])
+    return (indptr, cols[starts], vals), rhs
+
+
 class ImplicitViscosity:
     """The backward-Euler viscous step's KSP, created once per run (``PressureSolver``
     with the options prefix ``viscous_``); ``predict`` gives v* each step."""
@@ -103,15 +192,22 @@ class ImplicitViscosity:
                 rho: np.ndarray, mu: np.ndarray, scale: np.ndarray, v_base: np.ndarray,
                 sign: np.ndarray, offset: np.ndarray, dt: float, row_of: np.ndarray,
                 first_row: int, n_global: int, step: int,
-                scratch: Scratch | None = None, guess: np.ndarray | None = None) -> np.ndarray:
+                scratch: Scratch | None = None, guess: np.ndarray | None = None,
+                transpose=None) -> np.ndarray:
         """w solving (I - dt L) w = ``v_base`` (owned: v^n plus the driving force's kick)
         at positions ``x`` (owned + halo), L with the halo's affine rule ``sign``,
         ``offset`` ((owned + halo, dim), 1 and 0 on owned rows); returns w (collective)
         and keeps the closest pair at ``x`` in ``closest`` ((r_min, i), ``system_rows``).
         ``scratch``: see ``system_rows``; ``guess`` (owned): the initial guess (default
-        ``v_base``)."""
+        ``v_base``).  ``transpose``: (i, j, C) of ``ops.viscous_transpose_coefficients``,
+        the whole viscous stress's other term, taken implicitly too: one system of the
+        coupled components (``coupled_rows``) instead of one per component."""
         guess = v_base if guess is None else guess
         n, dim = v_base.shape
+        if transpose is not None:
+            return self._predict_coupled(pairs, x, h, mass, rho, mu, scale, v_base, sign,
+                                         offset, dt, row_of, first_row, n_global, step,
+                                         guess, transpose)
         split = n if self.comm.size > 1 else None
         # a component whose signs agree with the last one's on every rank shares its matrix
         same = [k > 0 and bool(self.comm.allreduce(
@@ -132,6 +228,28 @@ class ImplicitViscosity:
             self.iterations += its
         self.solver.release()
         return w
+
+    def _predict_coupled(self, pairs, x, h, mass, rho, mu, scale, v_base, sign, offset, dt,
+                         row_of, first_row, n_global, step, guess, transpose) -> np.ndarray:
+        """``predict`` with the whole viscous stress: one solve of the coupled system."""
+        n, dim = v_base.shape
+        self.solver.release()
+        component_rows, rhs = [], np.empty_like(v_base)
+        for k in range(dim):
+            # new arrays (no scratch): every component's rows are alive at once
+            rows, rhs_k, closest = system_rows(pairs, x, h, mass, rho, mu, scale, sign[:, k],
+                                               offset, dt, v_base, row_of, first_row)
+            if k == 0:
+                self.closest = closest
+            component_rows.append(rows)
+            rhs[:, k] = rhs_k[:, k]
+        csr, rhs = coupled_rows(component_rows, rhs, transpose, sign, offset, row_of, dt)
+        del component_rows
+        self.solver.set_matrix(csr, n_global=dim * n_global, first_row=dim * first_row)
+        w, self.iterations = self.solver.solve(
+            rhs.ravel(), np.ascontiguousarray(guess, dtype=np.float64).ravel(), step)
+        self.solver.release()
+        return w.reshape(n, dim)
 
     def close(self) -> None:
         self.solver.close()

@@ -1,11 +1,12 @@
 """Surface tension (not in the paper): runs the static drop, the oscillating drop and the
-rising bubble of Hysing et al. (2009) at two resolutions and prints the README's tables;
-the rising bubble's figure goes to docs/figures/.
+rising bubble of Hysing et al. (2009), test cases 1 and 2, at two resolutions and prints
+the README's tables; the rising bubbles' figures go to docs/figures/.
 
     .venv/bin/python runs/surface_tension_study.py [--ranks N] [--out DIR] [--only NAME ...] [--fine]
-    # about 45 min on 1 rank: the rising bubble at dx = 1/80 is 8,450 steps of 12,800
-    # particles (--fine: the oscillating drop at dx = 1/80 too, 5,000 steps of 25,600,
-    # and the rising bubble at dx = 1/80 with eq. (7) alone)
+    # about 55 min on 1 rank: the rising bubble at dx = 1/80 is 8,450 steps of 12,800
+    # particles, test case 2 at 1/80 about 7 min (--fine: the oscillating drop at
+    # dx = 1/80 too, 5,000 steps of 25,600, and the rising bubble at dx = 1/80 with
+    # eq. (7) alone)
 
 Each run is ``mpirun -n N python -m mpisph CASE -o DIR/<label> --set ...``; the figures
 come from its summary.json (the rising bubble's benchmark quantities) or its snapshots
@@ -143,7 +144,52 @@ def rising_bubble(ranks: int, out: str, fine: bool = False) -> None:
     print()
 
 
-STUDIES = {"static": static_drop, "oscillating": oscillating_drop, "bubble": rising_bubble}
+def rising_bubble_case2(ranks: int, out: str, fine: bool = False) -> None:
+    """Hysing et al.'s test case 2 (density 1000 / 1, viscosity 10 / 0.1) against
+    runs/data/hysing2009_case2.csv: the implicit viscous step of the coupled whole
+    stress, at dx = 1/40 and 1/80; the greatest speed of a particle over the run too.
+    A run that broke down gets its figures from its diagnostics.csv up to t = 2.4, when
+    the skirts break off (``rising_bubble.SECOND_MAXIMUM_BEFORE``), its least circularity
+    there too."""
+    from mpisph.rising_bubble import SECOND_MAXIMUM_BEFORE, benchmark_figures, second_maximum
+    print("| rising bubble (Hysing test case 2) | particles | steps | rise velocity max (t) | second max (t) | circularity min (t) | centroid at t = 3 | area error at t = 3 | fastest particle |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| Hysing et al. 2009, TP2D | | | 0.2502 (0.7317) | 0.2393 (2.0600) | 0.5144 (3.0) | 1.1376 | 0 | |", flush=True)
+    for label, spacing in (("dx = 1/40", 0.025), ("dx = 1/80", 0.0125)):
+        result = run("rising_bubble_case2.toml", label, [f"particles.spacing={spacing}"], ranks,
+                     out, plot=True)
+        outdir = os.path.join(out, "rising_bubble_case2", label.replace(" ", "_").replace("/", "-"))
+        columns = metrics.read_columns(os.path.join(outdir, "diagnostics.csv"))
+        t, velocity = columns["time"], columns["rise_velocity"]
+        if isinstance(result, str):   # its figures from the flow before the skirts break off
+            early = t < SECOND_MAXIMUM_BEFORE
+            reached = t[-1]
+            t, velocity = t[early], velocity[early]
+            m = benchmark_figures(np.column_stack((t, columns["centroid"][early], velocity,
+                                                   columns["circularity"][early])))
+            first = read_snapshot(os.path.join(outdir, "snapshots", "step_0000000.h5"))
+            particles = f"{len(first['x']):,}"
+            steps = f"broke down at t = {reached:.3f} ({result.split(': ', 2)[-1][:60]})"
+        else:
+            outdir, summary = result
+            m = summary["metrics"]
+            particles, steps = f"{summary['particles']:,}", f"{summary['steps']:,}"
+        second, when = second_maximum(t, velocity, 2.06)   # the dip before TP2D's second peak
+        at_end = ("| | |" if isinstance(result, str)   # t = 3 not reached
+                  else f"| {m['centroid_t3']:.4f} | {m['area_error']:.1%} |")
+        print(f"| {label} | {particles} | {steps} | "
+              f"{m['rise_velocity_max']:.4f} ({m['time_rise_velocity_max']:.3f}) | "
+              f"{second:.4f} ({when:.3f}) | "
+              f"{m['circularity_min']:.4f} ({m['time_circularity_min']:.3f}) "
+              f"{at_end} {max_speed(outdir):.2f} |", flush=True)
+        if spacing == 0.0125 and not isinstance(result, str):
+            shutil.copy(os.path.join(outdir, "figures", "rising_bubble.png"),
+                        os.path.join(FIGURES, "rising_bubble_case2.png"))
+    print()
+
+
+STUDIES = {"static": static_drop, "oscillating": oscillating_drop, "bubble": rising_bubble,
+           "bubble2": rising_bubble_case2}
 """--only's names; every study runs by default."""
 
 

@@ -343,17 +343,44 @@ def test_benchmark_figures_of_a_history():
     assert errors["centroid_t3_reference"] == 1.0813
 
 
+def test_second_maximum_of_test_case_2s_rise_velocity():
+    """Two peaks, 0.25 at t = 0.75 and 0.24 at t = 2.05 with a dip between and a fall
+    below the dip after the second: the second at its vertex; none while the velocity is
+    still rising where the search ends, or with a single peak (test case 1's shape)."""
+    t = np.linspace(0.0, 3.0, 601)
+    two_peaks = np.where(t < 1.4, 0.25 - 0.2 * (t - 0.75) ** 2, 0.24 - 0.05 * (t - 2.05) ** 2)
+    two_peaks = np.where(t > 2.05, 0.24 - 0.5 * (t - 2.05) ** 2, two_peaks)
+    assert two_peaks[np.searchsorted(t, 2.39)] < two_peaks[np.searchsorted(t, 1.4)]
+    value, when = rising_bubble.second_maximum(t, two_peaks, 2.06)
+    # the parabola through three samples of a peak ten times steeper on its right side
+    assert value == pytest.approx(0.24, abs=2e-6)
+    assert when == pytest.approx(2.05, abs=0.005)
+    rising = t < 1.9
+    assert math.isnan(rising_bubble.second_maximum(t[rising], two_peaks[rising], 2.06)[0])
+    one_peak = 0.25 - 0.02 * (t - 0.9) ** 2
+    assert math.isnan(rising_bubble.second_maximum(t, one_peak, 2.06)[0])
+    errors = rising_bubble.reference_errors({"rise_velocity_max2": value,
+                                             "time_rise_velocity_max2": when},
+                                            {"rise_velocity_max2": np.array([0.2393]),
+                                             "time_rise_velocity_max2": np.array([2.06])})
+    assert errors["rise_velocity_max2_error"] == pytest.approx(abs(value - 0.2393) / 0.2393)
+
+
 @pytest.mark.serial
-def test_rising_bubble_is_rank_invariant(tmp_path):
-    """runs/rising_bubble.toml at dx = 1/40 for 60 steps on 1, 2 and 3 ranks (solver rtol
-    1e-12): the centroid, rise velocity and circularity histories agree to 1e-8."""
+@pytest.mark.parametrize("case_file", ["rising_bubble.toml", "rising_bubble_case2.toml"])
+def test_rising_bubble_is_rank_invariant(tmp_path, case_file):
+    """runs/rising_bubble.toml (test case 1, the explicit viscous step) and
+    runs/rising_bubble_case2.toml (test case 2, the implicit step of the coupled whole
+    stress) at dx = 1/40 for 60 steps on 1, 2 and 3 ranks (solvers' rtol 1e-12): the
+    centroid, rise velocity and circularity histories agree to 1e-8."""
     histories = []
     for n in (1, 2, 3):
         out = tmp_path / f"n{n}"
         run = subprocess.run(
-            ["mpirun", "-n", str(n), PYTHON, "-m", "mpisph", os.path.join(RUNS, "rising_bubble.toml"),
+            ["mpirun", "-n", str(n), PYTHON, "-m", "mpisph", os.path.join(RUNS, case_file),
              "-o", str(out), "--set", "particles.spacing=0.025", "--set", "time.max_steps=60",
-             "--set", "solver.rtol=1e-12", "--set", "output.every=0"],
+             "--set", "solver.rtol=1e-12", "--set", "viscosity.rtol=1e-12",
+             "--set", "output.every=0"],
             capture_output=True, text=True, cwd=REPO, timeout=300, env=dict(os.environ, **MPI_ENV))
         assert run.returncode == 0, run.stderr
         m = json.loads((out / "summary.json").read_text())["metrics"]
@@ -411,3 +438,29 @@ def test_rising_bubble_against_hysing_at_dx_1_40(comm, tmp_path):
     assert m["rise_velocity_max_error"] < 0.06
     assert m["time_rise_velocity_max_error"] < 0.025
     assert m["centroid_t3_error"] < 0.012
+
+
+@pytest.mark.serial
+def test_rising_bubble_case_2_at_dx_1_40(comm, tmp_path):
+    """runs/rising_bubble_case2.toml (Hysing et al.'s test case 2: density 1000 / 1,
+    viscosity 10 / 0.1) at dx = 1/40 to t = 2.2 (350 steps, about 20 s), the implicit
+    step of the coupled whole stress, against TP2D's two maxima of the rise velocity:
+    measured the first 0.2585 at t = 0.776 (3.3% and 6.1% off 0.2502 at 0.7317), the
+    second 0.2520 at t = 1.938 (5.3% and 5.9% off 0.2393 at 2.06); the bounds about 1.5
+    times those.  Not to t = 3: later the skirts break off and the light phase, a
+    thousandth of the liquid's density, runs on the pressure's errors (README: the run
+    blew up at t = 2.94 with rtol 1e-10, not with 1e-8); up to t = 2.2 its fastest
+    particle stays below 1.5 (measured 0.98) and the bubble deforms more than test case
+    1's (least circularity 0.78 against 0.90)."""
+    case = load_case(os.path.join(RUNS, "rising_bubble_case2.toml"),
+                     ["particles.spacing=0.025", "output.every=0", "time.end=2.2"])
+    with Simulation(comm, case, str(tmp_path), PETSc, overwrite=True, out=io.StringIO()) as sim:
+        m = sim.run()["metrics"]
+    assert m["max_volume_deviation"] < 1e-10
+    assert m["rise_velocity_max_error"] < 0.05
+    assert m["time_rise_velocity_max_error"] < 0.09
+    assert m["rise_velocity_max2_error"] < 0.08
+    assert m["time_rise_velocity_max2_error"] < 0.09
+    assert m["circularity_min"] < 0.85
+    speeds = metrics.read_columns(os.path.join(str(tmp_path), "diagnostics.csv"))["max_speed"]
+    assert np.nanmax(speeds) < 1.5

@@ -13,7 +13,7 @@ from mpisph.case import load_case
 from mpisph.decomposition import global_rows
 from mpisph.errors import SolverError
 from mpisph.simulation import Simulation
-from mpisph.viscous import ImplicitViscosity, system_rows
+from mpisph.viscous import ImplicitViscosity, coupled_rows, coupled_rows_numpy, system_rows
 
 from conftest import PETSc, REPO
 
@@ -89,6 +89,102 @@ def test_matrix_is_the_explicit_operator_with_the_wall_rule(comm, mpi_tmp_path,
                                   op=min)
         finally:
             viscosity.close()
+
+
+@pytest.mark.mpi3
+def test_coupled_matrix_is_the_whole_stress_with_the_wall_rule(comm, mpi_tmp_path):
+    """The whole viscous stress's coupled rows (``coupled_rows``): M w - b = w - dt (L(w)
+    + T(w)) with L eq. (7) and T = (1/rho) (grad v)^T grad mu
+    (``viscous_transpose_acceleration``) on the halo's velocities (no-slip, a moving lid,
+    free-slip), for a viscosity varying in space, to round-off, on every rank count; the
+    compiled rows are the numpy form's (``coupled_rows_numpy``)."""
+    sim, p, nb = _stepped_cavity(comm, mpi_tmp_path)
+    with sim:
+        n, dt = len(p), 0.02
+        x_all = nb.positions(p["x"])
+        mass, rho, row = (nb.constants[k] for k in ("mass", "rho", "row"))
+        # any viscosity field will do, the same array for both sides
+        mu = 1.0 + 0.5 * np.sin(2 * np.pi * x_all[:, 0]) * np.cos(np.pi * x_all[:, 1])
+        volume = mass / rho
+        rng = np.random.default_rng(7 + comm.rank)
+        w = p["v"] + 0.3 * rng.standard_normal(p["v"].shape)
+        w_all = nb.with_halo_velocity(w)
+        band = ops.rows_meeting_another_value(nb.pairs, mu)
+        gc = ops.corrected_gradients(ops.pair_geometry(band, x_all, nb.h), volume)
+        explicit = (ops.viscous_acceleration_on_pairs(nb.pairs, x_all, nb.h, mass, rho, mu,
+                                                      w_all)
+                    + ops.viscous_transpose_acceleration(gc, volume, rho, mu, w_all))
+        transpose = ops.viscous_transpose_coefficients(gc, volume, rho, mu)
+        sign, offset = nb.velocity_rule(n)
+        assert comm.allreduce(bool(np.any(sign[:, 0] != sign[:, 1])))   # free-slip ghosts
+        assert comm.allreduce(bool(np.any(offset)))                       # the lid
+        first_row = int(row[0]) if n else 0
+        component_rows, rhs = [], np.empty((n, 2))
+        for k in range(2):
+            rows, rhs_k, _ = system_rows(nb.pairs, x_all, nb.h, mass, rho, mu, np.ones(n),
+                                         sign[:, k], offset, dt, np.zeros((n, 2)), row,
+                                         first_row)
+            component_rows.append(rows)
+            rhs[:, k] = rhs_k[:, k]
+        csr, rhs_coupled = coupled_rows(component_rows, rhs, transpose, sign, offset, row, dt)
+        # the compiled pass makes the numpy form's rows, the repeats summed in another order
+        reference, rhs_reference = coupled_rows_numpy(component_rows, rhs, transpose, sign,
+                                                      offset, row, dt)
+        np.testing.assert_array_equal(csr[0], reference[0])
+        np.testing.assert_array_equal(csr[1], reference[1])
+        np.testing.assert_allclose(csr[2], reference[2], rtol=1e-12,
+                                   atol=1e-14 * np.abs(reference[2]).max(initial=1.0))
+        np.testing.assert_array_equal(rhs_coupled, rhs_reference)
+        rhs = rhs_coupled
+        viscosity = ImplicitViscosity(comm, PETSc, {"ksp_type": "bcgs", "pc_type": "jacobi"})
+        try:
+            viscosity.solver.set_matrix(csr, n_global=2 * nb.n_global, first_row=2 * first_row)
+            M = viscosity.solver.matrix
+            w_vec, m_w = M.createVecs()
+            w_vec.array[:] = w.ravel()
+            M.mult(w_vec, m_w)
+            applied = m_w.array.reshape(n, 2) - rhs
+            w_vec.destroy()
+            m_w.destroy()
+        finally:
+            viscosity.close()
+        expected = w - dt * explicit
+        error = comm.allreduce(float(np.abs(applied - expected).max(initial=0.0)), op=max)
+        assert error < 1e-12 * comm.allreduce(float(np.abs(w).max(initial=0.0)), op=max)
+        # and T is not nothing here
+        size = comm.allreduce(float(np.abs(explicit - ops.viscous_acceleration_on_pairs(
+            nb.pairs, x_all, nb.h, mass, rho, mu, w_all)).max(initial=0.0)), op=max)
+        assert size > 1e-2 * comm.allreduce(float(np.abs(explicit).max(initial=0.0)), op=max)
+
+
+def test_coupled_solve_with_one_viscosity_is_the_per_component_one(comm, mpi_tmp_path):
+    """With one viscosity T vanishes (grad mu = 0 to round-off) and the coupled solve
+    gives the per-component solves' w to the solvers' tolerance."""
+    sim, p, nb = _stepped_cavity(comm, mpi_tmp_path)
+    with sim:
+        n, dt = len(p), 0.05
+        x_all = nb.positions(p["x"])
+        mass, rho, mu, row = (nb.constants[k] for k in ("mass", "rho", "mu", "row"))
+        volume = mass / rho
+        gc = ops.corrected_gradients(ops.pair_geometry(nb.pairs, x_all, nb.h), volume)
+        transpose = ops.viscous_transpose_coefficients(gc, volume, rho, mu)
+        sign, offset = nb.velocity_rule(n)
+        first_row = int(row[0]) if n else 0
+        options = {"ksp_type": "bcgs", "pc_type": "jacobi", "ksp_rtol": 1e-12}
+        got = {}
+        for coupled in (False, True):
+            viscosity = ImplicitViscosity(comm, PETSc, options)
+            try:
+                got[coupled] = viscosity.predict(
+                    nb.pairs, x_all, nb.h, mass, rho, mu, np.ones(n), p["v"], sign, offset,
+                    dt, row, first_row, nb.n_global, 1,
+                    transpose=transpose if coupled else None)
+            finally:
+                viscosity.close()
+        scale = comm.allreduce(float(np.abs(got[False]).max(initial=0.0)), op=max)
+        error = comm.allreduce(float(np.abs(got[True] - got[False]).max(initial=0.0)), op=max)
+        assert scale > 0.1
+        assert error < 1e-9 * scale
 
 
 @pytest.mark.serial
