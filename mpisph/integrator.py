@@ -187,10 +187,9 @@ def warm_up_kernels(dim: int, implicit_viscosity: bool = False) -> None:
     g = ops.pair_geometry(pairs, x, h)
     ops.viscous_acceleration(g, ones, ones, ones, v)
     assemble_system(pairs, x, h, ones, ones, rows, 0, None, PC_SUPPORT * h, velocity=v)
-    for split in (None, n) if implicit_viscosity else ():   # whole and split rows
-        system_rows(pairs, x, h, ones, ones, ones, ones, ones, v, 0.1, v, rows, 0, split)
-    if implicit_viscosity:   # the whole stress's coupled rows (two viscosities)
+    if implicit_viscosity:   # whole and split rows, and the whole stress's coupled rows
         whole = system_rows(pairs, x, h, ones, ones, ones, ones, ones, v, 0.1, v, rows, 0)[0]
+        system_rows(pairs, x, h, ones, ones, ones, ones, ones, v, 0.1, v, rows, 0, n)
         coupled_rows([whole] * dim, v, ops.viscous_transpose_coefficients(g, ones, ones, ones),
                      np.ones((n, dim)), v, rows, 0.1)
     ops.divergence(g, ones, v)
@@ -208,27 +207,32 @@ def warm_up_kernels(dim: int, implicit_viscosity: bool = False) -> None:
     ops.rows_meeting_another_value(pairs, ones)   # the viscous stress's band
 
 
+def _band_gradients(nb: Neighbourhood, x_all: np.ndarray):
+    """(corrected gradients, volume) at x^n on the rows that meet another viscosity
+    (``ops.rows_meeting_another_value``; the other rows emptied): where the whole
+    stress's other term is not zero."""
+    volume = nb.constants["mass"] / nb.constants["rho"]
+    band = ops.rows_meeting_another_value(nb.pairs, nb.constants["mu"])
+    return ops.corrected_gradients(ops.pair_geometry(band, x_all, nb.h), volume), volume
+
+
 def _viscous_transpose(nb: Neighbourhood, x_all: np.ndarray, v_all: np.ndarray) -> np.ndarray:
     """(1/rho) (grad v)^T grad mu on the owned particles at x^n (owned + halo positions
     ``x_all`` and velocities ``v_all``): the viscous stress's part that eq. (7) leaves
     out, on corrected gradients, computed on the rows that meet another viscosity
     alone (zero elsewhere; Rayleigh-Taylor at 1e5: the step 23-28% longer with the
     term on every row, 8-9% on the band, README)."""
-    mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
-    volume = mass / rho
-    band = ops.rows_meeting_another_value(nb.pairs, mu)
-    gc = ops.corrected_gradients(ops.pair_geometry(band, x_all, nb.h), volume)
-    return ops.viscous_transpose_acceleration(gc, volume, rho, mu, v_all)
+    gc, volume = _band_gradients(nb, x_all)
+    return ops.viscous_transpose_acceleration(gc, volume, nb.constants["rho"],
+                                              nb.constants["mu"], v_all)
 
 
 def _viscous_transpose_coefficients(nb: Neighbourhood, x_all: np.ndarray):
     """``_viscous_transpose`` as a linear map of v (``ops.viscous_transpose_coefficients``,
     on the same band rows), for the implicit viscous step."""
-    mass, rho, mu = (nb.constants[k] for k in ("mass", "rho", "mu"))
-    volume = mass / rho
-    band = ops.rows_meeting_another_value(nb.pairs, mu)
-    gc = ops.corrected_gradients(ops.pair_geometry(band, x_all, nb.h), volume)
-    return ops.viscous_transpose_coefficients(gc, volume, rho, mu)
+    gc, volume = _band_gradients(nb, x_all)
+    return ops.viscous_transpose_coefficients(gc, volume, nb.constants["rho"],
+                                              nb.constants["mu"])
 
 
 def _interface_curvature(nb: Neighbourhood, x_all: np.ndarray,

@@ -236,13 +236,18 @@ class ImplicitViscosity:
         self.solver.release()
         component_rows, rhs = [], np.empty_like(v_base)
         for k in range(dim):
-            # new arrays (no scratch): every component's rows are alive at once
-            rows, rhs_k, closest = system_rows(pairs, x, h, mass, rho, mu, scale, sign[:, k],
-                                               offset, dt, v_base, row_of, first_row)
-            if k == 0:
-                self.closest = closest
-            component_rows.append(rows)
-            rhs[:, k] = rhs_k[:, k]
+            if k > 0 and np.array_equal(sign[:, k], sign[:, k - 1]):
+                # the same halo rule: the same rows, and the rhs of every component
+                component_rows.append(component_rows[-1])
+            else:
+                # new arrays (no scratch): every component's rows are alive at once
+                rows, rhs_all, closest = system_rows(pairs, x, h, mass, rho, mu, scale,
+                                                     sign[:, k], offset, dt, v_base, row_of,
+                                                     first_row)
+                if k == 0:
+                    self.closest = closest
+                component_rows.append(rows)
+            rhs[:, k] = rhs_all[:, k]
         csr, rhs = coupled_rows(component_rows, rhs, transpose, sign, offset, row_of, dt)
         del component_rows
         self.solver.set_matrix(csr, n_global=dim * n_global, first_row=dim * first_row)

@@ -32,10 +32,15 @@ REPO = os.path.dirname(HERE)
 FIGURES = os.path.join(REPO, "docs", "figures")
 
 
+def run_dir(out: str, case: str, label: str) -> str:
+    """The OUTDIR of a study's run of ``case`` labelled ``label``."""
+    return os.path.join(out, case.replace(".toml", ""), label.replace(" ", "_").replace("/", "-"))
+
+
 def run(case: str, label: str, overrides: list[str], ranks: int, out: str,
         plot: bool = False) -> tuple[str, dict] | str:
     """(OUTDIR, summary) of a run, or the one line of its failure."""
-    outdir = os.path.join(out, case.replace(".toml", ""), label.replace(" ", "_").replace("/", "-"))
+    outdir = run_dir(out, case, label)
     args = mpisph_command(ranks, os.path.join(HERE, case), outdir, overrides)
     done = subprocess.run(args, capture_output=True, text=True, cwd=REPO, env=mpirun_environment())
     if done.returncode != 0:
@@ -158,7 +163,7 @@ def rising_bubble_case2(ranks: int, out: str, fine: bool = False) -> None:
     for label, spacing in (("dx = 1/40", 0.025), ("dx = 1/80", 0.0125)):
         result = run("rising_bubble_case2.toml", label, [f"particles.spacing={spacing}"], ranks,
                      out, plot=True)
-        outdir = os.path.join(out, "rising_bubble_case2", label.replace(" ", "_").replace("/", "-"))
+        outdir = run_dir(out, "rising_bubble_case2.toml", label)
         columns = metrics.read_columns(os.path.join(outdir, "diagnostics.csv"))
         t, velocity = columns["time"], columns["rise_velocity"]
         if isinstance(result, str):   # its figures from the flow before the skirts break off
