@@ -493,6 +493,23 @@ def _check_analytic(sections, fail) -> None:
             raise fail("analytic.kind", f"{needs} a body force along x driving the flow "
                        "between the plates (forces.acceleration[0] != 0)",
                        also=("forces.acceleration",))
+    if kind == "poiseuille":
+        # the series hold between resting no-slip walls: plates normal to y or, in 3D
+        # with the z faces walls too, a duct (metrics.duct_velocity)
+        dimension = sections["case"].dimension
+        axes = (1, 2) if dimension == 3 and not sections["domain"].periodic[2] else (1,)
+        for axis in axes:
+            for side, face in ((0, "lower"), (1, "upper")):
+                if wall_kind(sections, axis, side) != "noslip":
+                    raise fail("analytic.kind", f"{needs} no-slip walls on the "
+                               f"{COORDINATES[axis]} faces, got walls.{face}"
+                               f"[{axis}] = {json.dumps(wall_kind(sections, axis, side))}",
+                               also=("walls",))
+                name = f"velocity_{_WALL_FACES[axis][side]}"
+                moving = getattr(sections["walls"], name)
+                if moving is not None and np.any(moving):
+                    raise fail("analytic.kind", f"{needs} walls at rest, got walls.{name}",
+                               also=("walls",))
     if kind == "poiseuille" and sections["phases"][0].viscosity == 0.0:
         raise fail("analytic.kind", f"{needs} a viscous fluid (phases."
                    f"{sections['phases'][0].name}.viscosity > 0)", also=("phases",))
@@ -690,7 +707,9 @@ SCHEMA: dict[str, Section] = {
                               default=None, variables="constant", default_doc="unset"),
             "kind": Key("str", "a named benchmark whose metrics go into summary.json: "
                         "\"poiseuille\" (profile error vs the Morris et al. 1997 series; "
-                        "plates normal to y, force along x), \"lid_driven_cavity\" (centreline "
+                        "plates normal to y, force along x; in 3D with walls on the z faces "
+                        "too, the square or rectangular duct's series; no-slip walls at "
+                        "rest), \"lid_driven_cavity\" (centreline "
                         "velocities vs analytic.reference), \"hydrostatic\" (the largest speed "
                         "over the run / sqrt(|F| H); pressure errors from analytic.pressure), "
                         "\"two_layer_poiseuille\" (profile error vs the steady two-layer "
@@ -1459,7 +1478,7 @@ def _row(cells: Iterable[str]) -> str:
 
 def reference_markdown() -> str:
     """The README's "Case file reference" section, generated from :data:`SCHEMA`."""
-    functions = textwrap.wrap(f"{', '.join(FUNCTIONS)} (numpy's, called by name).", 88)
+    functions = textwrap.wrap(f"{', '.join(FUNCTIONS)} (numpy's, erf and erfc math's elementwise, called by name).", 88)
     lines = [
         "## Case file reference",
         "",

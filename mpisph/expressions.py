@@ -34,6 +34,10 @@ COORDINATES = ("x", "y", "z")
 CONSTANTS: dict[str, float] = {"pi": math.pi, "e": math.e}
 """Named constants usable in every expression."""
 
+# the error function, for boundary layers (Stokes' first problem); numpy has none
+_erf = np.vectorize(math.erf, otypes=[float])
+_erfc = np.vectorize(math.erfc, otypes=[float])
+
 # name -> (numpy function, number of positional arguments)
 FUNCTIONS: dict[str, tuple[np.ufunc | object, int]] = {
     "sin": (np.sin, 1), "cos": (np.cos, 1), "tan": (np.tan, 1),
@@ -41,13 +45,14 @@ FUNCTIONS: dict[str, tuple[np.ufunc | object, int]] = {
     "arctan2": (np.arctan2, 2),
     "sinh": (np.sinh, 1), "cosh": (np.cosh, 1), "tanh": (np.tanh, 1),
     "exp": (np.exp, 1), "log": (np.log, 1), "log10": (np.log10, 1),
-    "sqrt": (np.sqrt, 1), "abs": (np.abs, 1),
+    "sqrt": (np.sqrt, 1), "abs": (np.abs, 1), "erf": (_erf, 1), "erfc": (_erfc, 1),
     "floor": (np.floor, 1), "ceil": (np.ceil, 1), "sign": (np.sign, 1),
     "minimum": (np.minimum, 2), "maximum": (np.maximum, 2),
     "hypot": (np.hypot, 2), "heaviside": (np.heaviside, 2),
     "where": (np.where, 3),
 }
-"""Whitelisted numpy functions, called by bare name, with their arity."""
+"""Whitelisted numpy functions (and math.erf, erfc elementwise), called by bare name,
+with their arity."""
 
 RESERVED_NAMES = frozenset(COORDINATES) | {"t"} | frozenset(CONSTANTS) | frozenset(FUNCTIONS)
 """Names a case parameter may not take."""

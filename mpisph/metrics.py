@@ -66,17 +66,63 @@ def poiseuille_velocity(y: np.ndarray, t: float, force: float, nu: float, width:
     return u
 
 
+def duct_velocity(y: np.ndarray, z: np.ndarray, t: float, force: float, nu: float,
+                  width: float, height: float, terms: int = 100) -> np.ndarray:
+    """Start-up Poiseuille flow in a rectangular duct 0 < y < a = ``width``,
+    0 < z < b = ``height``, no-slip on its four walls, driven from rest at t = 0 by a
+    body force F along x (White, Viscous Fluid Flow, 3rd ed., eq. 3-48 for the steady
+    part; the start-up by the same eigenfunctions):
+
+    u = F/(2 nu) y (a - y) - sum_m 4 F a^2 / (nu pi^3 m^3) sin(m pi y / a)
+        cosh(m pi (z - b/2) / a) / cosh(m pi b / (2a))
+      - sum_m sum_n 16 F / (nu pi^4 m n l_mn) sin(m pi y / a) sin(n pi z / b)
+        exp(-nu pi^2 l_mn t),   l_mn = m^2/a^2 + n^2/b^2,
+
+    m, n odd; ``terms`` odd indices of each (the steady sum converges as m^-3, the start-up's
+    terms decay as exp(-l_mn t), so a few suffice once nu t / a^2 > 0.01).
+    """
+    y, z = np.asarray(y, dtype=np.float64), np.asarray(z, dtype=np.float64)
+    a, b = width, height
+    u = 0.5 * force / nu * y * (a - y)
+    k = 2.0 * np.arange(terms) + 1.0
+    for m in k:
+        # cosh ratio as exponentials: no overflow where m pi b / a is large
+        q = m * np.pi / a
+        ratio = ((np.exp(q * (z - b)) + np.exp(-q * z)) / (1.0 + np.exp(-q * b)))
+        u -= 4.0 * force * a * a / (nu * np.pi ** 3 * m ** 3) * np.sin(q * y) * ratio
+    rate = nu * np.pi ** 2 * ((k[:, None] / a) ** 2 + (k[None, :] / b) ** 2)
+    weight = 16.0 * force / (nu * np.pi ** 4 * k[:, None] * k[None, :]
+                             * (rate / (nu * np.pi ** 2))) * np.exp(-rate * t)
+    keep_m = np.flatnonzero(np.abs(weight).max(axis=1) > 1e-14 * force / nu * a * a)
+    keep_n = np.flatnonzero(np.abs(weight).max(axis=0) > 1e-14 * force / nu * a * a)
+    if len(keep_m) and len(keep_n):
+        sin_y = np.sin(np.pi / a * y[:, None] * k[keep_m][None, :])
+        sin_z = np.sin(np.pi / b * z[:, None] * k[keep_n][None, :])
+        u -= np.einsum("pm,mn,pn->p", sin_y, weight[np.ix_(keep_m, keep_n)], sin_z)
+    return u
+
+
 def poiseuille_errors(comm, x: np.ndarray, v: np.ndarray, t: float, force: float, nu: float,
-                      lower: float, width: float) -> dict[str, float]:
-    """Relative L2 errors of u(y) against the series at time t and against the steady
-    parabola, and the transverse velocity relative to the peak (collective)."""
-    y = x[:, 1] - lower
-    exact = poiseuille_velocity(y, t, force, nu, width)
-    steady = 0.5 * force / nu * y * (width - y)
+                      lower: np.ndarray, length: np.ndarray, duct: bool = False) -> dict[str, float]:
+    """Relative L2 errors of u against the start-up series at time t and against the
+    steady flow, and the transverse velocity relative to the steady peak (collective).
+    Plates normal to y (``poiseuille_velocity``) or, with ``duct``, a duct with walls
+    normal to y and z (``duct_velocity``); ``lower``/``length`` the box's, per axis."""
+    y = x[:, 1] - lower[1]
+    if duct:
+        z = x[:, 2] - lower[2]
+        exact = duct_velocity(y, z, t, force, nu, length[1], length[2])
+        steady = duct_velocity(y, z, np.inf, force, nu, length[1], length[2])
+        centre = duct_velocity(np.array([0.5 * length[1]]), np.array([0.5 * length[2]]), np.inf,
+                               force, nu, length[1], length[2])
+        peak = float(centre[0])
+    else:
+        exact = poiseuille_velocity(y, t, force, nu, length[1])
+        steady = 0.5 * force / nu * y * (length[1] - y)
+        peak = 0.125 * force * length[1] ** 2 / nu
     sums = global_sum(comm, np.array([np.sum((v[:, 0] - exact) ** 2), np.sum(exact ** 2),
                                       np.sum((v[:, 0] - steady) ** 2), np.sum(steady ** 2)]))
-    max_v = global_max(comm, float(np.max(np.abs(v[:, 1]), initial=0.0)))
-    peak = 0.125 * force * width ** 2 / nu
+    max_v = global_max(comm, float(np.max(np.abs(v[:, 1:]), initial=0.0)))
     return {
         "poiseuille_l2_error": float(np.sqrt(sums[0] / sums[1])) if sums[1] > 0 else float("nan"),
         "poiseuille_steady_l2_error": float(np.sqrt(sums[2] / sums[3])),

@@ -1014,11 +1014,14 @@ class Simulation:
 
 
 def _poiseuille_metrics(sim: "Simulation") -> dict:
-    """Plates normal to y (the wall axis), force along x: metrics.poiseuille_errors."""
+    """Plates normal to y (the wall axis) or, in 3D with walls on the z faces too, a duct;
+    force along x: metrics.poiseuille_errors."""
     box, phase = sim.box, sim.case.phases[0]
+    duct = box.dim == 3 and not box.periodic[2]
     return metrics.poiseuille_errors(sim.comm, sim.particles["x"], sim.particles["v"], sim.time,
                                      float(sim.body_force[0]), phase.viscosity / phase.density,
-                                     float(box.lower[1]), float(box.length[1]))
+                                     np.asarray(box.lower, dtype=float),
+                                     np.asarray(box.length, dtype=float), duct=duct)
 
 
 def _benchmark(case) -> str | None:

@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import gc
 import os
+import shutil
 import sys
+import tempfile
 
 import pytest
 
@@ -22,6 +24,21 @@ from hypothesis import settings  # noqa: E402
 settings.register_profile("ci", derandomize=True, deadline=None, database=None, max_examples=100)
 settings.register_profile("nightly", deadline=None, max_examples=4000, print_blob=True)
 settings.load_profile(os.environ.get("MPISPH_HYPOTHESIS_PROFILE", "ci"))
+
+
+def pytest_configure(config):
+    """Under mpirun every rank is a pytest of its own, and ranks sharing pytest's numbered
+    temporary directories race to delete the old ones (a PytestWarning from rm_rf): each
+    rank gets a base directory of its own, removed when the run ends (kept if it aborts)."""
+    if COMM.size > 1 and config.option.basetemp is None:
+        config.option.basetemp = tempfile.mkdtemp(prefix=f"mpisph-pytest-rank{COMM.rank}-")
+        config._mpisph_basetemp = config.option.basetemp
+
+
+def pytest_unconfigure(config):
+    path = getattr(config, "_mpisph_basetemp", None)
+    if path is not None:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def pytest_collection_modifyitems(config, items):

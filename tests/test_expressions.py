@@ -1,6 +1,7 @@
 """The safe expression compiler: values, whitelist, limits, one-line errors."""
 from __future__ import annotations
 
+import math
 import pickle
 
 import numpy as np
@@ -62,6 +63,17 @@ def test_two_argument_functions():
         "hypot(x, y) + maximum(x, y) - arctan2(y, x) + heaviside(x - 0.5, 0.5)")
     expected = np.hypot(X, Y) + np.maximum(X, Y) - np.arctan2(Y, X) + np.heaviside(X - 0.5, 0.5)
     np.testing.assert_allclose(expression(X, Y), expected, rtol=1e-14)
+
+
+def test_the_error_function_elementwise():
+    """erf and erfc (math's, elementwise: numpy has none), e.g. Stokes' first problem
+    U erfc(y / (2 sqrt(nu t))); erfc(inf) = 0 where t = 0 would divide."""
+    expression = compile_expression("erf(x) + 2 * erfc(y / (2 * sqrt(t)))")
+    x, y = np.array([-1.0, 0.0, 0.5]), np.array([0.1, 0.2, 0.3])
+    expected = [math.erf(a) + 2 * math.erfc(b / (2 * math.sqrt(0.04))) for a, b in zip(x, y)]
+    np.testing.assert_allclose(expression(x, y, np.zeros(3), 0.04), expected, rtol=1e-14)
+    assert compile_expression("erfc(x)")(np.array(np.inf)).item() == 0.0
+    assert compile_expression("erf(x)")(0.5) == pytest.approx(math.erf(0.5), rel=1e-15)
 
 
 def test_parameters_and_time():

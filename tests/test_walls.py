@@ -16,7 +16,7 @@ from mpisph.domain import Box
 from mpisph.metrics import read_columns
 from mpisph.errors import CaseError
 from mpisph.kernel import SUPPORT
-from mpisph.metrics import poiseuille_velocity
+from mpisph.metrics import duct_velocity, poiseuille_velocity
 from mpisph.neighbours import find_pairs
 from mpisph.particles import ParticleSet
 from mpisph.ppe import assemble_csr
@@ -26,6 +26,7 @@ from mpisph.walls import FREESLIP, NOSLIP, PERIODIC, Walls, clip_shift
 from conftest import MPI_ENV, PETSc, PYTHON, REPO
 
 POISEUILLE = os.path.join(REPO, "runs", "poiseuille.toml")
+DUCT = os.path.join(REPO, "runs", "duct_poiseuille.toml")
 STEADY_L2 = 0.01
 LID = np.array([0.7, 0.0, 0.3])   # tangential velocity of the moving upper y wall (3D: x, z)
 
@@ -230,7 +231,7 @@ def test_shift_is_clipped_inside_the_walls():
 
 
 def test_wall_settings_are_checked():
-    text = open(POISEUILLE).read()
+    text = open(POISEUILLE).read().split("[analytic]")[0]   # its benchmark wants walls at rest
     with pytest.raises(CaseError, match="walls.lower.*axis x is periodic"):
         parse_case(text.replace('lower = ["periodic", "noslip"]', 'lower = ["noslip", "noslip"]'))
     with pytest.raises(CaseError, match="tangential"):
@@ -284,6 +285,87 @@ def test_poiseuille_steady_profile_stays_within_the_ceiling(comm, mpi_tmp_path):
     assert max(history) < STEADY_L2
     assert max(history) < 0.003
     assert m["poiseuille_max_transverse_velocity"] < 3e-4      # measured 1.35e-4
+
+
+def test_duct_series_starts_at_rest_and_meets_whites_centre_value():
+    """metrics.duct_velocity: at rest at t = 0, the steady centre value of a square duct
+    u_max = 0.2947 F a^2 / nu with a the half-width (White, Viscous Fluid Flow, sec.
+    3-3.3: 0.07367 for width 1), zero on the walls, symmetric under y <-> z, and in the
+    middle of a duct 20 times as tall as wide the plane flow's series (poiseuille_velocity)
+    at every t.  "Zero" and "symmetric" to the truncation of the series (100 odd terms:
+    4e-7 of the peak at the walls)."""
+    y = np.linspace(0.0, 1.0, 21)
+    yy, zz = np.meshgrid(y, y)
+    assert np.max(np.abs(duct_velocity(yy.ravel(), zz.ravel(), 0.0, 8.0, 1.0, 1.0, 1.0))) < 1e-6 * 8
+    centre = duct_velocity(np.array([0.5]), np.array([0.5]), np.inf, 1.0, 1.0, 1.0, 1.0)[0]
+    assert centre == pytest.approx(0.2947 * 0.25, rel=2e-4)
+    for t in (0.01, 0.05, np.inf):
+        u = duct_velocity(yy.ravel(), zz.ravel(), t, 8.0, 1.0, 1.0, 1.0).reshape(yy.shape)
+        np.testing.assert_allclose(u, u.T, atol=1e-6)      # the sums' truncation
+        wide = duct_velocity(y, np.full_like(y, 10.0), t, 8.0, 1.0, 1.0, 20.0)
+        np.testing.assert_allclose(wide, poiseuille_velocity(y, t, 8.0, 1.0, 1.0), atol=1e-10)
+    assert np.max(np.abs(u[[0, -1], :])) < 1e-6 and np.max(np.abs(u[:, [0, -1]])) < 1e-6   # walls
+
+
+@pytest.mark.serial
+def test_duct_start_up_matches_the_series(comm, mpi_tmp_path):
+    """runs/duct_poiseuille.toml (3D, no-slip on four walls that meet along four edges)
+    with the paper's explicit viscous step to t = 0.02, 64 steps: u(y, z) against the
+    start-up series, relative L2 error measured 1.61% (0.72% at 30 particles across, 144
+    steps); no transverse flow."""
+    case = load_case(DUCT, ["time.end=0.02", 'viscosity.scheme="explicit"',
+                            "analytic.history_interval=0.01"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        summary = sim.run()
+    m = summary["metrics"]
+    assert summary["steps"] == 64
+    assert m["poiseuille_l2_error"] < 0.02
+    assert m["poiseuille_max_transverse_velocity"] < 1e-4
+
+
+def test_duct_reaches_the_steady_series(comm, mpi_tmp_path):
+    """runs/duct_poiseuille.toml as it stands (implicit viscous step, 21 steps to t = 0.4,
+    on 1 and 2 ranks): the steady profile within 0.89% of the series (measured; 0.92%
+    against the series at t = 0.4, 1.26% without the case's laplacian_correction); the
+    transverse velocity 3e-5 of the peak."""
+    case = load_case(DUCT, [])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        summary = sim.run()
+    m = summary["metrics"]
+    history = [e["poiseuille_steady_l2_error"] for e in m["error_history"]]
+    assert len(history) == 4
+    assert m["poiseuille_steady_l2_error"] < STEADY_L2 * 1.2
+    assert m["poiseuille_max_transverse_velocity"] < 1e-4
+
+
+@pytest.mark.parametrize("spacing,steps,bound", [(0.025, 40, 0.017), (0.0125, 128, 0.0065)])
+def test_a_started_wall_drags_the_fluid_as_stokes_first_problem(comm, mpi_tmp_path, spacing,
+                                                                 steps, bound):
+    """runs/stokes_first_problem.toml (the wall at y = 0 started at U = 1, nu = 0.01) to
+    t = 0.25, where the layer sqrt(nu t) is 2 and 4 spacings thick: the velocity against
+    U erfc(y / (2 sqrt(nu t))), relative L2 error measured 1.41% and 0.52% (6.5% at
+    dx = 0.05, where the layer is one spacing: README, "Walls")."""
+    case = load_case(os.path.join(REPO, "runs", "stokes_first_problem.toml"),
+                     [f"particles.spacing={spacing}"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        summary = sim.run()
+    assert summary["steps"] == steps
+    assert summary["metrics"]["velocity_l2_error"] < bound
+
+
+def test_the_duct_and_plate_benchmarks_need_resting_no_slip_walls():
+    """analytic.kind = "poiseuille" in 3D: the z faces walls make it the duct, whose
+    walls must be no-slip and at rest as the plates' must."""
+    with pytest.raises(CaseError, match=r"needs no-slip walls on the z faces, got "
+                                        r"walls.upper\[2\] = \"freeslip\""):
+        load_case(DUCT, ['walls.upper=["periodic", "noslip", "freeslip"]'])
+    with pytest.raises(CaseError, match=r"needs walls at rest, got walls.velocity_ymax"):
+        load_case(DUCT, ["walls.velocity_ymax=[1.0, 0.0, 0.0]"])
+    with pytest.raises(CaseError, match=r"needs no-slip walls on the y faces"):
+        load_case(POISEUILLE, ['walls.lower=["periodic", "freeslip"]'])
+    load_case(DUCT, ["domain.periodic=[true, false, true]",
+                     'walls.lower=["periodic", "noslip", "periodic"]',
+                     'walls.upper=["periodic", "noslip", "periodic"]'])   # plates in 3D
 
 
 @pytest.mark.serial
