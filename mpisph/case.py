@@ -1021,6 +1021,10 @@ register_section("viscosity", Section(
 def _check_surface_tension(sections, fail) -> None:
     sigma = sections["surface_tension"].coefficient
     if sigma == 0.0:
+        if sections["surface_tension"].redistance_every:
+            raise fail("surface_tension.redistance_every", "redistances the level set for "
+                       "the surface tension's curvature: it needs surface_tension."
+                       "coefficient > 0", also=("surface_tension.coefficient",))
         return
     interface = sections["interface"]
     if interface.level_set is None and interface.points is None:
@@ -1040,6 +1044,16 @@ register_section("surface_tension", Section(
                            "0: none); the pressure jumps by sigma kappa across the "
                            "interface and the adaptive step obeys time.capillary_factor",
                            default=0.0, range=NON_NEGATIVE),
+        "redistance_every": Key("int", "every this many steps the level set the curvature "
+                                "comes from is made a signed distance to the interface "
+                                "beyond surface_tension.redistance_keep of it (not in the "
+                                "paper; the flow winds a material level set up, most inside "
+                                "a circulating bubble: redistance.far_field_redistanced); "
+                                "0: never", default=0, range=Range(0, None)),
+        "redistance_keep": Key("float", "within this many h of the interface the level set "
+                               "keeps its own values when it is redistanced (the interface "
+                               "does not move)", default=1.5,
+                               range=Range(0.0, None, low_inclusive=False)),
     },
     checks=(_check_surface_tension,)))
 

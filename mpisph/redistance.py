@@ -31,6 +31,11 @@ import numpy as np
 from . import _compiled
 from .neighbours import PairList
 
+FAR_FIELD_BAND = 8.0
+"""``far_field_redistanced`` makes phi a distance within this many h of the interface:
+the curvature at a particle near the interface reads phi over two kernel supports (6 h);
+beyond, phi keeps its sign and a size of at least the band."""
+
 POINT_PAIR_RANGE = 1.5
 """Interface points come from the pairs closer than this many h: the crossing of phi
 interpolated linearly along a pair, accurate for short pairs; about three points a
@@ -97,3 +102,20 @@ def redistanced(comm, pairs: PairList, x: np.ndarray, phi: np.ndarray, n_owned: 
     points = np.concatenate(comm.allgather(local)) if comm.size > 1 else local
     points = with_periodic_images(points, box, band)
     return signed_distance(x[:n_owned], phi[:n_owned], points, band)
+
+
+def far_field_redistanced(comm, pairs: PairList, x: np.ndarray, phi: np.ndarray,
+                          n_owned: int, h: float, box, keep: float) -> np.ndarray:
+    """Collective: the owned particles' level set with its own (material) values kept
+    within ``keep`` h of the interface and made a signed distance beyond, to
+    FAR_FIELD_BAND h (``redistanced``), for the surface tension's curvature
+    (``[surface_tension] redistance_every``).  The flow winds a material level set up:
+    inside a rising bubble the circulation carries the interface's small values to the
+    centre (Hysing's test case 1 in 3D at 5 spacings a radius: phi between -0.03 and 0
+    across the whole bubble by t = 1.5, where a distance reaches -0.2), and the
+    curvature from it slows the bubble.  Near the interface phi stays as it is, so the
+    interface, where the phases meet, does not move and the curvature is not taken from
+    the distance's kinks (the crossings' polyline: README, surface tension).  ``pairs``
+    of the owned particles at ``x``, ``x`` and ``phi`` over owned + halo."""
+    distance = redistanced(comm, pairs, x, phi, n_owned, h, box, FAR_FIELD_BAND * h)
+    return np.where(np.abs(distance) < keep * h, phi[:n_owned], distance)

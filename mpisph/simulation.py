@@ -22,6 +22,7 @@ from . import interface as two_phase
 from . import io
 from . import kernel
 from . import metrics
+from . import redistance
 from . import reference
 from . import rising_bubble
 from . import surface_tension as capillarity
@@ -666,6 +667,7 @@ class Simulation:
                 "mass": p["mass"], "rho": p["rho"], "mu": p["mu"],
                 "row": global_rows(self.comm, len(p)),
             }, ids=p["id"])
+            self._redistance_level_set()
             try:
                 if self.case.flow.prescribed:
                     report = self._prescribed_step(dt, shift)
@@ -920,6 +922,22 @@ class Simulation:
         circularity): the first and last steps and every interface.area_every."""
         every = self.case.interface.area_every
         return self.step == 0 or self.finished() or bool(every and self.step % every == 0)
+
+    def _redistance_level_set(self) -> None:
+        """Collective, at the start of every surface_tension.redistance_every-th step
+        (after the neighbour search, at x^n): the level set made a distance to the
+        interface beyond surface_tension.redistance_keep h of it
+        (``redistance.far_field_redistanced``); the phases stay as they are."""
+        settings = self.case.surface_tension
+        every = settings.redistance_every
+        if not every or (self.step + 1) % every:
+            return
+        p, nb = self.particles, self.neighbourhood
+        x_all = nb.positions(p["x"])
+        with self.timers.phase("shifting"):
+            p["phi"] = redistance.far_field_redistanced(
+                self.comm, nb.pairs, x_all, nb.with_halo(p["phi"]), len(p), self.h,
+                self.decomposition.box, settings.redistance_keep)
 
     def _interface_diagnostics(self, phase_changes: int) -> dict:
         """Collective: end-of-step phase bookkeeping (eq. 25) and the per-phase columns.

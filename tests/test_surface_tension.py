@@ -211,6 +211,51 @@ def test_redistancing_makes_a_stretched_level_set_a_distance(comm, n):
     assert abs(total / count - 1.0) < 0.01
 
 
+def wound_up(cloud, radius):
+    """A level set with the circle's zero set, the distance within 1.5h of it, and what a
+    bubble's circulation leaves of a material level set beyond: inside, the interface's
+    small values (-0.01 to -0.02) across the whole bubble; outside, a level set five
+    times too steep."""
+    r = np.linalg.norm(cloud.x - 0.5, axis=1)
+    exact = r - radius
+    near = np.abs(exact) < 1.5 * cloud.h
+    inside = -0.01 - 0.01 * np.cos(20.0 * r)
+    return np.where(near, exact, np.where(exact < 0.0, inside, 5.0 * exact)), exact
+
+
+@pytest.mark.mpi3
+def test_far_field_redistancing_keeps_the_interface_and_unwinds_the_rest(comm):
+    """redistance.far_field_redistanced (surface_tension.redistance_every) on a wound-up
+    level set: within keep = 1.5 h of the interface every particle keeps its phi exactly,
+    beyond it phi is the distance to the circle to 0.3 dx (measured 0.08 dx), every sign
+    is kept, and the mean curvature within 3h of the interface from the result is within
+    1% of 1/R (measured kappa R = 1.0002; from the wound-up level set 1.75).  The same on
+    1, 2 and 3 ranks."""
+    radius = 0.25
+    cloud, halo = periodic_cloud_with_halo(comm, 2, 40, perturb=0.2, seed=1)
+    cloud.halo = halo
+    phi, exact = wound_up(cloud, radius)
+    n = cloud.n_owned
+    out = redistance.far_field_redistanced(comm, _pairs(cloud), cloud.x, phi, n, cloud.h,
+                                           _unit_box(2), 1.5)
+    assert np.array_equal(out < 0, phi[:n] < 0)
+    kept = np.abs(exact[:n]) < 1.4 * cloud.h
+    assert np.array_equal(out[kept], phi[:n][kept])
+    far = (np.abs(exact[:n]) > 1.6 * cloud.h) & (np.abs(exact[:n]) < 7.0 * cloud.h)
+    assert global_sum(comm, float(far.sum())) > 500
+    assert global_max(comm, float(np.max(np.abs(out - exact[:n])[far], initial=0.0))) \
+        < 0.3 * cloud.dx
+    near = np.abs(exact[:n]) < 3.0 * cloud.h
+
+    def mean_kappa_r(level_set):
+        kappa = kappa_of(cloud, with_halo(cloud, level_set))
+        total, count = global_sum(comm, np.array([kappa[near].sum() * radius, near.sum()]))
+        return total / count
+
+    assert abs(mean_kappa_r(out) - 1.0) < 0.01
+    assert abs(mean_kappa_r(phi[:n]) - 1.0) > 0.1
+
+
 def test_interface_points_lie_on_the_interface_once(comm):
     """One point per crossing pair (phi_i < 0 <= phi_j) within 1.5h, on the zero of phi
     interpolated along the pair: on a straight interface exactly on it, and no pair
@@ -281,6 +326,11 @@ def test_the_case_checks_surface_tension():
     assert case.time.capillary_factor == 0.25
     case = load_case(os.path.join(RUNS, "rising_bubble_3d.toml"), [])
     assert case.dimension == 3 and case.analytic.kind == "rising_bubble"
+    with pytest.raises(CaseError, match="surface_tension.redistance_every.*coefficient > 0"):
+        load_case(os.path.join(RUNS, "two_phase_hydrostatic.toml"),
+                  ["surface_tension.redistance_every=10"])
+    with pytest.raises(CaseError, match="surface_tension.redistance_keep"):
+        load_case(os.path.join(RUNS, "static_drop.toml"), ["surface_tension.redistance_keep=0"])
 
 
 def test_the_capillary_limit_sets_the_step(comm, mpi_tmp_path):
@@ -420,15 +470,37 @@ def test_oscillating_drop_swings_at_lambs_period(comm, tmp_path):
     assert abs(crossing / quarter - 1.0) < 0.15
 
 
+def test_redistancing_keeps_a_coarse_bubble_rising(comm, mpi_tmp_path):
+    """runs/rising_bubble.toml at dx = 1/20 (the radius 5 spacings, 800 particles, 20 s)
+    to t = 2.75 with surface_tension.redistance_every = 10: the bubble's circulation no
+    longer slows it late.  Its rise velocity at t = 2.75 measured 0.2021, 5.3% above
+    Hysing et al.'s 0.192 (their curve as Lethe digitised it) and 0.77 of its own
+    greatest (theirs 0.79); without the redistancing 0.1641, 15% below, and 0.64.  The
+    bounds: within 8% of 0.192 and at least 0.72 of the greatest.  On 1 and 2 ranks, the
+    volumes kept."""
+    case = load_case(os.path.join(RUNS, "rising_bubble.toml"),
+                     ["particles.spacing=0.05", "time.end=2.75", "output.every=0",
+                      "surface_tension.redistance_every=10"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        summary = sim.run()
+    m = summary["metrics"]
+    assert m["max_volume_deviation"] < 1e-10
+    t, v = np.array(m["history_time"]), np.array(m["history_rise_velocity"])
+    assert abs(t[-1] - 2.75) < 1e-12
+    assert abs(v[-1] / 0.192 - 1.0) < 0.08
+    assert v[-1] / v.max() > 0.72
+
+
 @pytest.mark.serial
 def test_rising_bubble_against_hysing_at_dx_1_40(comm, tmp_path):
     """runs/rising_bubble.toml at dx = 1/40 (the bubble's radius 10 spacings) to t = 3
     (2,112 steps, about 70 s) against Hysing et al.'s test case 1 (TP2D, h = 1/640), with
-    the whole viscous stress (viscosity.stress = "full", the case's): measured the least
-    circularity 0.9000 at t = 1.989 (0.14% and 4.4% off), the greatest rise velocity
-    0.2513 at t = 0.935 (4.0% and 1.5%), the centroid at t = 3 1.0730 (0.8%); dx = 1/80
-    in the README.  The bounds are about 1.5 times those, the circularity's 0.01: with
-    eq. (7) alone the circularity is 4.3% off (0.8629), and the test fails."""
+    the whole viscous stress (viscosity.stress = "full") and the level set redistanced
+    every 10 steps (the case's): measured the least circularity 0.8954 at t = 1.875
+    (0.66% and 1.5% off), the greatest rise velocity 0.2528 at t = 0.911 (4.6% and 1.1%),
+    the centroid at t = 3 1.0863 (0.46%; 0.8% low without the redistancing); dx = 1/80
+    in the README.  The bounds are about 1.5 times those: with eq. (7) alone the
+    circularity is 4.4% off (0.8613), and the test fails."""
     case = load_case(os.path.join(RUNS, "rising_bubble.toml"),
                      ["particles.spacing=0.025", "output.every=0"])
     with Simulation(comm, case, str(tmp_path), PETSc, overwrite=True, out=io.StringIO()) as sim:
@@ -439,7 +511,7 @@ def test_rising_bubble_against_hysing_at_dx_1_40(comm, tmp_path):
     assert m["time_circularity_min_error"] < 0.065
     assert m["rise_velocity_max_error"] < 0.06
     assert m["time_rise_velocity_max_error"] < 0.025
-    assert m["centroid_t3_error"] < 0.012
+    assert m["centroid_t3_error"] < 0.007
 
 
 def test_rising_bubble_in_3d_starts_as_the_benchmark_does(comm, mpi_tmp_path):
@@ -447,9 +519,9 @@ def test_rising_bubble_in_3d_starts_as_the_benchmark_does(comm, mpi_tmp_path):
     walls) at dx = 1/20 (16,000 particles, the radius 5 spacings) to t = 0.25, 47 steps:
     the volumes kept, the circularity not measured (2D only), and the rise velocity and
     centroid at t = 0.25 against group DROPS's series (0.215784 and 0.529796 there, in
-    Lethe's copy, runs/data/adelsberger2014_case1.csv): measured 3.8% low and 1.1% high
-    (the rear's particles that switch phase move the centroid up); the bounds about 1.5
-    times those.  On 1 and 2 ranks.  The whole run: README, rising bubble in 3D."""
+    Lethe's copy, runs/data/adelsberger2014_case1.csv): measured 4.2% low and 1.1% high
+    (the rear's particles that switch phase move the centroid up; 3.8% low without the
+    case's redistancing every 10 steps); the bounds about 1.5 times those.  On 1 and 2 ranks.  The whole run: README, rising bubble in 3D."""
     case = load_case(os.path.join(RUNS, "rising_bubble_3d.toml"),
                      ["particles.spacing=0.05", "time.end=0.25", "output.every=0"])
     with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
@@ -473,14 +545,17 @@ def test_rising_bubble_in_3d_starts_as_the_benchmark_does(comm, mpi_tmp_path):
 def test_rising_bubble_case_2_at_dx_1_40(comm, tmp_path):
     """runs/rising_bubble_case2.toml (Hysing et al.'s test case 2: density 1000 / 1,
     viscosity 10 / 0.1) at dx = 1/40 to t = 3 (477 steps, about 30 s): the implicit step
-    of the coupled whole stress and the PPE's density-invariance term, against TP2D's two
-    maxima of the rise velocity and its centroid at t = 3.  Measured: the first maximum
-    0.2565 at t = 0.778 (2.5% and 6.3% off 0.2502 at 0.7317), the second 0.2543 at 1.929
-    (6.3% and 6.4% off 0.2393 at 2.06), the centroid 1.1368 (0.07% off 1.1376; 0.2-0.35%
-    with rtol 1e-8, CG or two ranks); the bounds about 1.5 times those (the centroid's
-    the variants').  Without the density-invariance term this run broke down at t = 2.945
-    (a particle at 123; README): the fastest particle stays below 1.5 (measured 0.97) and
-    the bubble deforms more than test case 1's (least circularity 0.77 against 0.90)."""
+    of the coupled whole stress, the PPE's density-invariance term and the level set
+    redistanced every 10 steps, against TP2D's two maxima of the rise velocity and its
+    centroid at t = 3.  Measured: the first maximum 0.2557 at t = 0.765 (2.2% and 4.6%
+    off 0.2502 at 0.7317), the second 0.2412 at 1.849 (0.8% and 10.2% off 0.2393 at
+    2.06; without the redistancing 6.3% and 6.4%), the centroid 1.1384 (0.07% off
+    1.1376; 0.2-0.35% with rtol 1e-8, CG or two ranks, before the redistancing); the
+    bounds about 1.5 times those (the second maximum's twice, the centroid's the
+    variants').  Without the density-invariance term and the redistancing this run broke
+    down at t = 2.945 (a particle at 123; README): the fastest particle stays below 1.5
+    (measured 0.87) and the bubble deforms more than test case 1's (least circularity
+    0.73 against 0.90)."""
     case = load_case(os.path.join(RUNS, "rising_bubble_case2.toml"),
                      ["particles.spacing=0.025", "output.every=0"])
     with Simulation(comm, case, str(tmp_path), PETSc, overwrite=True, out=io.StringIO()) as sim:
@@ -488,8 +563,8 @@ def test_rising_bubble_case_2_at_dx_1_40(comm, tmp_path):
     assert m["max_volume_deviation"] < 1e-10
     assert m["rise_velocity_max_error"] < 0.04
     assert m["time_rise_velocity_max_error"] < 0.1
-    assert m["rise_velocity_max2_error"] < 0.095
-    assert m["time_rise_velocity_max2_error"] < 0.1
+    assert m["rise_velocity_max2_error"] < 0.016
+    assert m["time_rise_velocity_max2_error"] < 0.15
     assert m["centroid_t3_error"] < 0.005
     assert m["circularity_min"] < 0.85
     speeds = metrics.read_columns(os.path.join(str(tmp_path), "diagnostics.csv"))["max_speed"]
