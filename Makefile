@@ -37,8 +37,13 @@ figures: setup
 
 test: setup test-serial test-mpi2 test-mpi3
 
+# the one-rank suite: the tests that run in their own process on both cores (pytest-xdist,
+# a worker out of tests takes the other's pending ones), then those that launch jobs of
+# their own (marked "launches" by tests/conftest.py), one at a time
+TEST_WORKERS ?= 2
 test-serial: setup
-	$(PYTEST) tests
+	$(PYTEST) -n $(TEST_WORKERS) --dist worksteal -m "not launches" tests
+	$(PYTEST) -m launches tests
 
 test-mpi2: setup
 	$(MPIRUN) -n 2 $(PY) -m pytest -q -p no:cacheprovider -m "not serial" tests

@@ -23,16 +23,20 @@ class MissingDependency(ImportError):
 
 
 def _set_petsc_dir() -> None:
-    if os.environ.get("PETSC_DIR") or os.path.exists("/usr/lib/petsc/lib"):
+    if os.path.exists("/usr/lib/petsc/lib"):
         return
-    found = sorted(glob.glob("/usr/lib/petscdir/petsc*/*-linux-gnu-real"))
-    if found:
-        os.environ["PETSC_DIR"] = found[-1]
-        # Debian's petsc4py.pth reads PETSC_DIR when Python starts, before us:
-        # add the path it would have added.
-        site = os.path.join(found[-1], "lib", "python3", "dist-packages")
-        if site not in sys.path:
-            sys.path.append(site)
+    petsc_dir = os.environ.get("PETSC_DIR")
+    if not petsc_dir:
+        found = sorted(glob.glob("/usr/lib/petscdir/petsc*/*-linux-gnu-real"))
+        if not found:
+            return
+        petsc_dir = os.environ["PETSC_DIR"] = found[-1]
+    # Debian's petsc4py.pth reads PETSC_DIR when Python starts, before us, and a
+    # process can get it only later (pytest-xdist's workers do): add the path it
+    # would have added.
+    site = os.path.join(petsc_dir, "lib", "python3", "dist-packages")
+    if os.path.isdir(site) and site not in sys.path:
+        sys.path.append(site)
 
 
 def _require(module: str, pkg: str):

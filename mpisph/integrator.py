@@ -78,6 +78,12 @@ class Neighbourhood:
                                     anchor=self.decomposition.box.lower, scratch=self.scratch)
         self.n_global = global_count(self.comm, len(x_owned))
 
+    @property
+    def search_positions(self) -> np.ndarray:
+        """Owned + halo positions at the last ``build``: the pairs' own positions, with
+        no message (``positions`` exchanges the halo's again, for positions since moved)."""
+        return self._search_x
+
     def _furthest(self, x_all: np.ndarray, n_owned: int) -> str:
         """Collective: ", particle id N from (...) to (...)" of the owned particle that
         moved furthest since the search, over all ranks ("" without ids)."""

@@ -66,40 +66,59 @@ def poiseuille_velocity(y: np.ndarray, t: float, force: float, nu: float, width:
     return u
 
 
-def duct_velocity(y: np.ndarray, z: np.ndarray, t: float, force: float, nu: float,
-                  width: float, height: float, terms: int = 100) -> np.ndarray:
-    """Start-up Poiseuille flow in a rectangular duct 0 < y < a = ``width``,
-    0 < z < b = ``height``, no-slip on its four walls, driven from rest at t = 0 by a
-    body force F along x (White, Viscous Fluid Flow, 3rd ed., eq. 3-48 for the steady
-    part; the start-up by the same eigenfunctions):
+def duct_steady_velocity(y: np.ndarray, z: np.ndarray, force: float, nu: float,
+                         width: float, height: float, terms: int = 100) -> np.ndarray:
+    """Steady Poiseuille flow in a rectangular duct 0 < y < a = ``width``,
+    0 < z < b = ``height``, no-slip on its four walls, driven by a body force F along x
+    (White, Viscous Fluid Flow, 3rd ed., eq. 3-48):
 
     u = F/(2 nu) y (a - y) - sum_m 4 F a^2 / (nu pi^3 m^3) sin(m pi y / a)
-        cosh(m pi (z - b/2) / a) / cosh(m pi b / (2a))
-      - sum_m sum_n 16 F / (nu pi^4 m n l_mn) sin(m pi y / a) sin(n pi z / b)
-        exp(-nu pi^2 l_mn t),   l_mn = m^2/a^2 + n^2/b^2,
+        cosh(m pi (z - b/2) / a) / cosh(m pi b / (2a)),
 
-    m, n odd; ``terms`` odd indices of each (the steady sum converges as m^-3, the start-up's
-    terms decay as exp(-l_mn t), so a few suffice once nu t / a^2 > 0.01).
-    """
+    m odd; ``terms`` odd indices (the sum converges as m^-3)."""
     y, z = np.asarray(y, dtype=np.float64), np.asarray(z, dtype=np.float64)
     a, b = width, height
     u = 0.5 * force / nu * y * (a - y)
-    k = 2.0 * np.arange(terms) + 1.0
-    for m in k:
+    for m in 2.0 * np.arange(terms) + 1.0:
         # cosh ratio as exponentials: no overflow where m pi b / a is large
         q = m * np.pi / a
         ratio = ((np.exp(q * (z - b)) + np.exp(-q * z)) / (1.0 + np.exp(-q * b)))
         u -= 4.0 * force * a * a / (nu * np.pi ** 3 * m ** 3) * np.sin(q * y) * ratio
+    return u
+
+
+def duct_start_up_deficit(y: np.ndarray, z: np.ndarray, t: float, force: float, nu: float,
+                          width: float, height: float, terms: int = 100) -> np.ndarray:
+    """What the duct flow started from rest at t = 0 still lacks of the steady flow
+    (``duct_steady_velocity``) at time t, by the same eigenfunctions:
+
+    sum_m sum_n 16 F / (nu pi^4 m n l_mn) sin(m pi y / a) sin(n pi z / b) exp(-nu pi^2 l_mn t),
+    l_mn = m^2/a^2 + n^2/b^2,
+
+    m, n odd; ``terms`` odd indices of each (the terms decay as exp(-l_mn t), so a few
+    suffice once nu t / a^2 > 0.01; none are left at t = inf)."""
+    y, z = np.asarray(y, dtype=np.float64), np.asarray(z, dtype=np.float64)
+    a, b = width, height
+    k = 2.0 * np.arange(terms) + 1.0
     rate = nu * np.pi ** 2 * ((k[:, None] / a) ** 2 + (k[None, :] / b) ** 2)
     weight = 16.0 * force / (nu * np.pi ** 4 * k[:, None] * k[None, :]
                              * (rate / (nu * np.pi ** 2))) * np.exp(-rate * t)
     keep_m = np.flatnonzero(np.abs(weight).max(axis=1) > 1e-14 * force / nu * a * a)
     keep_n = np.flatnonzero(np.abs(weight).max(axis=0) > 1e-14 * force / nu * a * a)
-    if len(keep_m) and len(keep_n):
-        sin_y = np.sin(np.pi / a * y[:, None] * k[keep_m][None, :])
-        sin_z = np.sin(np.pi / b * z[:, None] * k[keep_n][None, :])
-        u -= np.einsum("pm,mn,pn->p", sin_y, weight[np.ix_(keep_m, keep_n)], sin_z)
-    return u
+    if not (len(keep_m) and len(keep_n)):
+        return np.zeros(np.broadcast(y, z).shape)
+    sin_y = np.sin(np.pi / a * y[:, None] * k[keep_m][None, :])
+    sin_z = np.sin(np.pi / b * z[:, None] * k[keep_n][None, :])
+    return np.einsum("pm,mn,pn->p", sin_y, weight[np.ix_(keep_m, keep_n)], sin_z)
+
+
+def duct_velocity(y: np.ndarray, z: np.ndarray, t: float, force: float, nu: float,
+                  width: float, height: float, terms: int = 100) -> np.ndarray:
+    """Start-up Poiseuille flow in a rectangular duct at time t: the steady flow
+    (``duct_steady_velocity``, White eq. 3-48) less the start-up deficit
+    (``duct_start_up_deficit``)."""
+    return (duct_steady_velocity(y, z, force, nu, width, height, terms)
+            - duct_start_up_deficit(y, z, t, force, nu, width, height, terms))
 
 
 def poiseuille_errors(comm, x: np.ndarray, v: np.ndarray, t: float, force: float, nu: float,
@@ -111,10 +130,10 @@ def poiseuille_errors(comm, x: np.ndarray, v: np.ndarray, t: float, force: float
     y = x[:, 1] - lower[1]
     if duct:
         z = x[:, 2] - lower[2]
-        exact = duct_velocity(y, z, t, force, nu, length[1], length[2])
-        steady = duct_velocity(y, z, np.inf, force, nu, length[1], length[2])
-        centre = duct_velocity(np.array([0.5 * length[1]]), np.array([0.5 * length[2]]), np.inf,
-                               force, nu, length[1], length[2])
+        steady = duct_steady_velocity(y, z, force, nu, length[1], length[2])
+        exact = steady - duct_start_up_deficit(y, z, t, force, nu, length[1], length[2])
+        centre = duct_steady_velocity(np.array([0.5 * length[1]]), np.array([0.5 * length[2]]),
+                                      force, nu, length[1], length[2])
         peak = float(centre[0])
     else:
         exact = poiseuille_velocity(y, t, force, nu, length[1])

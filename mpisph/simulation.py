@@ -933,10 +933,11 @@ class Simulation:
         if not every or (self.step + 1) % every:
             return
         p, nb = self.particles, self.neighbourhood
-        x_all = nb.positions(p["x"])
+        phi_all = nb.with_halo(p["phi"])
         with self.timers.phase("shifting"):
+            # called right after the search: its positions are x^n's, with no message
             p["phi"] = redistance.far_field_redistanced(
-                self.comm, nb.pairs, x_all, nb.with_halo(p["phi"]), len(p), self.h,
+                self.comm, nb.pairs, nb.search_positions, phi_all, len(p), self.h,
                 self.decomposition.box, settings.redistance_keep)
 
     def _interface_diagnostics(self, phase_changes: int) -> dict:

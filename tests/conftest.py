@@ -1,8 +1,11 @@
 """Shared fixtures: one suite for every rank count (pytest and mpirun -n N pytest)."""
 from __future__ import annotations
 
+import ast
 import gc
+import inspect
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -41,12 +44,48 @@ def pytest_unconfigure(config):
         shutil.rmtree(path, ignore_errors=True)
 
 
+_LAUNCH_WORDS = re.compile(r"\bsubprocess\b|\bPopen\b|\bmpirun\b")
+
+
+def _launching_functions(module) -> set[str]:
+    """Names of the module's functions that start processes: those whose source names
+    subprocess, Popen or mpirun, and those that call one of them."""
+    source = inspect.getsource(module)
+    tree = ast.parse(source)
+    bodies = {node.name: ast.get_source_segment(source, node) for node in tree.body
+              if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))}
+    launching = {name for name, body in bodies.items() if _LAUNCH_WORDS.search(body)}
+    grown = True
+    while grown:
+        callers = {name for name, body in bodies.items() if name not in launching
+                   and any(re.search(rf"\b{callee}\b", body) for callee in launching)}
+        launching |= callers
+        grown = bool(callers)
+    return launching
+
+
+@pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
+    """Under mpirun, skip the tests marked serial.  On one rank, mark ``launches`` the
+    tests that start processes of their own (mpirun jobs, the command line): make
+    test-serial runs them one at a time after the others have run on every core, since
+    a 3-rank job sharing 2 cores with another test ran 10-20 times slower (every rank
+    waits at each collective for one that is descheduled)."""
     if COMM.size > 1:
         skip = pytest.mark.skip(reason="needs exactly one rank")
         for item in items:
             if "serial" in item.keywords:
                 item.add_marker(skip)
+        return
+    by_module = {}
+    for item in items:
+        module = getattr(item, "module", None)
+        if module is None:
+            continue
+        if module not in by_module:
+            by_module[module] = _launching_functions(module)
+        if getattr(item, "originalname", None) in by_module[module]:
+            item.add_marker(pytest.mark.launches)
 
 
 @pytest.hookimpl(hookwrapper=True)
