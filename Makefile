@@ -12,7 +12,7 @@ APT_PACKAGES := openmpi-bin python3-petsc4py python3-mpi4py python3-h5py-mpi pyt
 MPIRUN := OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1 OMPI_MCA_rmaps_base_oversubscribe=1 mpirun
 PYTEST := $(PY) -m pytest -q -p no:cacheprovider
 
-.PHONY: setup run figures test test-serial test-mpi2 test-mpi3 bench clean
+.PHONY: setup run figures test test-serial test-mpi2 test-mpi3 validate bench clean
 setup: $(VENV)/.installed
 
 $(VENV)/.apt-done: Makefile
@@ -37,13 +37,17 @@ figures: setup
 
 test: setup test-serial test-mpi2 test-mpi3
 
-# the one-rank suite: the tests that run in their own process on both cores (pytest-xdist,
-# a worker out of tests takes the other's pending ones), then those that launch jobs of
+# the one-rank suite: the tests that start no MPI job on both cores (pytest-xdist, a
+# worker out of tests takes the other's pending ones), then those that start MPI jobs of
 # their own (marked "launches" by tests/conftest.py), one at a time
 TEST_WORKERS ?= 2
 test-serial: setup
-	$(PYTEST) -n $(TEST_WORKERS) --dist worksteal -m "not launches" tests
-	$(PYTEST) -m launches tests
+	$(PYTEST) -n $(TEST_WORKERS) --dist worksteal -m "not launches and not validation" tests
+	$(PYTEST) -m "launches and not validation" tests
+
+# the long validation runs at finer resolutions that make test leaves out (marked validation)
+validate: setup
+	$(PYTEST) -n $(TEST_WORKERS) --dist worksteal -m validation tests
 
 test-mpi2: setup
 	$(MPIRUN) -n 2 $(PY) -m pytest -q -p no:cacheprovider -m "not serial" tests

@@ -75,6 +75,8 @@ def _alltoallv_rows(comm, arrays: list[np.ndarray], send_counts: np.ndarray,
     dtypes and trailing shapes in the same order.  Received rows are in
     source-rank order.
     """
+    if comm.size == 1:   # every row to this rank: a copy, without packing or MPI
+        return [np.array(a, copy=True) for a in arrays]
     MPI = mpi()
     n_send = int(np.sum(send_counts))
     n_recv = int(np.sum(recv_counts))

@@ -44,12 +44,13 @@ def pytest_unconfigure(config):
         shutil.rmtree(path, ignore_errors=True)
 
 
-_LAUNCH_WORDS = re.compile(r"\bsubprocess\b|\bPopen\b|\bmpirun\b")
+_LAUNCH_WORDS = re.compile(r"\bmpirun\b|\bmpisph_command\b|\bsbatch\b|\bsrun\b")
 
 
 def _launching_functions(module) -> set[str]:
-    """Names of the module's functions that start processes: those whose source names
-    subprocess, Popen or mpirun, and those that call one of them."""
+    """Names of the module's functions that start MPI jobs of their own: those whose
+    source names mpirun (or the helpers and job scripts that call it), and those that
+    call one of them."""
     source = inspect.getsource(module)
     tree = ast.parse(source)
     bodies = {node.name: ast.get_source_segment(source, node) for node in tree.body
@@ -67,10 +68,11 @@ def _launching_functions(module) -> set[str]:
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
     """Under mpirun, skip the tests marked serial.  On one rank, mark ``launches`` the
-    tests that start processes of their own (mpirun jobs, the command line): make
-    test-serial runs them one at a time after the others have run on every core, since
-    a 3-rank job sharing 2 cores with another test ran 10-20 times slower (every rank
-    waits at each collective for one that is descheduled)."""
+    tests that start MPI jobs of their own: make test-serial runs them one at a time
+    after the others have run on every core, since a 3-rank job sharing 2 cores with
+    another test ran 10-20 times slower (every rank waits at each collective for one
+    that is descheduled).  A test that starts a single process (python -m mpisph on one
+    rank, the plot command) runs with the others."""
     if COMM.size > 1:
         skip = pytest.mark.skip(reason="needs exactly one rank")
         for item in items:

@@ -447,6 +447,7 @@ def test_rising_bubble_is_rank_invariant(tmp_path, case_file):
 
 
 @pytest.mark.serial
+@pytest.mark.validation   # make validate, not make test: minutes on one core
 def test_oscillating_drop_swings_at_lambs_period(comm, tmp_path):
     """runs/oscillating_drop.toml at dx = 1/40 (R = 10 spacings) to t = 0.16: the n = 2
     mode's second moment sum V (x^2 - y^2) first crosses zero within 15% of Lamb's quarter
@@ -493,6 +494,7 @@ def test_redistancing_keeps_a_coarse_bubble_rising(comm, mpi_tmp_path):
 
 
 @pytest.mark.serial
+@pytest.mark.validation   # make validate, not make test: minutes on one core
 def test_rising_bubble_against_hysing_at_dx_1_40(comm, tmp_path):
     """runs/rising_bubble.toml at dx = 1/40 (the bubble's radius 10 spacings) to t = 3
     (2,112 steps, about 70 s) against Hysing et al.'s test case 1 (TP2D, h = 1/640), with
