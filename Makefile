@@ -12,7 +12,7 @@ APT_PACKAGES := openmpi-bin python3-petsc4py python3-mpi4py python3-h5py-mpi pyt
 MPIRUN := OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1 OMPI_MCA_rmaps_base_oversubscribe=1 mpirun
 PYTEST := $(PY) -m pytest -q -p no:cacheprovider
 
-.PHONY: setup run figures test test-serial test-mpi2 test-mpi3 validate bench clean
+.PHONY: setup kernels run figures test test-serial test-mpi2 test-mpi3 validate bench clean
 setup: $(VENV)/.installed
 
 $(VENV)/.apt-done: Makefile
@@ -27,7 +27,14 @@ $(VENV)/.installed: $(VENV)/.apt-done pyproject.toml
 	$(PY) -m pip install -q --disable-pip-version-check -e '.[test]'
 	@touch $@
 
-run: setup
+# numba compiles the pair kernels once per checkout (about 2 min on one core of the AMD
+# kind, 2026-12-22) and caches them in mpisph/__pycache__; compiled here, before the
+# tests, so that no test's process and no pair of them compiles them at the same time
+# (1 s once cached)
+kernels: setup
+	$(PY) -c "from mpisph.integrator import warm_up_kernels; warm_up_kernels(2, True); warm_up_kernels(3, True)"
+
+run: kernels
 	$(MPIRUN) -n $(NP) $(PY) -m mpisph $(CASE) -o $(OUT) --overwrite
 	$(PY) -m mpisph.plot $(OUT)
 
@@ -35,24 +42,24 @@ run: setup
 figures: setup
 	$(PY) runs/reversed_vortex_figures.py --ranks $(NP)
 
-test: setup test-serial test-mpi2 test-mpi3
+test: kernels test-serial test-mpi2 test-mpi3
 
 # the one-rank suite: the tests that start no MPI job on both cores (pytest-xdist, a
 # worker out of tests takes the other's pending ones), then those that start MPI jobs of
 # their own (marked "launches" by tests/conftest.py), one at a time
 TEST_WORKERS ?= 2
-test-serial: setup
+test-serial: kernels
 	$(PYTEST) -n $(TEST_WORKERS) --dist worksteal -m "not launches and not validation" tests
 	$(PYTEST) -m "launches and not validation" tests
 
 # the long validation runs at finer resolutions that make test leaves out (marked validation)
-validate: setup
+validate: kernels
 	$(PYTEST) -n $(TEST_WORKERS) --dist worksteal -m validation tests
 
-test-mpi2: setup
+test-mpi2: kernels
 	$(MPIRUN) -n 2 $(PY) -m pytest -q -p no:cacheprovider -m "not serial" tests
 
-test-mpi3: setup
+test-mpi3: kernels
 	$(MPIRUN) -n 3 $(PY) -m pytest -q -p no:cacheprovider -m "mpi3" tests
 
 bench: setup
