@@ -22,15 +22,21 @@ class MissingDependency(ImportError):
     """A Debian package mpisph needs is not installed."""
 
 
+def debian_petsc_dir() -> str | None:
+    """The newest of Debian's real-valued PETSc installations, or None."""
+    found = sorted(glob.glob("/usr/lib/petscdir/petsc*/*-linux-gnu-real"))
+    return found[-1] if found else None
+
+
 def _set_petsc_dir() -> None:
     if os.path.exists("/usr/lib/petsc/lib"):
         return
     petsc_dir = os.environ.get("PETSC_DIR")
     if not petsc_dir:
-        found = sorted(glob.glob("/usr/lib/petscdir/petsc*/*-linux-gnu-real"))
-        if not found:
+        petsc_dir = debian_petsc_dir()
+        if petsc_dir is None:
             return
-        petsc_dir = os.environ["PETSC_DIR"] = found[-1]
+        os.environ["PETSC_DIR"] = petsc_dir
     # Debian's petsc4py.pth reads PETSC_DIR when Python starts, before us, and a
     # process can get it only later (pytest-xdist's workers do): add the path it
     # would have added.
