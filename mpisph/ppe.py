@@ -299,7 +299,30 @@ BOOMERAMG_DEFAULTS: dict[int, dict[str, object]] = {
         "pc_hypre_boomeramg_P_max": 4,
         "pc_hypre_boomeramg_agg_nl": 1},
 }
-"""BoomerAMG options by dimension, used where neither the case nor the command line sets them."""
+"""BoomerAMG options by dimension, used where neither the case nor the command line sets
+them (``boomeramg_defaults``)."""
+
+BOOMERAMG_ONE_RANK: dict[int, dict[str, object]] = {
+    # Falgout coarsening is Ruge-Stueben's on each rank followed by a CLJP pass meant
+    # for the points at rank boundaries, which one rank does not have: on one rank RS
+    # alone gives the same hierarchy (bitwise the same answers on Taylor-Green and
+    # Rayleigh-Taylor over 30-40 steps; the rising bubble a round-off apart from its
+    # 11th step) for 10-15% less set-up (2D Taylor-Green, 1e5: 82.9 -> 71.1 ms, 1e6:
+    # 1.16 -> 1.06 s; the same CG iterations).  On several ranks RS, which does not
+    # treat the rank boundaries, takes 9.4 CG iterations against Falgout's 5.6
+    # (2.5e5, 2 ranks): Falgout stays there (README, performance, AMD kind).
+    2: {"pc_hypre_boomeramg_coarsen_type": "Ruge-Stueben"},
+}
+"""BoomerAMG options by dimension on one rank, over ``BOOMERAMG_DEFAULTS``."""
+
+
+def boomeramg_defaults(dim: int, ranks: int) -> dict[str, object]:
+    """The BoomerAMG options mpisph sets unless the case or the command line does: by
+    dimension (``BOOMERAMG_DEFAULTS``), and on one rank ``BOOMERAMG_ONE_RANK``'s too."""
+    options = dict(BOOMERAMG_DEFAULTS[dim])
+    if ranks == 1:
+        options.update(BOOMERAMG_ONE_RANK.get(dim, {}))
+    return options
 
 
 OPTION_ERRORS = {56: "not supported", 86: "unknown type",

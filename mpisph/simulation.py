@@ -32,7 +32,7 @@ from .errors import CaseError, MpisphError, OutputError, SolverError
 from .integrator import Neighbourhood, prescribed_step, projection_step, warm_up_kernels
 from .parallel import first_failure, global_count, global_max_norm, global_min, global_sum
 from .particles import ParticleSet
-from .ppe import BOOMERAMG_DEFAULTS, PressureSolver
+from .ppe import PressureSolver, boomeramg_defaults
 from .viscous import ImplicitViscosity
 from .resources import check_memory
 from .shifting import FICKIAN, XU, ShiftRule
@@ -259,7 +259,7 @@ class Simulation:
             # level makes the preconditioner indefinite at tight tolerances
             # (CG stops with DIVERGED_INDEFINITE_PC); relaxation there does not.
             solver_options.setdefault("pc_hypre_boomeramg_relax_type_coarse", "symmetric-SOR/Jacobi")
-            for name, value in BOOMERAMG_DEFAULTS[self.dim].items():
+            for name, value in boomeramg_defaults(self.dim, comm.size).items():
                 solver_options.setdefault(name, value)
         self.solver = PressureSolver(comm, PETSc, solver_options, null_space=self._null_space(),
                                      timers=self.timers)

@@ -19,13 +19,13 @@ SOLVER = {"ksp_type": "cg", "pc_type": "hypre", "ksp_rtol": 1e-10,
           "pc_hypre_boomeramg_relax_type_coarse": "symmetric-SOR/Jacobi"}
 
 
-def solve_periodic(comm, n, rhs_of, rho_value=1.0):
+def solve_periodic(comm, n, rhs_of, rho_value=1.0, options=None):
     c = periodic_cloud(comm, 2, n)
     rho = np.full(len(c.x), rho_value)
     coefficients = ops.pressure_laplacian_coefficients(c.geometry, c.volume, rho)
     first_row = int(c.rows[0]) if c.n_owned else 0
     indptr, indices, values = assemble_csr(c.geometry, coefficients, c.rows, first_row)
-    with PressureSolver(comm, PETSc, SOLVER, null_space=True) as solver:
+    with PressureSolver(comm, PETSc, {**SOLVER, **(options or {})}, null_space=True) as solver:
         solver.set_matrix((indptr, indices, values), c.n_global)
         mallocs = solver.mallocs
         # A = -L: solve A p = -f for L p = f
@@ -99,6 +99,26 @@ def test_boomeramg_iterations_bounded_under_refinement(comm):
         return -2 * TWO_PI ** 2 * manufactured(c.x[:c.n_owned])
     counts = [solve_periodic(comm, n, rhs)[2] for n in (32, 64, 128)]
     assert counts[-1] < 1.5 * counts[0], counts
+
+
+@pytest.mark.mpi3
+def test_one_rank_coarsens_by_ruge_stueben_and_several_ranks_by_falgout(comm):
+    """2D on one rank, BoomerAMG's coarsening is Ruge-Stueben's: Falgout's own first pass,
+    without its CLJP pass for rank boundaries, the same CG iterations and solution to the
+    tolerance on a disordered cloud; on several ranks PETSc's Falgout stays (RS there
+    does not treat the rank boundaries).  3D keeps HMIS on any rank count."""
+    coarsening = "pc_hypre_boomeramg_coarsen_type"
+    chosen = ppe.boomeramg_defaults(2, comm.size).get(coarsening)
+    assert chosen == ("Ruge-Stueben" if comm.size == 1 else None)
+    assert ppe.boomeramg_defaults(3, comm.size)[coarsening] == "HMIS"
+
+    def rhs(c, rho):
+        return -2 * TWO_PI ** 2 * manufactured(c.x[:c.n_owned])
+    c, p_rs, its_rs, _ = solve_periodic(comm, 64, rhs, options={coarsening: "Ruge-Stueben"})
+    _, p_falgout, its_falgout, _ = solve_periodic(comm, 64, rhs, options={coarsening: "Falgout"})
+    if comm.size == 1:
+        assert its_rs == its_falgout
+    assert relative_l2(comm, centred(comm, p_rs) - centred(comm, p_falgout), p_falgout) < 1e-8
 
 
 @pytest.mark.mpi3
