@@ -211,7 +211,7 @@ def rising_bubble_3d(ranks: int, out: str, fine: bool = False) -> None:
     print("| Adelsberger et al. 2014, DROPS | | | 0.3570 (0.888) | 0.3455 | 0.3476 (2.863) | 1.4710 | |")
     print("| Adelsberger et al. 2014, NaSt3D | | | 0.3587 (0.885) | 0.3476 | 0.3504 (2.765) | 1.4681 | |", flush=True)
     runs = [("dx = 1/20", 0.05), ("dx = 1/25", 0.04)]
-    if fine:   # 54,000 particles, about 1,200 steps: 20-25 min on 2 ranks
+    if fine:   # 54,000 particles, 1,188 steps: 20-25 min on 2 ranks (23 min on the AMD kind)
         runs.append(("dx = 1/30", 1.0 / 30.0))
     for label, spacing in runs:
         result = run("rising_bubble_3d.toml", label, [f"particles.spacing={spacing}"], ranks, out,
