@@ -305,12 +305,13 @@ them (``boomeramg_defaults``)."""
 BOOMERAMG_ONE_RANK: dict[int, dict[str, object]] = {
     # Falgout coarsening is Ruge-Stueben's on each rank followed by a CLJP pass meant
     # for the points at rank boundaries, which one rank does not have: on one rank RS
-    # alone gives the same hierarchy (bitwise the same answers on Taylor-Green and
-    # Rayleigh-Taylor over 30-40 steps; the rising bubble a round-off apart from its
-    # 11th step) for 10-15% less set-up (2D Taylor-Green, 1e5: 82.9 -> 71.1 ms, 1e6:
-    # 1.16 -> 1.06 s; the same CG iterations).  On several ranks RS, which does not
-    # treat the rank boundaries, takes 9.4 CG iterations against Falgout's 5.6
-    # (2.5e5, 2 ranks): Falgout stays there (README, performance, AMD kind).
+    # alone builds the same hierarchy on the benchmark's lattice (bitwise the same
+    # answers on Taylor-Green and Rayleigh-Taylor over 30-40 steps; the rising bubble a
+    # round-off apart from its 11th step) for 15-17% less set-up (2D Taylor-Green, AMD
+    # kind, 1e5: 95.3 -> 80.3 ms, 1e6: 1.46 -> 1.29 s; the same CG iterations).  On
+    # several ranks RS, which does not treat the rank boundaries, takes 9.4 CG
+    # iterations against Falgout's 5.6 (2.5e5, 2 ranks): Falgout stays there (README,
+    # performance).
     2: {"pc_hypre_boomeramg_coarsen_type": "Ruge-Stueben"},
 }
 """BoomerAMG options by dimension on one rank, over ``BOOMERAMG_DEFAULTS``."""
