@@ -12,20 +12,18 @@ seconds a step and the phases in CPU milliseconds a step.  ``OMP_NUM_THREADS=1``
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shlex
 import subprocess
 import sys
 import tempfile
 
+from mpisph.bench import PHASE_COLUMNS, read_results
+from mpisph.parallel import mpirun_environment
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, REPO)
-
-from mpisph.parallel import mpirun_environment  # noqa: E402
-
-PHASES = (("amg_setup", "amg"), ("ksp_solve", "ksp"), ("matrix_assembly", "asm"),
-          ("shifting", "shift"), ("operators", "ops"), ("neighbour_search", "nbr"))
+PHASES = ("amg_setup", "ksp_solve", "matrix_assembly", "shifting", "operators",
+          "neighbour_search")
 
 
 def bench_once(size: str, steps: int, dim: int, ranks: int, options: str) -> dict:
@@ -41,15 +39,12 @@ def bench_once(size: str, steps: int, dim: int, ranks: int, options: str) -> dic
         if done.returncode != 0:
             raise SystemExit(f"bench_ab: {options or 'defaults'}: "
                              f"{(done.stderr.strip().splitlines() or ['failed'])[-1]}")
-        record = json.load(open(out))
-    while isinstance(record, dict) and "results" in record:
-        record = record["results"]
-    return record[0] if isinstance(record, list) else record
+        return read_results(out)[0]
 
 
 def line(label: str, r: dict) -> str:
     phases = r["phase_cpu_seconds_per_step"]
-    cells = " ".join(f"{short} {phases.get(name, 0.0) * 1e3:7.1f}" for name, short in PHASES)
+    cells = " ".join(f"{PHASE_COLUMNS[name]} {phases[name] * 1e3:7.1f}" for name in PHASES)
     return (f"{label:60s} s/step {r['seconds_per_step']:.4f}  {cells}  "
             f"its {r['ksp_iterations_per_step']:.2f}")
 
