@@ -204,22 +204,13 @@ def _row_xu_weights(r2, r, rbar2, m, out):
 
 
 @njit(cache=True, inline="always")
-def _measured_row(x, i, j, begin, end, three, inv_h, a, cutoff, below, above,
-                  d0, d1, d2, r2, r, f, inside, out_j, out_factor, count):
-    """Row i's search pairs begin..end measured (``_stage_row``, ``_row_factors``) and
-    those inside the support kept, as ``pair_geometry`` keeps them: j and F into
-    ``out_j``/``out_factor`` from ``count`` on, the row buffers (x_ij, r^2, r)
-    compacted alike from 0 (written always, kept by the count); returns the new count."""
-    _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
-    return _kept_row(j, begin, end, inv_h, a, cutoff, below, above,
-                     d0, d1, d2, r2, r, f, inside, out_j, out_factor, count)
-
-
-@njit(cache=True, inline="always")
 def _kept_row(j, begin, end, inv_h, a, cutoff, below, above,
               d0, d1, d2, r2, r, f, inside, out_j, out_factor, count):
-    """``_measured_row`` after the staging: the staged row's factors and its pairs
-    inside the support kept (for a pass that reads the staged r^2 first)."""
+    """A staged row's (``_stage_row``) factors and its pairs inside the support kept:
+    j and F into ``out_j``/``out_factor`` from ``count`` on, the row buffers (x_ij,
+    r^2, r) compacted alike from 0 (written always, kept by the count); returns the
+    new count.  (``ppe_rows`` stages its kept pairs again instead: faster than
+    compacting five buffers.)"""
     _row_factors(r2, end - begin, inv_h, a, cutoff, below, above, r, f, inside)
     first = count
     for k in range(end - begin):
@@ -728,6 +719,25 @@ copy: the 3D x* pass 445 -> 379 ms against argsort (limit 48, seventh round of #
 
 
 @njit(cache=True, inline="always")
+def _placed_entry(column, value, start, count, indices, values):
+    """``column`` put into the sorted entries start..count of ``indices``/``values``:
+    its value added to an entry of the same column, else inserted where it sorts;
+    returns the new count."""
+    pos = count
+    while pos > start and indices[pos - 1] > column:
+        pos -= 1
+    if pos > start and indices[pos - 1] == column:
+        values[pos - 1] += value
+        return count
+    for s in range(count, pos, -1):
+        indices[s] = indices[s - 1]
+        values[s] = values[s - 1]
+    indices[pos] = column
+    values[pos] = value
+    return count + 1
+
+
+@njit(cache=True, inline="always")
 def _assembled_row(begin, end, j, coefficients, row_of, diagonal_column, row_cols, row_vals,
                    indices, values, count):
     """The row of A = -L of pairs begin..end into ``indices``/``values`` from ``count``
@@ -737,27 +747,25 @@ def _assembled_row(begin, end, j, coefficients, row_of, diagonal_column, row_col
     start = count
     diagonal = 0.0
     if end - begin + 1 <= INSERTION_SORT_LIMIT:
-        # the diagonal first (0, its sum added below), each pair's -c_ij inserted
-        # straight into the output (a quarter faster than sorting a copy)
-        indices[count] = diagonal_column
-        values[count] = 0.0
-        count += 1
+        # each pair's -c_ij inserted straight into the output (a quarter faster than
+        # sorting a copy); a column above the last one is appended without a search,
+        # the last column kept in a register (the search's loads wait on the stores
+        # before them: 2D, 10^5, AMD kind, 26 -> 15 ms), and the diagonal placed last
+        # (placed first, it sent every column below it into the search).  The same
+        # entries in the same order, each sum taken in the same order, as before.
+        last = np.int64(-1)
         for p in range(begin, end):
             c = row_of[_at(j, p)]
             value = -coefficients[p]
             diagonal += coefficients[p]
-            pos = count
-            while pos > start and indices[pos - 1] > c:
-                pos -= 1
-            if pos > start and indices[pos - 1] == c:
-                values[pos - 1] += value
-                continue
-            for s in range(count, pos, -1):
-                indices[s] = indices[s - 1]
-                values[s] = values[s - 1]
-            indices[pos] = c
-            values[pos] = value
-            count += 1
+            if c > last:
+                indices[count] = c
+                values[count] = value
+                count += 1
+                last = c
+            else:
+                count = _placed_entry(c, value, start, count, indices, values)
+        count = _placed_entry(diagonal_column, diagonal, start, count, indices, values)
     else:
         m = end - begin + 1
         row_cols[0] = diagonal_column
@@ -775,10 +783,10 @@ def _assembled_row(begin, end, j, coefficients, row_of, diagonal_column, row_col
                 indices[count] = c
                 values[count] = row_vals[order[e]]
                 count += 1
-    for s in range(start, count):
-        if indices[s] == diagonal_column:
-            values[s] += diagonal
-            break
+        for s in range(start, count):
+            if indices[s] == diagonal_column:
+                values[s] += diagonal
+                break
     return count, diagonal
 
 
@@ -874,56 +882,6 @@ ALL_COLUMNS = np.int64(1) << 62
 first block (``ppe_rows`` without a split)."""
 
 
-@njit(cache=True, inline="always")
-def _assembled_row_pair(begin, end, j, coefficients, near, row_of, diagonal_column,
-                        cols, vals, near_vals, near_flags):
-    """A's row (``_assembled_row``) and, in the same insertion sort, the row of the
-    preconditioner's matrix (the pairs where ``near[p - begin]``) into row buffers:
-    ``near_vals`` its values, ``near_flags`` its entries (the diagonal always).
-    Each sum is taken in the order of the pairs, as in two separate assemblies.
-    Returns the entries, sum_j c_ij and the sum over the near pairs."""
-    cols[0] = diagonal_column
-    vals[0] = 0.0
-    near_vals[0] = 0.0
-    near_flags[0] = 1
-    count = 1
-    diagonal = 0.0
-    near_diagonal = 0.0
-    for p in range(begin, end):
-        c = row_of[_at(j, p)]
-        value = -coefficients[p]
-        is_near = near[p - begin]
-        near_value = value if is_near else 0.0
-        diagonal += coefficients[p]
-        if is_near:
-            near_diagonal += coefficients[p]
-        pos = count
-        while pos > 0 and cols[pos - 1] > c:
-            pos -= 1
-        if pos > 0 and cols[pos - 1] == c:
-            vals[pos - 1] += value
-            if is_near:
-                near_vals[pos - 1] += near_value
-                near_flags[pos - 1] = 1
-            continue
-        for s in range(count, pos, -1):
-            cols[s] = cols[s - 1]
-            vals[s] = vals[s - 1]
-            near_vals[s] = near_vals[s - 1]
-            near_flags[s] = near_flags[s - 1]
-        cols[pos] = c
-        vals[pos] = value
-        near_vals[pos] = near_value
-        near_flags[pos] = is_near
-        count += 1
-    for s in range(count):
-        if cols[s] == diagonal_column:
-            vals[s] += diagonal
-            near_vals[s] += near_diagonal
-            break
-    return count, diagonal, near_diagonal
-
-
 @njit(cache=True)
 def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row,
              n_columns_owned, pc_cutoff, v, g_start, g_j, g_factor, coefficients,
@@ -934,7 +892,7 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
     of the preconditioner's matrix (``pairs_within`` ``pc_cutoff`` and
     ``assemble_csr``, a row without such pair keeping its sum of all c_ij on the
     diagonal: ``ppe.preconditioner_csr``).  Each row is measured, its coefficients
-    computed and its two matrix rows assembled (in one insertion sort) while its
+    computed and its two matrix rows assembled while its
     pairs are in cache; the results are those of the separate passes, bit for bit.
 
     ``n_columns_owned`` < 0: whole rows, A into ``a_*`` and the preconditioner into
@@ -970,8 +928,6 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
     row_vals = np.empty(longest)
     sorted_cols = np.empty(longest, dtype=np.int32)
     sorted_vals = np.empty(longest)
-    sorted_near = np.empty(longest)
-    sorted_flags = np.empty(longest, dtype=np.int8)
     near_j = np.empty(longest, dtype=np.int32)
     near_c = np.empty(longest)
     g_start[0] = 0
@@ -983,10 +939,17 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
         begin, end = row_start[i], row_start[i + 1]
         # the row's pairs inside the support, then their coefficients
         first = count
-        count = _measured_row(x, i, j, begin, end, three, inv_h, a, cutoff, below, above,
-                              d0, d1, d2, r2, r, f, inside, g_j, g_factor, count)
+        # (as pair_geometry; the kept pairs staged again from x, in cache, rather than
+        # their staged values compacted: 2D, 10^5, AMD kind, the pass ~15 ms faster)
+        _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
+        _row_factors(r2, end - begin, inv_h, a, cutoff, below, above, r, f, inside)
+        for k in range(end - begin):
+            g_j[count] = j[begin + k]
+            g_factor[count] = f[k]
+            count += inside[k]
         g_start[i + 1] = count
         m = count - first
+        _stage_row(x, i, g_j, first, count, three, d0, d1, d2, r2)
         n_near_pairs = 0
         for k in range(m):
             q = _at(g_j, first + k)
@@ -1007,20 +970,13 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
         if keep_coefficients:
             coefficients[first:count] = c_row[:m]
         row_j = g_j[first:count]
-        short = m + 1 <= INSERTION_SORT_LIMIT
-        # whole rows, insertion-sorted: A's row sorted straight into its place in a_*
-        # (what dealing a sorted copy of it out gives, without the copy)
-        direct = whole and short
-        cols = a_col[na:] if direct else sorted_cols
-        vals = a_val[na:] if direct else sorted_vals
-        if short:
-            n_row, diagonal, _ = _assembled_row_pair(0, m, row_j, c_row, near, row_of,
-                                                     first_row + i, cols, vals,
-                                                     sorted_near, sorted_flags)
-        else:
-            n_row, diagonal = _assembled_row(0, m, row_j, c_row, row_of, first_row + i,
-                                             row_cols, row_vals, cols, vals, 0)
-        if direct:
+        # whole rows: A's row sorted straight into its place in a_* (what dealing a
+        # sorted copy of it out gives, without the copy)
+        cols = a_col[na:] if whole else sorted_cols
+        vals = a_val[na:] if whole else sorted_vals
+        n_row, diagonal = _assembled_row(0, m, row_j, c_row, row_of, first_row + i,
+                                         row_cols, row_vals, cols, vals, 0)
+        if whole:
             na += n_row
         else:
             na, nb = _dealt_row(cols, vals, 0, n_row, low, high,
@@ -1029,21 +985,15 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
         b_ptr[i + 1] = nb
         if not with_pc:
             continue
-        if short:
-            # the near entries of the sorted row (in place unless it went to a_*)
-            n_near = 0
-            for e in range(n_row):
-                sorted_cols[n_near] = cols[e]
-                sorted_vals[n_near] = sorted_near[e]
-                n_near += sorted_flags[e]
-        else:
-            m_near = 0
-            for k in range(m):
-                near_j[m_near] = row_j[k]
-                near_c[m_near] = c_row[k]
-                m_near += near[k]
-            n_near = _assembled_row(0, m_near, near_j, near_c, row_of, first_row + i,
-                                    row_cols, row_vals, sorted_cols, sorted_vals, 0)[0]
+        # the preconditioner's row assembled apart from its near pairs (a third of
+        # the row): the same entries and sums as sorting both rows at once, faster
+        m_near = 0
+        for k in range(m):
+            near_j[m_near] = row_j[k]
+            near_c[m_near] = c_row[k]
+            m_near += near[k]
+        n_near = _assembled_row(0, m_near, near_j, near_c, row_of, first_row + i,
+                                row_cols, row_vals, sorted_cols, sorted_vals, 0)[0]
         if n_near_pairs == 0:
             # its one entry, the diagonal, gets all the row's c_ij (nonsingular, symmetric)
             sorted_vals[0] = diagonal
