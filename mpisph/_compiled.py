@@ -992,13 +992,18 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
             near_j[m_near] = row_j[k]
             near_c[m_near] = c_row[k]
             m_near += near[k]
+        cols = p_col[npc:] if whole else sorted_cols
+        vals = p_val[npc:] if whole else sorted_vals
         n_near = _assembled_row(0, m_near, near_j, near_c, row_of, first_row + i,
-                                row_cols, row_vals, sorted_cols, sorted_vals, 0)[0]
+                                row_cols, row_vals, cols, vals, 0)[0]
         if n_near_pairs == 0:
             # its one entry, the diagonal, gets all the row's c_ij (nonsingular, symmetric)
-            sorted_vals[0] = diagonal
-        npc, nq = _dealt_row(sorted_cols, sorted_vals, 0, n_near, low, high,
-                             p_col, p_val, npc, q_col, q_val, nq)
+            vals[0] = diagonal
+        if whole:
+            npc += n_near
+        else:
+            npc, nq = _dealt_row(cols, vals, 0, n_near, low, high,
+                                 p_col, p_val, npc, q_col, q_val, nq)
         p_ptr[i + 1] = npc
         q_ptr[i + 1] = nq
     n1 = n_owned + 1
