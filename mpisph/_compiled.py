@@ -243,10 +243,18 @@ def _scan_rows(x, xs, order, cell_id, begin, offsets, reach, r2max, first, row_s
             candidates += begin[c + reach + 1] - begin[c - reach]
         if count + candidates > capacity:
             return i, count
+        # x_i in registers: the stores into j below could alias x as far as LLVM
+        # knows, which made it load x_i again for every candidate
+        xi0 = x[i, 0]
+        xi1 = x[i, 1]
+        xi2 = x[i, 2] if three else 0.0
         for o in range(len(offsets)):
             c = ci + offsets[o]
             for s in range(begin[c - reach], begin[c + reach + 1]):
-                d2 = _separation(x, i, xs, s, three)[3]
+                a0 = xi0 - xs[s, 0]
+                a1 = xi1 - xs[s, 1]
+                a2 = xi2 - xs[s, 2] if three else 0.0
+                d2 = a0 * a0 + a1 * a1 + a2 * a2
                 q = order[s]
                 # written always, kept by the count: no branch on a coin-flip test
                 # (half the candidates are pairs), twice as fast
