@@ -203,29 +203,6 @@ def _row_xu_weights(r2, r, rbar2, m, out):
         out[k] = w if r2[k] > 0.0 else 0.0
 
 
-@njit(cache=True, inline="always")
-def _kept_row(j, begin, end, inv_h, a, cutoff, below, above,
-              d0, d1, d2, r2, r, f, inside, out_j, out_factor, count):
-    """A staged row's (``_stage_row``) factors and its pairs inside the support kept:
-    j and F into ``out_j``/``out_factor`` from ``count`` on, the row buffers (x_ij,
-    r^2, r) compacted alike from 0 (written always, kept by the count); returns the
-    new count.  (``ppe_rows`` stages its kept pairs again instead: faster than
-    compacting five buffers.)"""
-    _row_factors(r2, end - begin, inv_h, a, cutoff, below, above, r, f, inside)
-    first = count
-    for k in range(end - begin):
-        out_j[count] = j[begin + k]
-        out_factor[count] = f[k]
-        e = count - first
-        r2[e] = r2[k]
-        r[e] = r[k]
-        d0[e] = d0[k]
-        d1[e] = d1[k]
-        d2[e] = d2[k]
-        count += inside[k]
-    return count
-
-
 # -- neighbour search --------------------------------------------------------------
 
 @njit(cache=True)
@@ -1068,8 +1045,15 @@ def viscous_rows(x, row_start, j, cutoff, h, a, eta2, mass, rho, mu, scale, row_
             if r2[k] < best and not (check and identity[_at(j, begin + k)] == identity[i]):
                 best = r2[k]
                 where = i
-        m = _kept_row(j, begin, end, inv_h, a, cutoff, below, above,
-                      d0, d1, d2, r2, r, f, inside, row_j, row_f, 0)
+        # the pairs inside the support kept, with their r^2 (written always, kept by
+        # the count; the other staged buffers are not needed after)
+        _row_factors(r2, end - begin, inv_h, a, cutoff, below, above, r, f, inside)
+        m = 0
+        for k in range(end - begin):
+            row_j[m] = j[begin + k]
+            row_f[m] = f[k]
+            r2[m] = r2[k]
+            m += inside[k]
         for k in range(m):
             q = _at(row_j, k)
             mass_j[k] = mass[q]
