@@ -735,9 +735,10 @@ def _assembled_row(begin, end, j, coefficients, row_of, diagonal_column, row_col
         # each pair's -c_ij inserted straight into the output (a quarter faster than
         # sorting a copy); a column above the last one is appended without a search,
         # the last column kept in a register (the search's loads wait on the stores
-        # before them: 2D, 10^5, AMD kind, 26 -> 15 ms), and the diagonal placed last
-        # (placed first, it sent every column below it into the search).  The same
-        # entries in the same order, each sum taken in the same order, as before.
+        # before them), and the diagonal placed last (placed first, it sent every
+        # column below it into the search): assemble_csr, 2D, 10^5, AMD kind, 26 ->
+        # 15 ms.  The same entries in the same order, each sum taken in the same
+        # order, as before.
         last = np.int64(-1)
         for p in range(begin, end):
             c = row_of[_at(j, p)]
@@ -925,7 +926,7 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
         # the row's pairs inside the support, then their coefficients
         first = count
         # (as pair_geometry; the kept pairs staged again from x, in cache, rather than
-        # their staged values compacted: 2D, 10^5, AMD kind, the pass ~15 ms faster)
+        # their staged values compacted: 2D, 10^5, AMD kind, the pass 88.5 -> 76.3 ms)
         _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
         _row_factors(r2, end - begin, inv_h, a, cutoff, below, above, r, f, inside)
         for k in range(end - begin):
