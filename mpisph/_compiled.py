@@ -704,22 +704,29 @@ copy: the 3D x* pass 445 -> 379 ms against argsort (limit 48, seventh round of #
 
 
 @njit(cache=True, inline="always")
-def _placed_entry(column, value, start, count, indices, values):
-    """``column`` put into the sorted entries start..count of ``indices``/``values``:
-    its value added to an entry of the same column, else inserted where it sorts;
+def _inserted(pos, column, value, count, indices, values):
+    """A new entry at ``pos`` of the entries ..count, those from ``pos`` on moved up one;
     returns the new count."""
-    pos = count
-    while pos > start and indices[pos - 1] > column:
-        pos -= 1
-    if pos > start and indices[pos - 1] == column:
-        values[pos - 1] += value
-        return count
     for s in range(count, pos, -1):
         indices[s] = indices[s - 1]
         values[s] = values[s - 1]
     indices[pos] = column
     values[pos] = value
     return count + 1
+
+
+@njit(cache=True, inline="always")
+def _placed_entry(column, value, start, count, indices, values):
+    """``column`` put into the sorted entries start..count of ``indices``/``values``:
+    its value added to an entry of the same column, else inserted where it sorts (found
+    from the end: the rows come nearly sorted); returns the new count."""
+    pos = count
+    while pos > start and indices[pos - 1] > column:
+        pos -= 1
+    if pos > start and indices[pos - 1] == column:
+        values[pos - 1] += value
+        return count
+    return _inserted(pos, column, value, count, indices, values)
 
 
 @njit(cache=True, inline="always")
@@ -925,8 +932,10 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
         begin, end = row_start[i], row_start[i + 1]
         # the row's pairs inside the support, then their coefficients
         first = count
-        # (as pair_geometry; the kept pairs staged again from x, in cache, rather than
-        # their staged values compacted: 2D, 10^5, AMD kind, the pass 88.5 -> 76.3 ms)
+        # (pair_geometry's row, written out: as an inline function shared with it, LLVM
+        # made this pass 72.6 -> 78.8 ms; the kept pairs are then staged again from x,
+        # in cache, rather than their staged values compacted: 2D, 10^5, AMD kind, the
+        # pass 88.5 -> 76.3 ms)
         _stage_row(x, i, j, begin, end, three, d0, d1, d2, r2)
         _row_factors(r2, end - begin, inv_h, a, cutoff, below, above, r, f, inside)
         for k in range(end - begin):
@@ -1674,12 +1683,7 @@ def _added_to_sorted_row(cols, vals, k, column, value):
     if low < k and cols[low] == column:
         vals[low] += value
         return k
-    for e in range(k, low, -1):
-        cols[e] = cols[e - 1]
-        vals[e] = vals[e - 1]
-    cols[low] = column
-    vals[low] = value
-    return k + 1
+    return _inserted(low, column, value, k, cols, vals)
 
 
 @njit(cache=True)
