@@ -965,6 +965,42 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
         if keep_coefficients:
             coefficients[first:count] = c_row[:m]
         row_j = g_j[first:count]
+        if whole and with_pc and m + 1 <= INSERTION_SORT_LIMIT:
+            # both rows in one loop over the pairs, each as _assembled_row builds it
+            # (the same entries and sums; no gather of the near pairs first: 2D, 10^5,
+            # AMD kind, the pass 72.6 -> 65.2 ms)
+            start_a, start_p = na, npc
+            last_a = last_p = np.int64(-1)
+            diagonal = near_diagonal = 0.0
+            for k in range(m):
+                c = row_of[_at(row_j, k)]
+                value = -c_row[k]
+                diagonal += c_row[k]
+                if c > last_a:
+                    a_col[na] = c
+                    a_val[na] = value
+                    na += 1
+                    last_a = c
+                else:
+                    na = _placed_entry(c, value, start_a, na, a_col, a_val)
+                if near[k]:
+                    near_diagonal += c_row[k]
+                    if c > last_p:
+                        p_col[npc] = c
+                        p_val[npc] = value
+                        npc += 1
+                        last_p = c
+                    else:
+                        npc = _placed_entry(c, value, start_p, npc, p_col, p_val)
+            na = _placed_entry(first_row + i, diagonal, start_a, na, a_col, a_val)
+            npc = _placed_entry(first_row + i, near_diagonal, start_p, npc, p_col, p_val)
+            if n_near_pairs == 0:
+                p_val[start_p] = diagonal
+            a_ptr[i + 1] = na
+            b_ptr[i + 1] = nb
+            p_ptr[i + 1] = npc
+            q_ptr[i + 1] = nq
+            continue
         # whole rows: A's row sorted straight into its place in a_* (what dealing a
         # sorted copy of it out gives, without the copy)
         cols = a_col[na:] if whole else sorted_cols
