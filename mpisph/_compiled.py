@@ -730,6 +730,18 @@ def _placed_entry(column, value, start, count, indices, values):
 
 
 @njit(cache=True, inline="always")
+def _appended_entry(column, value, last, start, count, indices, values):
+    """``_placed_entry`` for a row built in pair order: a column above ``last`` (the
+    row's greatest so far, held by the caller) appended without a search; returns the
+    new count and last."""
+    if column > last:
+        indices[count] = column
+        values[count] = value
+        return count + 1, column
+    return _placed_entry(column, value, start, count, indices, values), last
+
+
+@njit(cache=True, inline="always")
 def _assembled_row(begin, end, j, coefficients, row_of, diagonal_column, row_cols, row_vals,
                    indices, values, count):
     """The row of A = -L of pairs begin..end into ``indices``/``values`` from ``count``
@@ -751,13 +763,7 @@ def _assembled_row(begin, end, j, coefficients, row_of, diagonal_column, row_col
             c = row_of[_at(j, p)]
             value = -coefficients[p]
             diagonal += coefficients[p]
-            if c > last:
-                indices[count] = c
-                values[count] = value
-                count += 1
-                last = c
-            else:
-                count = _placed_entry(c, value, start, count, indices, values)
+            count, last = _appended_entry(c, value, last, start, count, indices, values)
         count = _placed_entry(diagonal_column, diagonal, start, count, indices, values)
     else:
         m = end - begin + 1
@@ -976,22 +982,11 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
                 c = row_of[_at(row_j, k)]
                 value = -c_row[k]
                 diagonal += c_row[k]
-                if c > last_a:
-                    a_col[na] = c
-                    a_val[na] = value
-                    na += 1
-                    last_a = c
-                else:
-                    na = _placed_entry(c, value, start_a, na, a_col, a_val)
+                na, last_a = _appended_entry(c, value, last_a, start_a, na, a_col, a_val)
                 if near[k]:
                     near_diagonal += c_row[k]
-                    if c > last_p:
-                        p_col[npc] = c
-                        p_val[npc] = value
-                        npc += 1
-                        last_p = c
-                    else:
-                        npc = _placed_entry(c, value, start_p, npc, p_col, p_val)
+                    npc, last_p = _appended_entry(c, value, last_p, start_p, npc, p_col,
+                                                  p_val)
             na = _placed_entry(first_row + i, diagonal, start_a, na, a_col, a_val)
             npc = _placed_entry(first_row + i, near_diagonal, start_p, npc, p_col, p_val)
             if n_near_pairs == 0:
