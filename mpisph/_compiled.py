@@ -971,24 +971,36 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
         if keep_coefficients:
             coefficients[first:count] = c_row[:m]
         row_j = g_j[first:count]
-        if whole and with_pc and m + 1 <= INSERTION_SORT_LIMIT:
-            # both rows in one loop over the pairs, each as _assembled_row builds it
-            # (the same entries and sums; no gather of the near pairs first: 2D, 10^5,
-            # AMD kind, the pass 72.6 -> 65.2 ms)
-            start_a, start_p = na, npc
-            last_a = last_p = np.int64(-1)
+        if with_pc and m + 1 <= INSERTION_SORT_LIMIT:
+            # both matrices' rows in one loop over the pairs, each block's row as
+            # _assembled_row and _dealt_row build it (the same entries and sums; no
+            # gather of the near pairs first: 2D, 10^5, AMD kind, the pass 72.6 -> 65.2
+            # ms whole; split, 1.25e5, 106 -> 84 ms).  Whole rows: every column is in
+            # the first block (low = 0, high = ALL_COLUMNS), the branch always taken.
+            start_a, start_b, start_p, start_q = na, nb, npc, nq
+            last_a = last_b = last_p = last_q = np.int64(-1)
             diagonal = near_diagonal = 0.0
             for k in range(m):
                 c = row_of[_at(row_j, k)]
                 value = -c_row[k]
                 diagonal += c_row[k]
-                na, last_a = _appended_entry(c, value, last_a, start_a, na, a_col, a_val)
-                if near[k]:
-                    near_diagonal += c_row[k]
-                    npc, last_p = _appended_entry(c, value, last_p, start_p, npc, p_col,
-                                                  p_val)
-            na = _placed_entry(first_row + i, diagonal, start_a, na, a_col, a_val)
-            npc = _placed_entry(first_row + i, near_diagonal, start_p, npc, p_col, p_val)
+                if low <= c < high:
+                    na, last_a = _appended_entry(c - low, value, last_a, start_a, na,
+                                                 a_col, a_val)
+                    if near[k]:
+                        near_diagonal += c_row[k]
+                        npc, last_p = _appended_entry(c - low, value, last_p, start_p, npc,
+                                                      p_col, p_val)
+                else:
+                    nb, last_b = _appended_entry(c, value, last_b, start_b, nb, b_col,
+                                                 b_val)
+                    if near[k]:
+                        near_diagonal += c_row[k]
+                        nq, last_q = _appended_entry(c, value, last_q, start_q, nq, q_col,
+                                                     q_val)
+            na = _placed_entry(first_row + i - low, diagonal, start_a, na, a_col, a_val)
+            npc = _placed_entry(first_row + i - low, near_diagonal, start_p, npc, p_col,
+                                p_val)
             if n_near_pairs == 0:
                 p_val[start_p] = diagonal
             a_ptr[i + 1] = na

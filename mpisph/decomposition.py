@@ -66,6 +66,24 @@ def _displacements(counts: np.ndarray) -> np.ndarray:
     return np.concatenate(([0], np.cumsum(counts)[:-1])).astype(np.int64)
 
 
+def _between(arrived: dict[str, np.ndarray], fields: dict[str, np.ndarray],
+             staying: np.ndarray, below: int) -> dict[str, np.ndarray]:
+    """Each field as the arrivals' first ``below`` rows, the rows ``staying`` (indices,
+    ascending) of the held ones, then the other arrivals: ``np.concatenate`` of the
+    three, written once into the result instead of through a masked copy (2 ranks,
+    1.25e5 a rank, every field of a step's migration: 5.8 -> 2.5 ms)."""
+    out = {}
+    n_stay = len(staying)
+    for k, held in fields.items():
+        came = arrived[k]
+        result = np.empty((len(came) + n_stay,) + held.shape[1:], dtype=held.dtype)
+        result[:below] = came[:below]
+        np.take(held, staying, axis=0, out=result[below:below + n_stay])
+        result[below + n_stay:] = came[below:]
+        out[k] = result
+    return out
+
+
 def _alltoallv_rows(comm, arrays: list[np.ndarray], send_counts: np.ndarray,
                     recv_counts: np.ndarray) -> list[np.ndarray]:
     """Send the rows of each array (already grouped by destination rank).
@@ -448,9 +466,14 @@ class Decomposition:
         self._require_tree()
         t = self._tree
         x = np.asarray(x, dtype=np.float64).reshape(-1, self.box.dim)
-        node = np.zeros(len(x), dtype=np.int64)
+        if t["depth"] == 0 or t["leaf_rank"][0] >= 0:
+            return np.full(len(x), t["leaf_rank"][0], dtype=t["leaf_rank"].dtype)
+        # the root's cut for every particle at once, without the gathers of the walk
+        # below (2 ranks, 1.25e5 a rank: 2.6 -> 0.5 ms)
+        up = x[:, t["axis"][0]] >= t["cut"][0]
+        node = t["child"][0, up.astype(np.int64)]
         rows = np.arange(len(x))
-        for _ in range(t["depth"]):
+        for _ in range(t["depth"] - 1):
             inner = t["leaf_rank"][node] < 0
             if not inner.any():
                 break
@@ -493,9 +516,7 @@ class Decomposition:
             arrived = dict(zip(names, _alltoallv_rows(self.comm, [fields[k][out] for k in names],
                                                       send_counts, recv_counts)))
             below = int(recv_counts[:self.comm.rank].sum())
-            staying = ~leaving
-            received = {k: np.concatenate((arrived[k][:below], fields[k][staying],
-                                           arrived[k][below:])) for k in names}
+            received = _between(arrived, fields, np.flatnonzero(~leaving), below)
         if self.order_cell is not None and not reorder:
             return ParticleSet({k: received[k] for k in fields})
         order = self.owned_order(received["x"], received["id"])

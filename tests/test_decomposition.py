@@ -197,6 +197,26 @@ def test_partition_and_migrate_balance_and_ownership(comm, case, start):
     np.testing.assert_array_equal(d.owner_of(probe), np.argmax(inside, axis=1))
 
 
+@pytest.mark.parametrize("below, staying", [(2, [0, 3, 4]), (0, [1, 2]), (5, []),
+                                             (0, [0, 1, 2, 3, 4])])
+def test_migration_places_the_stayers_between_the_arrivals(below, staying):
+    """The migrated set, field by field: the arrivals from lower ranks, the stayers in
+    their held order, the arrivals from higher ranks, as np.concatenate gives them
+    (any dtype and trailing shape)."""
+    from mpisph.decomposition import _between
+    held = {"x": np.arange(10.0).reshape(5, 2), "tag": np.arange(15, dtype=np.int16).reshape(5, 3),
+            "flag": np.array([True, False, True, True, False])}
+    arrived = {"x": -np.arange(10.0).reshape(5, 2),
+               "tag": -np.arange(15, dtype=np.int16).reshape(5, 3),
+               "flag": np.array([False, True, False, False, True])}
+    stay = np.array(staying, dtype=np.int64)
+    out = _between(arrived, held, stay, below)
+    for k in held:
+        expected = np.concatenate((arrived[k][:below], held[k][stay], arrived[k][below:]))
+        assert out[k].dtype == held[k].dtype
+        np.testing.assert_array_equal(out[k], expected)
+
+
 @pytest.mark.mpi3
 def test_migrate_carries_every_field(comm):
     box = Box([0, 0, 0], [1.0, 1.0, 0.5], (True, True, False))
