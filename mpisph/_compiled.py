@@ -975,7 +975,7 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
             # both matrices' rows in one loop over the pairs, each block's row as
             # _assembled_row and _dealt_row build it (the same entries and sums; no
             # gather of the near pairs first: 2D, 10^5, AMD kind, the pass 72.6 -> 65.2
-            # ms whole; split, 1.25e5, 106 -> 84 ms).  Whole rows: every column is in
+            # ms whole; split, 1.25e5, 106 -> 82 ms).  Whole rows: every column is in
             # the first block (low = 0, high = ALL_COLUMNS), the branch always taken.
             start_a, start_b, start_p, start_q = na, nb, npc, nq
             last_a = last_b = last_p = last_q = np.int64(-1)
