@@ -68,15 +68,13 @@ def init_petsc(argv: list[str] | None = None):
     return PETSc
 
 
-MMAP_THRESHOLD = 32 << 20
+MMAP_THRESHOLD = 1 << 20
 """Bytes from which glibc's malloc maps a block on its own, returned to the OS when freed
-(also the heap's trim threshold): glibc's largest default.  A step's per-particle
-temporaries below it come from the heap, whose pages are already mapped, instead of
-fresh pages whose first touch faults (a 1.7 MB array: 1.4 ms to fill fresh, 0.06 ms
-reused, on the AMD kind).  Against 1 MiB, 2D Taylor-Green on one rank: 10^5 0.320 ->
-0.292 s a step, 10^6 3.59 -> 3.08 s, the peak at 10^6 1,689 -> 1,820 B a particle
-(1,893 -> 1,998 over 25 steps: freed blocks left inside the heap stay resident;
-docs/performance-history.md, eleventh round)."""
+(also the heap's trim threshold).  32 MiB, glibc's largest default, made the step 9-17%
+faster (the per-particle temporaries and hypre's allocations reuse the heap's mapped
+pages instead of faulting fresh ones), but the peak at 10^6 then grew with the run's
+length: 1,820 B a particle after 3 steps, 1,998 after 25, 2,328 after 50, against 1,689,
+1,893 and 1,906 at 1 MiB (docs/performance-history.md, eleventh round)."""
 
 RELEASE_MEMORY_VARIABLE = "MPISPH_RELEASE_MEMORY"
 """Set to 0 to keep SuperLU_DIST's malloc settings: faster, more memory (docs/performance-history.md)."""
@@ -91,7 +89,7 @@ def release_freed_memory() -> bool:
     rows) pile up in a heap that only grows.  Restoring mapped blocks from
     ``MMAP_THRESHOLD`` on and trimming the heap's top cut the 2D benchmark's peak
     memory at 10^6 particles (docs/performance-history.md), at a price: every step's
-    temporaries from ``MMAP_THRESHOLD`` on are fresh pages again.
+    large temporaries are fresh pages again (2D, 10^6: 16% slower).
     ``MPISPH_RELEASE_MEMORY=0`` keeps SuperLU_DIST's settings.  Called by ``init_petsc``.
     """
     if os.environ.get(RELEASE_MEMORY_VARIABLE, "1").strip() == "0":
