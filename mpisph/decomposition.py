@@ -466,7 +466,7 @@ class Decomposition:
         self._require_tree()
         t = self._tree
         x = np.asarray(x, dtype=np.float64).reshape(-1, self.box.dim)
-        if t["depth"] == 0 or t["leaf_rank"][0] >= 0:
+        if t["leaf_rank"][0] >= 0:   # the root is a leaf: one rank owns everything
             return np.full(len(x), t["leaf_rank"][0], dtype=t["leaf_rank"].dtype)
         # the root's cut for every particle at once, without the gathers of the walk
         # below (2 ranks, 1.25e5 a rank: 2.6 -> 0.5 ms)
