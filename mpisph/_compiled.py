@@ -1225,7 +1225,7 @@ def xu_shift_sum(x, row_start, j):
 
 
 @njit(cache=True)
-def xu_shift_sums(x, row_start, j, cutoff, h, a, volume, f):
+def xu_shift_sums(x, row_start, j, cutoff, h, a, volume, f, x_sum, jac):
     """Xu's sum X_i (16) and the Jacobian of ``f`` (owned + halo, (n_total, k)) in form
     (6), as ``xu_shift_sum`` and ``jacobian_sums`` give them on the pair geometry (to
     round-off), each pair measured once for both its particles: the pair (i, q) is taken in row i when q > i and its terms
@@ -1234,8 +1234,9 @@ def xu_shift_sums(x, row_start, j, cutoff, h, a, volume, f):
     X_i = rbar_i^2 sum_j x_ij / r_ij^3 with rbar_i = (sum_j r_ij) / M_i, the sums
     taken over the pairs inside the support; the Jacobian's term of a pair is
     V_q (f_q - f_i) (x) x_iq F for i and V_i (f_q - f_i) (x) x_iq F for q (x_qi = -x_iq).
-    No geometry is kept.  Returns X
-    (n_owned, dim) and the Jacobian (n_owned, k, dim)."""
+    No geometry is kept.  X (n_owned, dim) and the Jacobian (n_owned, k, dim) go into
+    ``x_sum`` and ``jac`` (contents overwritten; the caller's, so that the step can
+    lend them memory already mapped), which are returned."""
     n_owned = len(row_start) - 1
     dim = x.shape[1]
     three = dim == 3
@@ -1245,10 +1246,11 @@ def xu_shift_sums(x, row_start, j, cutoff, h, a, volume, f):
     longest = _longest_row(row_start)
     d0, d1, d2, r2, r, fac, inside = _row_buffers(longest)
     qs = np.empty(longest, dtype=np.uint32)
-    s = np.zeros((n_owned, dim))             # sum_j x_ij / r^3
+    s = x_sum                                # sum_j x_ij / r^3, then X in its place
+    s[:, :] = 0.0
     total_r = np.zeros(n_owned)
     count = np.zeros(n_owned, dtype=np.int64)
-    jac = np.zeros((n_owned, nf, dim))
+    jac[:, :, :] = 0.0
     row_jac = np.empty((nf, dim))
     df = np.empty(nf)
     plane_velocity_pressure = nf == 3 and not three
@@ -1416,12 +1418,14 @@ def xu_shift_sums(x, row_start, j, cutoff, h, a, volume, f):
         for c in range(nf):
             for b in range(dim):
                 jac[i, c, b] += row_jac[c, b]
-    x_sum = np.zeros((n_owned, dim))
     for i in range(n_owned):
         if count[i] > 0:
             rbar = total_r[i] / count[i]
             for b in range(dim):
                 x_sum[i, b] = rbar * rbar * s[i, b]
+        else:
+            for b in range(dim):
+                x_sum[i, b] = 0.0
     return x_sum, jac
 
 
@@ -1443,13 +1447,14 @@ def largest_separation(x, y):
 
 
 @njit(cache=True)
-def taylor_corrected(values, gradient, displacement, first=0):
+def taylor_corrected(values, gradient, displacement, first, out):
     """values_ic + sum_b gradient_i(first+c)b displacement_ib, eq. (17), for (n, k)
     values and a Jacobian (n, >= first + k, dim) whose columns first.. are theirs (the
-    step's Jacobian of (v, p, ...) is read in place, not sliced into a copy)."""
+    step's Jacobian of (v, p, ...) is read in place, not sliced into a copy), into
+    ``out`` (n, k), which may be ``values`` itself (each entry is read before it is
+    written), and returned."""
     n, k = values.shape
     dim = displacement.shape[1]
-    out = np.empty((n, k))
     for i in range(n):
         for c in range(k):
             s = 0.0

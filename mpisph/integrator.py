@@ -18,6 +18,7 @@ from . import surface_tension as capillarity
 from .errors import SolverError
 from .kernel import SUPPORT
 from .neighbours import CELLS_PER_RADIUS, find_pairs
+from .operators import GEOMETRY_FACTOR
 from .parallel import global_count, global_max, global_max_norm
 from .ppe import (PC_SUPPORT, PressureSolver, assemble_system, density_invariance_source,
                   scale_rows)
@@ -97,26 +98,31 @@ class Neighbourhood:
             local = (float(moved[k]), f", particle id {int(ids[k])} from ({start}) to ({end})")
         return max(self.comm.allgather(local), key=lambda item: item[0])[1]
 
-    def with_halo(self, owned: np.ndarray) -> np.ndarray:
-        """Owned values followed by their halo copies (collective)."""
+    def with_halo(self, owned: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Owned values followed by their halo copies (collective); into ``out`` if given."""
         with self.timers.phase("halo_exchange"):
-            return np.concatenate((owned, self.halo.exchange(owned)))
+            return np.concatenate((owned, self.halo.exchange(owned)), out=out)
 
-    def with_halo_velocity(self, v_owned: np.ndarray, reflected: bool = False) -> np.ndarray:
+    def with_halo_velocity(self, v_owned: np.ndarray, reflected: bool = False,
+                           out: np.ndarray | None = None) -> np.ndarray:
         """Owned velocities followed by the halo's: wall ghosts get 2 u_wall - v (no-slip)
         or the mirrored normal component (free-slip), METHOD.md §5, or with
-        ``reflected`` the mirrored normal component on either kind (collective)."""
+        ``reflected`` the mirrored normal component on either kind (collective); into
+        ``out`` if given."""
         with self.timers.phase("halo_exchange"):
-            return np.concatenate((v_owned, self.halo.exchange_velocity(v_owned, reflected)))
+            return np.concatenate((v_owned, self.halo.exchange_velocity(v_owned, reflected)),
+                                  out=out)
 
-    def with_halo_kinematic_velocity(self, v_owned: np.ndarray) -> np.ndarray:
+    def with_halo_kinematic_velocity(self, v_owned: np.ndarray,
+                                     out: np.ndarray | None = None) -> np.ndarray:
         """Owned velocities followed by the halo's as the divergence (12) and the Taylor
         correction (17) see them: the wall rule of ``with_halo_velocity``, or with
         ``walls.no_slip_in = "viscous"`` a wall ghost's velocity reflected from its
-        partner's on either wall kind (walls.py).  Collective."""
+        partner's on either wall kind (walls.py).  Collective; into ``out`` if given."""
         walls = self.decomposition.walls
         return self.with_halo_velocity(
-            v_owned, reflected=walls is not None and walls.no_slip_in == NO_SLIP_VISCOUS)
+            v_owned, reflected=walls is not None and walls.no_slip_in == NO_SLIP_VISCOUS,
+            out=out)
 
     def velocity_rule(self, n_owned: int) -> tuple[np.ndarray, np.ndarray]:
         """(sign, offset) on owned + halo rows: a copy's velocity is its owner's times
@@ -515,18 +521,25 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
             volume = nb.constants["mass"] / nb.constants["rho"]
             max_speed = global_max_norm(nb.comm, v_new)
             # on owned + halo: columns 0..dim-1 v, dim p (its ghosts' offset added),
-            # dim + 1 phi
-            p_all = nb.with_halo(p_new) + nb.ghost_pressure_offset(x_new, body_force)
-            v_all = nb.with_halo_kinematic_velocity(v_new)
-            columns = [v_all, p_all]
+            # dim + 1 phi.  In one pass, these and the pass's sums take the memory of the
+            # x* geometry's factors, gone by now (and not taken again before the next
+            # x*): new arrays faulted ~4,100 pages a step at 10^5 in 2D, 15 ms on the AMD
+            # kind (docs/performance-history.md)
+            n_total, n_fields = len(x_all), dim + 1 + with_phi
+            shapes = ((n_total, n_fields), (n, dim), (n, n_fields, dim))
+            fields, *sums = (nb.scratch.lend(GEOMETRY_FACTOR, *shapes) if one_pass
+                             else [np.empty(shapes[0])])
+            v_all = nb.with_halo_kinematic_velocity(v_new, out=fields[:, :dim])
+            p_all = nb.with_halo(p_new, out=fields[:, dim])
+            np.add(p_all, nb.ghost_pressure_offset(x_new, body_force), out=p_all)
             if with_phi:
-                columns.append(nb.with_halo(state["phi"]))
-            fields = np.column_stack(columns)
+                nb.with_halo(state["phi"], out=fields[:, dim + 1])
             # the range the corrected velocity is kept in (shifting.bounded; not in the paper)
             v_range = (shifting.neighbour_range(nb.pairs, x_all, nb.h, v_all)
                        if rule.bounded else None)
             if one_pass:
-                x_sum, jacobian = shifting.xu_sums(nb.pairs, x_all, nb.h, volume, fields)
+                x_sum, jacobian = shifting.xu_sums(nb.pairs, x_all, nb.h, volume, fields,
+                                                   out=sums)
                 del x_all
                 delta = shifting.xu_scaled(rule.coefficient, max_speed, dt, x_sum)
             else:
@@ -537,11 +550,12 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
             delta = shifting.limited(delta, rule.limit)
             if wall_limits is not None:
                 delta = clip_shift(x_new, delta, *wall_limits)
-            v_new = shifting.taylor_correct(v_new, jacobian, delta, column=0)
+            # v_new is this step's own array (13): corrected in place
+            v_new = shifting.taylor_correct(v_new, jacobian, delta, column=0, in_place=True)
             if v_range is not None:
                 v_new = shifting.bounded(v_new, *v_range)
             p_new = shifting.taylor_correct(p_new, jacobian, delta, column=dim)
-            x_new = x_new + delta
+            x_new += delta   # this step's own array (14)
             max_shift = global_max_norm(nb.comm, delta)
             if with_phi:
                 phase_changes = two_phase.correct_interface(state, jacobian[:, dim + 1, :],

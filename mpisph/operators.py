@@ -155,6 +155,10 @@ class CompactGeometry:
     x_dot_grad_w = PairGeometry.x_dot_grad_w
 
 
+GEOMETRY_FACTOR = "geometry.factor"
+"""The scratch name of a geometry's F_ij (``geometry_buffers``), float64, one per search pair."""
+
+
 def geometry_buffers(pairs: PairList, scratch: Scratch | None) -> tuple[np.ndarray, ...]:
     """The arrays a compiled pass writes a ``CompactGeometry`` of ``pairs`` into (row
     pointer, j, F), long enough for every pair: ``scratch``'s (the same for every
@@ -162,7 +166,7 @@ def geometry_buffers(pairs: PairList, scratch: Scratch | None) -> tuple[np.ndarr
     n, m = pairs.n_owned, len(pairs.j)
     return (scratch_array(scratch, "geometry.row_start", n + 1, np.int64),
             scratch_array(scratch, "geometry.j", m, np.int32),
-            scratch_array(scratch, "geometry.factor", m))
+            scratch_array(scratch, GEOMETRY_FACTOR, m))
 
 
 def pair_geometry(pairs: PairList, x: np.ndarray, h: float,

@@ -44,6 +44,19 @@ class Scratch:
         """Hold ``array`` under ``name`` (replacing the one held)."""
         self._arrays[name] = array
 
+    def lend(self, name: str, *shapes: tuple[int, ...]) -> list[np.ndarray]:
+        """Float64 arrays of ``shapes``, laid one after another in the float64 array held
+        under ``name`` (contents undefined), or new arrays if that one is shorter or
+        none is held: for a stage that runs while ``name``'s own contents are dead, so
+        that its arrays need no memory of their own.  Valid until ``name`` is taken again."""
+        sizes = [int(np.prod(shape)) for shape in shapes]
+        array = self._arrays.get(name)
+        if array is None or array.dtype != np.float64 or len(array) < sum(sizes):
+            return [np.empty(shape) for shape in shapes]
+        ends = np.cumsum(sizes)
+        return [array[end - size:end].reshape(shape)
+                for end, size, shape in zip(ends, sizes, shapes)]
+
     @property
     def nbytes(self) -> int:
         return sum(a.nbytes for a in self._arrays.values())

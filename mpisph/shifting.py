@@ -48,18 +48,23 @@ def xu_scaled(coefficient: float, max_speed: float, dt: float, x_sum: np.ndarray
     return coefficient * max_speed * dt * x_sum
 
 
-def xu_sums(pairs, x: np.ndarray, h: float, volume: np.ndarray,
-            f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def xu_sums(pairs, x: np.ndarray, h: float, volume: np.ndarray, f: np.ndarray,
+            out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Xu's sum X_i (16) and the Jacobian of ``f`` (owned + halo, (n_total, k)) in form
     (6) at ``x`` from the search ``pairs``, in one compiled pass that measures each
     pair once for both its particles and keeps no geometry
     (``_compiled.xu_shift_sums``; ``pairs`` must list an owned pair in both its rows,
     as ``find_pairs`` does): ``xu_displacement``'s sum and ``operators.gradient`` on
-    ``pair_geometry(pairs, x, h)``, to round-off."""
+    ``pair_geometry(pairs, x, h)``, to round-off.  ``out``: C-contiguous float arrays
+    (n_owned, dim) and (n_owned, k, dim) to write them into, else new ones."""
     x = _f64(x)
+    f = _f64(f.reshape(len(f), -1))
+    n_owned, dim = pairs.n_owned, x.shape[1]
+    if out is None:
+        out = (np.empty((n_owned, dim)), np.empty((n_owned, f.shape[1], dim)))
     return _compiled.xu_shift_sums(
         x, pairs.row_start, pairs.j, support_cutoff(h), float(h),
-        kernel.normalisation(x.shape[1], h), _f64(volume), _f64(f.reshape(len(f), -1)))
+        kernel.normalisation(dim, h), _f64(volume), f, *out)
 
 
 def concentration(g: PairGeometry, volume: np.ndarray) -> np.ndarray:
@@ -173,20 +178,24 @@ def bounded(values: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray
 
 
 def taylor_correct(values: np.ndarray, gradient: np.ndarray, displacement: np.ndarray,
-                   column: int | None = None) -> np.ndarray:
+                   column: int | None = None, in_place: bool = False) -> np.ndarray:
     """phi_i' = phi_i + delta x_i . (grad phi)_i, eq. (17).
 
     ``values`` (n,) with ``gradient`` (n, dim), or (n, k) with the Jacobian (n, k, dim).
     With ``column``, ``gradient`` is a Jacobian (n, K, dim) of which ``values``' own
-    columns start there (read in place: no copy of a slice).
+    columns start there (read in place: no copy of a slice).  ``in_place``: written
+    into ``values`` (C-contiguous float64) and returned, else a new array.
     Compiled (``_compiled.taylor_corrected``: numpy's einsum took 2 ms for v at 10^5).
     """
     one = values.ndim == 1
     table = _f64(values)[:, None] if one else _f64(values)
+    if in_place and not np.shares_memory(table, values):
+        raise ValueError("taylor_correct: in_place needs C-contiguous float64 values")
     if column is None:
         jacobian = _f64(gradient)[:, None, :] if one else _f64(gradient)
         column = 0
     else:
         jacobian = _f64(gradient)
-    out = _compiled.taylor_corrected(table, jacobian, _f64(displacement), column)
+    out = _compiled.taylor_corrected(table, jacobian, _f64(displacement), column,
+                                     table if in_place else np.empty(table.shape))
     return out[:, 0] if one else out

@@ -262,6 +262,12 @@ def test_one_pass_shift_equals_the_separate_passes(dim, components):
               "velocity, pressure, phi": np.column_stack((f["vector"], f["scalar"],
                                                           f["mu"]))}[components]
     x_sum, jacobian = shifting.xu_sums(pairs, g.x, 1.0, volume, fields)
+    # into arrays of the caller's holding garbage (the step lends it used memory): the
+    # same bits, in those arrays
+    out = (np.full(x_sum.shape, np.nan), np.full(jacobian.shape, 7.0))
+    lent = shifting.xu_sums(pairs, g.x, 1.0, volume, fields, out=out)
+    for a, b, c in zip(lent, out, (x_sum, jacobian)):
+        assert a is b and np.array_equal(a, c)
     assert close(x_sum, xu_shift_sum(g.x, g.row_start, g.j))
     assert close(jacobian, ops.gradient(g, volume, fields))
     assert close(jacobian, ops.gradient(g_np, volume, fields))

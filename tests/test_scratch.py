@@ -20,6 +20,27 @@ def test_take_reuses_an_array_until_it_is_too_short_or_of_another_type():
     assert s.nbytes == sum(s.take(k, 1).nbytes for k in ("a", "b"))
 
 
+def test_lend_lays_arrays_in_the_held_one_or_makes_new_ones():
+    """``lend``: float64 arrays of the shapes asked for, one after another inside the array
+    held under the name (writing one changes it, and no two overlap), or new arrays
+    when that one is too short, of another type or not there."""
+    s = Scratch()
+    held = s.take("f", 100)
+    a, b = s.lend("f", (10, 3), (5, 2, 2))
+    assert a.shape == (10, 3) and b.shape == (5, 2, 2)
+    assert np.shares_memory(a, held) and np.shares_memory(b, held)
+    assert not np.shares_memory(a, b)
+    a[...], b[...] = 1.0, 2.0
+    assert np.count_nonzero(held == 1.0) == 30 and np.count_nonzero(held == 2.0) == 20
+    assert s.take("f", 100) is held      # lending neither regrows nor replaces it
+    for name, shapes in (("f", ((len(held) + 1,),)), ("missing", ((4,),))):
+        new = s.lend(name, *shapes)
+        assert [x.shape for x in new] == list(shapes)
+        assert not any(np.shares_memory(x, held) for x in new)
+    s.take("i", 100, np.int32)
+    assert s.lend("i", (4,))[0].dtype == np.float64
+
+
 def _lattice_cloud(n=20, perturb=0.2, seed=0):
     rng = np.random.default_rng(seed)
     dx = 1.0 / n

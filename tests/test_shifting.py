@@ -256,6 +256,23 @@ def test_taylor_correction_matches_numpy():
     assert shifting.taylor_correct(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros((0, 2))).shape == (0, 2)
 
 
+def test_taylor_correction_in_place_gives_the_same_bits_in_the_values_array():
+    """in_place=True (the step's v^{n+1}, its own array): the new array's values, written
+    over the old; values that are no C-contiguous float64 array are refused."""
+    rng = np.random.default_rng(4)
+    n, dim = 40, 2
+    delta, jacobian = rng.normal(size=(n, dim)), rng.normal(size=(n, dim + 1, dim))
+    for values, column in ((rng.normal(size=(n, dim)), 0), (rng.normal(size=n), dim)):
+        expected = shifting.taylor_correct(values, jacobian, delta, column=column)
+        before = values.copy()
+        result = shifting.taylor_correct(values, jacobian, delta, column=column, in_place=True)
+        assert np.shares_memory(result, values) and np.array_equal(result, expected)
+        assert not np.array_equal(values, before)
+    strided = rng.normal(size=(n, 2 * dim))[:, ::2]
+    with pytest.raises(ValueError, match="in_place"):
+        shifting.taylor_correct(strided, jacobian, delta, column=0, in_place=True)
+
+
 # -- the bounded Taylor correction (shifting.bounded_correction; not in the paper) --
 
 @pytest.mark.mpi3
