@@ -23,7 +23,10 @@ particle (``ru_maxrss``, its high-water mark reset before each run through
 /proc/self/clear_refs where Linux allows it, after returning free heap memory
 with malloc_trim; the resident set before the run is reported too, as
 ``baseline``, and (peak - baseline) / N as the incremental memory per
-particle).  With ``--repeat``, memory figures are the largest over the runs.
+particle).  With ``--repeat``, memory figures are the largest over the runs.  The JSON
+also has the minor page faults per step, in all and per phase, summed over ranks
+(``minor_faults_per_step``: pages touched first since they were mapped; the AMD kind's
+virtual machine takes 3.7 us for each).
 
 ``--two-phase`` measures the Rayleigh-Taylor case instead (or, with ``--dim``, as
 well): runs/rayleigh_taylor.toml with its spacing refined to each size (a box with
@@ -163,10 +166,13 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: boo
                     Simulation(comm, case, outdir, PETSc, overwrite=True, out=quiet) as sim:
                 sim.timers.step_marks = []
                 sim.timers.track_cpu()
+                sim.timers.track_faults()
                 sim.run()
                 wall, seconds = sim.timers.window(WARMUP_STEPS - 1, WARMUP_STEPS + steps - 1)
                 cpu, cpu_seconds = sim.timers.cpu_window(WARMUP_STEPS - 1,
                                                          WARMUP_STEPS + steps - 1)
+                faults, phase_faults = sim.timers.faults_window(WARMUP_STEPS - 1,
+                                                                WARMUP_STEPS + steps - 1)
                 its = sim.ksp_iterations[WARMUP_STEPS:WARMUP_STEPS + steps]
                 n = sim.n_global
                 rebuilds = sim.neighbourhood.rebuilds
@@ -177,6 +183,9 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: boo
     cpu = comm.allreduce(cpu, op=MPI.MAX)
     seconds = max_over_ranks(comm, seconds)
     cpu_seconds = max_over_ranks(comm, cpu_seconds)
+    faults = comm.allreduce(faults, op=MPI.SUM)
+    phase_faults = dict(zip(phase_faults, comm.allreduce(
+        np.array(list(phase_faults.values()), dtype=np.float64), op=MPI.SUM)))
     return {
         "case": case.name,
         "dim": case.dimension,
@@ -195,6 +204,9 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: boo
         "phase_cpu_seconds_per_step": {k: v / steps for k, v in cpu_seconds.items()},
         "phase_cpu_fractions": fractions(cpu_seconds),
         "ksp_iterations_per_step": float(np.mean(its)) if its else 0.0,
+        # pages touched for the first time since they were mapped, summed over ranks
+        "minor_faults_per_step": faults / steps,
+        "phase_minor_faults_per_step": {k: float(v) / steps for k, v in phase_faults.items()},
         "neighbour_rebuilds": rebuilds,
         "peak_rss_bytes": peak,
         "peak_rss_bytes_per_particle": peak / n,

@@ -82,6 +82,36 @@ def test_timers_are_exclusive_and_add_up_to_the_wall_time():
     cpu, cpu_seconds = timers.cpu_window(0, 1)
     assert set(cpu_seconds) == set(seconds)
     assert sum(cpu_seconds.values()) == pytest.approx(cpu, rel=1e-9)
+    with pytest.raises(RuntimeError, match="inside a timing phase"):
+        with timers.phase("shifting"):
+            timers.track_faults()
+
+
+def test_timers_count_the_page_faults_of_the_phase_that_touches_fresh_memory():
+    """track_faults: a phase that touches every page of a new mapping counts (about) its
+    pages; the phases and ``other`` add up to the window's total."""
+    import mmap
+    timers = Timers(COMM)
+    timers.track_faults()
+    timers.step_marks = []
+    timers.mark_step()
+    pages = 2048
+    with timers.phase("shifting"):
+        region = mmap.mmap(-1, pages * mmap.PAGESIZE)
+        if hasattr(mmap, "MADV_NOHUGEPAGE"):   # where THP is "always": pages of 4 kB
+            region.madvise(mmap.MADV_NOHUGEPAGE)
+        memory = np.frombuffer(region, dtype=np.uint8)
+        memory[::mmap.PAGESIZE] = 1
+    with timers.phase("operators"):
+        pass
+    timers.mark_step()
+    total, per_phase = timers.faults_window(0, 1)
+    assert set(per_phase) == set(PHASES) | {OTHER}
+    assert pages <= per_phase["shifting"] <= pages + 200
+    assert per_phase["operators"] < 50
+    assert sum(per_phase.values()) == total
+    del memory
+    region.close()
     with pytest.raises(ValueError, match="unknown timing phase"):
         timers.phase("pressure")
 
