@@ -523,9 +523,9 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
             # on owned + halo: columns 0..dim-1 v, dim p (its ghosts' offset added),
             # dim + 1 phi.  In one pass, these and the pass's sums take the memory of the
             # x* geometry's factors, gone by now (and not taken again before the next
-            # x*): new arrays faulted ~4,100 pages a step at 10^5 in 2D, 15 ms on the AMD
-            # kind (docs/performance-history.md)
-            n_total, n_fields = len(x_all), dim + 1 + with_phi
+            # x*): new arrays faulted ~3,100 pages a step at 10^5 in 2D, and the phase is
+            # 6-9 ms faster without them on the AMD kind (docs/performance-history.md)
+            n_total, n_fields = len(x_all), dim + 1 + int(with_phi)
             shapes = ((n_total, n_fields), (n, dim), (n, n_fields, dim))
             fields, *sums = (nb.scratch.lend(GEOMETRY_FACTOR, *shapes) if one_pass
                              else [np.empty(shapes[0])])
