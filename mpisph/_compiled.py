@@ -1419,13 +1419,10 @@ def xu_shift_sums(x, row_start, j, cutoff, h, a, volume, f, x_sum, jac):
             for b in range(dim):
                 jac[i, c, b] += row_jac[c, b]
     for i in range(n_owned):
-        if count[i] > 0:
+        if count[i] > 0:   # else no pair added to s[i]: it is still the 0 it was set to
             rbar = total_r[i] / count[i]
             for b in range(dim):
                 x_sum[i, b] = rbar * rbar * s[i, b]
-        else:
-            for b in range(dim):
-                x_sum[i, b] = 0.0
     return x_sum, jac
 
 
