@@ -24,9 +24,9 @@ particle (``ru_maxrss``, its high-water mark reset before each run through
 with malloc_trim; the resident set before the run is reported too, as
 ``baseline``, and (peak - baseline) / N as the incremental memory per
 particle).  With ``--repeat``, memory figures are the largest over the runs.  The JSON
-also has the minor page faults per step, in all and per phase, summed over ranks
-(``minor_faults_per_step``: pages touched first since they were mapped; the AMD kind's
-virtual machine takes 3.7 us for each).
+and the printed table have the minor page faults per step, summed over ranks (the JSON
+per phase too; ``minor_faults_per_step``: pages touched first since they were mapped;
+the AMD kind's virtual machine takes 3.7 us for each).
 
 ``--two-phase`` measures the Rayleigh-Taylor case instead (or, with ``--dim``, as
 well): runs/rayleigh_taylor.toml with its spacing refined to each size (a box with
@@ -255,7 +255,8 @@ def run_benchmark(comm, PETSc, sizes: dict[int, list[float]], steps: int, repeat
 def table_header() -> str:
     phases = " ".join(f"{c:>5}" for c in PHASE_COLUMNS.values())
     return (f"{'case':<16} {'ranks':>5} {'particles':>10} {'s/step':>8} {'cpu s':>8} "
-            f"{'p-steps/s/rank':>14} {'ksp/step':>8} {'B/particle':>10}  {phases}   (% of step)")
+            f"{'p-steps/s/rank':>14} {'ksp/step':>8} {'B/particle':>10} {'faults/step':>11}  "
+            f"{phases}   (% of step)")
 
 
 def format_row(r: dict) -> str:
@@ -263,7 +264,8 @@ def format_row(r: dict) -> str:
     return (f"{r['case']:<16} {r['ranks']:>5} {r['particles']:>10} {r['seconds_per_step']:>8.3f} "
             f"{r.get('cpu_seconds_per_step', float('nan')):>8.3f} "
             f"{r['particle_steps_per_second_per_rank']:>14.4g} {r['ksp_iterations_per_step']:>8.1f} "
-            f"{r['peak_rss_bytes_per_particle']:>10.0f}  {shares}")
+            f"{r['peak_rss_bytes_per_particle']:>10.0f} "
+            f"{r.get('minor_faults_per_step', float('nan')):>11.0f}  {shares}")
 
 
 def markdown_table(results: list[dict], shares: str = "phase_fractions") -> str:

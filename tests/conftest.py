@@ -118,9 +118,17 @@ def mpi_tmp_path():
 
 
 @pytest.fixture(autouse=True)
-def _collect_petsc_objects():
-    # PETSc objects are collective: destroy leftovers on every rank together.
+def _collect_petsc_objects(request):
+    # Every rank at the same test: a rank a test ahead of the others matched their
+    # collectives and read the previous test's directory (one 3-rank CI run, not
+    # reproduced since); this names the ranks' tests instead.
+    if COMM.size > 1:
+        tests = COMM.allgather(request.node.nodeid)
+        if len(set(tests)) > 1:
+            pytest.fail("ranks out of step: " + "; ".join(
+                f"rank {rank} at {test}" for rank, test in enumerate(tests)))
     yield
+    # PETSc objects are collective: destroy leftovers on every rank together.
     gc.collect()
     COMM.barrier()
 

@@ -207,6 +207,12 @@ def test_command_line_writes_json_and_scaling_report(tmp_path):
     assert "taylor_green" in done.stdout
     report = json.loads(out.read_text())
     assert report["results"][0]["particles"] == 400
+    # the printed row has the JSON's faults a step, after the memory per particle
+    header, row = (line.split() for line in done.stdout.splitlines()
+                   if line.startswith(("case", "taylor_green")))
+    assert header[header.index("faults/step") - 1] == "B/particle"
+    faults = report["results"][0]["minor_faults_per_step"]
+    assert faults > 0 and row[8] == f"{faults:.0f}"
     table = subprocess.run([PYTHON, "-m", "mpisph.bench", "--scaling-report", str(out)],
                            cwd=REPO, capture_output=True, text=True, timeout=60)
     assert table.returncode == 0, table.stderr
