@@ -114,14 +114,20 @@ def comm():
 def mpi_tmp_path():
     """A temporary directory shared by every rank (made on rank 0, broadcast)."""
     with temporary_directory(COMM) as path:
+        # a rank whose broadcasts are out of step with rank 0's would get another
+        # test's directory: name that, not the assertion it would fail
+        paths = COMM.allgather(path)
+        if len(set(paths)) > 1:
+            pytest.fail("ranks out of step: " + "; ".join(
+                f"rank {rank} got {p}" for rank, p in enumerate(paths)))
         yield path
 
 
 @pytest.fixture(autouse=True)
 def _collect_petsc_objects(request):
-    # Every rank at the same test: a rank a test ahead of the others matched their
-    # collectives and read the previous test's directory (one 3-rank CI run, not
-    # reproduced since); this names the ranks' tests instead.
+    # Every rank at the same test: in one 3-rank CI run rank 1 found a run's files in
+    # a directory whose test wrote none (not reproduced since), as a rank out of step
+    # with rank 0's collectives would; this check and mpi_tmp_path's name such a rank.
     if COMM.size > 1:
         tests = COMM.allgather(request.node.nodeid)
         if len(set(tests)) > 1:
