@@ -104,6 +104,69 @@ def release_freed_memory() -> bool:
                 and mallopt(M_TRIM_THRESHOLD, MMAP_THRESHOLD))
 
 
+HUGE_PAGES_VARIABLE = "MPISPH_HUGE_PAGES"
+"""Set to 0 to run without ``HUGE_PAGE_TUNABLE`` (``exec_with_huge_pages``)."""
+
+HUGE_PAGE_TUNABLE = "glibc.malloc.hugetlb=1"
+"""glibc's (2.35 on) tunable for malloc to madvise(MADV_HUGEPAGE) its mappings from 2 MiB
+on and its heap's growth, for transparent huge pages where the kernel grants them only
+on request (``madvise`` mode, Debian's default).  BoomerAMG's set-up allocates its
+hierarchy afresh every step: 2D Taylor-Green on 1 rank, 10^6 particles, 180,000 minor
+page faults a step fell to 57,000 and the step from 3.86-3.93 to 3.33-3.44 s, the peak
+1,686 to 1,692 B a particle (docs/performance-history.md, thirteenth round).  Read by
+glibc only as the process starts: hence the re-execution."""
+
+THP_MODE_FILE = "/sys/kernel/mm/transparent_hugepage/enabled"
+
+
+def huge_page_environment(environ, libc: tuple[str, str], thp_mode: str | None) -> dict | None:
+    """The environment to re-execute with for ``HUGE_PAGE_TUNABLE`` (``environ`` with it
+    added to ``GLIBC_TUNABLES``), or None where it would change nothing or is not
+    wanted: not glibc >= 2.35, transparent huge pages not in ``madvise`` mode
+    (``thp_mode``: the text of ``THP_MODE_FILE``, the mode in brackets), the tunable
+    already set (this process is the re-executed one), or ``MPISPH_HUGE_PAGES=0``."""
+    if environ.get(HUGE_PAGES_VARIABLE, "1").strip() == "0":
+        return None
+    name, version = libc
+    try:
+        if name != "glibc" or tuple(int(v) for v in version.split(".")[:2]) < (2, 35):
+            return None
+    except ValueError:
+        return None
+    if thp_mode is None or "[madvise]" not in thp_mode:
+        return None
+    tunables = environ.get("GLIBC_TUNABLES", "")
+    if "glibc.malloc.hugetlb" in tunables:
+        return None
+    env = dict(environ)
+    env["GLIBC_TUNABLES"] = f"{tunables}:{HUGE_PAGE_TUNABLE}" if tunables else HUGE_PAGE_TUNABLE
+    return env
+
+
+def exec_with_huge_pages() -> None:
+    """Re-execute this process (the same command line, ``sys.orig_argv``) with
+    ``HUGE_PAGE_TUNABLE`` where ``huge_page_environment`` says so; return where not, or
+    if the execution fails.  Call first thing in a command's entry point, before MPI
+    starts: the process keeps its id, so mpirun and srun still know the rank."""
+    if not sys.platform.startswith("linux") or not getattr(sys, "orig_argv", None):
+        return
+    import platform
+    try:
+        with open(THP_MODE_FILE) as f:
+            thp_mode = f.read()
+    except OSError:
+        thp_mode = None
+    env = huge_page_environment(os.environ, platform.libc_ver(), thp_mode)
+    if env is None or not sys.executable:
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    try:
+        os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
+    except OSError:
+        return
+
+
 def mpi():
     """Return mpi4py's ``MPI`` module."""
     _require("mpi4py", "python3-mpi4py")

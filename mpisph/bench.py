@@ -247,6 +247,8 @@ def run_benchmark(comm, PETSc, sizes: dict[int, list[float]], steps: int, repeat
         "cpus": os.cpu_count(),
         "numpy": np.__version__,
         "petsc": ".".join(str(v) for v in PETSc.Sys.getVersion()),
+        # malloc's transparent huge pages (_deps.exec_with_huge_pages) on or not
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
         "phases": {**PHASES, OTHER: "outside every phase"},
         "results": results,
     }
@@ -541,4 +543,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from ._deps import exec_with_huge_pages
+    exec_with_huge_pages()   # as python -m mpisph does: the benchmark measures what runs
     sys.exit(main())

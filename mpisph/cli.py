@@ -189,6 +189,14 @@ def early_error(err: MpisphError, prog: str = "mpisph") -> int:
     return err.exit_code
 
 
+def command() -> int:
+    """The ``mpisph`` command: ``main`` in a process with malloc's huge pages
+    (``_deps.exec_with_huge_pages``)."""
+    from ._deps import exec_with_huge_pages
+    exec_with_huge_pages()
+    return main()
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:

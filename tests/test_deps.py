@@ -22,3 +22,60 @@ def test_petsc_imports_when_petsc_dir_is_set_after_python_started():
                          env=env, timeout=120)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip().startswith("(3,")
+
+
+MADVISE = "always [madvise] never\n"
+
+
+@pytest.mark.parametrize("environ, libc, thp, expected", [
+    ({}, ("glibc", "2.36"), MADVISE, "glibc.malloc.hugetlb=1"),
+    # the user's tunables are kept
+    ({"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}, ("glibc", "2.35"), MADVISE,
+     "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"),
+    # the re-executed process (or a user's own setting) is left as it is
+    ({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}, ("glibc", "2.36"), MADVISE, None),
+    ({"MPISPH_HUGE_PAGES": "0"}, ("glibc", "2.36"), MADVISE, None),
+    ({}, ("glibc", "2.34"), MADVISE, None),        # no such tunable before 2.35
+    ({}, ("", ""), MADVISE, None),                  # musl, or unknown
+    ({}, ("glibc", "2.36"), "[always] madvise never\n", None),   # huge pages anyway
+    ({}, ("glibc", "2.36"), "always madvise [never]\n", None),
+    ({}, ("glibc", "2.36"), None, None),            # no THP file
+])
+def test_huge_pages_are_asked_for_only_where_they_change_something(environ, libc, thp,
+                                                                   expected):
+    from mpisph._deps import huge_page_environment
+    env = huge_page_environment(environ, libc, thp)
+    if expected is None:
+        assert env is None
+    else:
+        assert env["GLIBC_TUNABLES"] == expected
+        assert {k: v for k, v in env.items() if k != "GLIBC_TUNABLES"} == {
+            k: v for k, v in environ.items() if k != "GLIBC_TUNABLES"}
+
+
+@pytest.mark.serial
+@pytest.mark.parametrize("opt_out", [False, True])
+def test_the_entry_point_reexecutes_itself_with_the_tunable_and_its_command_line(opt_out):
+    """exec_with_huge_pages re-executes the same command line (here -c and an argument)
+    once, with GLIBC_TUNABLES as huge_page_environment gives it; MPISPH_HUGE_PAGES=0
+    (or a machine where it would change nothing) runs on as it is."""
+    import platform
+    from mpisph._deps import THP_MODE_FILE, huge_page_environment
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("GLIBC_TUNABLES", "MPISPH_HUGE_PAGES")}
+    if opt_out:
+        env["MPISPH_HUGE_PAGES"] = "0"
+    thp = open(THP_MODE_FILE).read() if os.path.exists(THP_MODE_FILE) else None
+    expected = huge_page_environment(env, platform.libc_ver(), thp)
+    code = ("import os, sys\n"
+            "print('start', flush=True)\n"
+            "from mpisph._deps import exec_with_huge_pages\n"
+            "exec_with_huge_pages()\n"
+            "print(sys.argv[1], os.environ.get('GLIBC_TUNABLES'))")
+    run = subprocess.run([PYTHON, "-c", code, "an-argument"], capture_output=True, text=True,
+                         cwd=REPO, env=env, timeout=60)
+    assert run.returncode == 0, run.stderr
+    tunables = None if expected is None else expected["GLIBC_TUNABLES"]
+    starts = 1 if expected is None else 2
+    assert run.stdout.splitlines() == ["start"] * starts + [f"an-argument {tunables}"]
+    assert (expected is None) == opt_out or thp is None or "[madvise]" not in thp
