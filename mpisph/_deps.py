@@ -111,10 +111,11 @@ HUGE_PAGE_TUNABLE = "glibc.malloc.hugetlb=1"
 """glibc's (2.35 on) tunable for malloc to madvise(MADV_HUGEPAGE) its mappings from 2 MiB
 on and its heap's growth, for transparent huge pages where the kernel grants them only
 on request (``madvise`` mode, Debian's default).  BoomerAMG's set-up allocates its
-hierarchy afresh every step: 2D Taylor-Green on 1 rank, 10^6 particles, 180,000 minor
-page faults a step fell to 57,000 and the step from 3.86-3.93 to 3.33-3.44 s, the peak
-1,686 to 1,692 B a particle (docs/performance-history.md, thirteenth round).  Read by
-glibc only as the process starts: hence the re-execution."""
+hierarchy afresh every step: 2D Taylor-Green on 1 rank, 10^6 particles, 179,000 minor
+page faults a step fell to 56,000 and the step from 3.56-3.64 to 3.20-3.39 s, the peak
+1,686 to 1,691 B a particle (1,904 to 1,906 after 50 steps); 10^5 2-3% faster; 2 ranks
+at 2.5x10^5 0.66-0.75 to 0.58-0.61 s (docs/performance-history.md, thirteenth round).
+Read by glibc only as the process starts: hence the re-execution."""
 
 THP_MODE_FILE = "/sys/kernel/mm/transparent_hugepage/enabled"
 
