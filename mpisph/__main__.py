@@ -1,10 +1,6 @@
-"""``python -m mpisph``: see cli.py."""
+"""``python -m mpisph``: the ``mpisph`` command (cli.py)."""
 import sys
 
-from ._deps import exec_with_huge_pages
+from .cli import command
 
-exec_with_huge_pages()   # before MPI starts (glibc reads the tunable at start-up)
-
-from .cli import main  # noqa: E402
-
-sys.exit(main())
+sys.exit(command())

@@ -82,7 +82,8 @@ class Timers:
         self.cpu_seconds: list[float] | None = None
         self.faults: list[int] | None = None
         self.started = perf_counter()
-        self.step_marks: list[tuple[float, float, list[float], list[float] | None]] | None = None
+        self.step_marks: list[tuple[float, float, list[float], list[float] | None,
+                                    int, list[int] | None]] | None = None
         self._stack: list[int] = []
         self._since = 0.0
         self._cpu_since = 0.0

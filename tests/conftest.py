@@ -110,31 +110,36 @@ def comm():
     return COMM
 
 
+def _fail_unless_alike(value, what: str) -> None:
+    """Fail on every rank, naming each rank's ``value`` ("rank R WHAT VALUE"), unless all
+    ranks hold the same: in one 3-rank CI run rank 1 found a run's files in a directory
+    whose test wrote none (not reproduced since), as a rank out of step with rank 0's
+    collectives would."""
+    values = COMM.allgather(value)
+    if len(set(values)) > 1:
+        pytest.fail("ranks out of step: " + "; ".join(
+            f"rank {rank} {what} {v}" for rank, v in enumerate(values)))
+
+
 @pytest.fixture
 def mpi_tmp_path():
     """A temporary directory shared by every rank (made on rank 0, broadcast)."""
     with temporary_directory(COMM) as path:
-        # a rank whose broadcasts are out of step with rank 0's would get another
-        # test's directory: name that, not the assertion it would fail
-        paths = COMM.allgather(path)
-        if len(set(paths)) > 1:
-            pytest.fail("ranks out of step: " + "; ".join(
-                f"rank {rank} got {p}" for rank, p in enumerate(paths)))
+        _fail_unless_alike(path, "got")   # not another test's directory
         yield path
 
 
 @pytest.fixture(autouse=True)
-def _collect_petsc_objects(request):
-    # Every rank at the same test: in one 3-rank CI run rank 1 found a run's files in
-    # a directory whose test wrote none (not reproduced since), as a rank out of step
-    # with rank 0's collectives would; this check and mpi_tmp_path's name such a rank.
+def _ranks_in_step(request):
+    """Every rank at the same test before it starts (under mpirun)."""
     if COMM.size > 1:
-        tests = COMM.allgather(request.node.nodeid)
-        if len(set(tests)) > 1:
-            pytest.fail("ranks out of step: " + "; ".join(
-                f"rank {rank} at {test}" for rank, test in enumerate(tests)))
-    yield
+        _fail_unless_alike(request.node.nodeid, "at")
+
+
+@pytest.fixture(autouse=True)
+def _collect_petsc_objects():
     # PETSc objects are collective: destroy leftovers on every rank together.
+    yield
     gc.collect()
     COMM.barrier()
 
