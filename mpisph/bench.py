@@ -8,10 +8,12 @@ Each size builds a ``Simulation`` of runs/taylor_green.toml (2D) or
 runs/taylor_green_3d.toml (3D) whose box is the case's (cubic) box tiled m
 times per axis, with ``round(N^(1/d))`` particles per axis: the spacing stays
 near the case's, so dt, h and the neighbour count per particle are the
-validated case's at every size.  It runs one warm-up step, then ``--steps``
-measured steps (set-up, the warm-up and the snapshots are not measured; the
-window runs from the end of the warm-up step's work to the end of the last
-step's work, ``Timers.mark_step``).  ``--repeat K`` keeps the fastest of K runs.
+validated case's at every size.  It runs ``--warmup`` steps (default
+``WARMUP_STEPS``, 30: long enough for the particles to leave their initial lattice,
+whose solve is not a run's), then ``--steps`` measured steps (set-up, the warm-up
+and the snapshots are not measured; the window runs from the end of the last
+warm-up step's work to the end of the last step's work, ``Timers.mark_step``).
+``--repeat K`` keeps the fastest of K runs.
 
 Reported per size: particles, ranks, wall seconds per step (slowest rank) and
 CPU seconds per step (the busiest rank: less sensitive to other jobs on shared
@@ -68,7 +70,15 @@ TWO_PHASE = "two_phase"
 CASE_FILES = {2: RUNS / "taylor_green.toml", 3: RUNS / "taylor_green_3d.toml",
               TWO_PHASE: RUNS / "rayleigh_taylor.toml"}
 DEFAULT_SIZES = {2: (1e4, 1e5), 3: (3e4,), TWO_PHASE: (1e4, 1e5)}
-WARMUP_STEPS = 1
+WARMUP_STEPS = 30
+"""Steps run before the measured ones (``--warmup``).  The case starts on a lattice, on
+which BoomerAMG's hierarchy is the cheapest it will be: in 2D Taylor-Green (AMD kind,
+session 25) its operator complexity is 1.35 for the first 6 steps, climbs as the
+particles leave the lattice and stays at 2.0-2.2 from step 25 on (10^4, 400 steps), and
+the solve of steps 31-40 takes 1.8x that of steps 2-6 at 10^5 (9.5 CG iterations
+against 5.6); the rest of the step does not change.  One warm-up step, as before session
+25, measured that first state instead of a run's (docs/performance-history.md,
+fourteenth round)."""
 PHASE_COLUMNS = {"neighbour_search": "nbr", "halo_exchange": "halo", "operators": "ops",
                  "viscous_solve": "visc", "matrix_assembly": "asm", "amg_setup": "amg", "ksp_solve": "ksp",
                  "shifting": "shift", "output": "out", OTHER: "other"}
@@ -101,9 +111,10 @@ def refined_lattice(case, n_target: float) -> tuple[list[str], dict]:
                                                 "upper": list(map(float, case.domain.upper))}
 
 
-def run_overrides(case, steps: int) -> list[str]:
-    """Overrides that stop after the warm-up plus ``steps`` and write no snapshots on the way."""
-    total = WARMUP_STEPS + steps
+def run_overrides(case, steps: int, warmup: int = WARMUP_STEPS) -> list[str]:
+    """Overrides that stop after ``warmup`` plus ``steps`` steps and write no snapshots on
+    the way."""
+    total = warmup + steps
     out = [f"time.max_steps={total}", "output.every=0", "output.progress_seconds=1e9"]
     if case.time.dt is not None and case.time.dt * total > case.time.end:
         out.append(f"time.end={case.time.dt * (total + 1)!r}")
@@ -143,9 +154,10 @@ def _peak_rss_bytes() -> int:
 
 
 def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: bool = True,
-            overrides: tuple[str, ...] = ()) -> dict:
-    """Run one size (collective) and return its measurements (the same on every rank).
-    ``overrides``: the user's ``--set`` items, after the benchmark's own."""
+            overrides: tuple[str, ...] = (), warmup: int = WARMUP_STEPS) -> dict:
+    """Run one size (collective): ``warmup`` steps, then ``steps`` measured ones; return
+    the measurements (the same on every rank).  ``overrides``: the user's ``--set``
+    items, after the benchmark's own."""
     from mpi4py import MPI
 
     from .case import load_case
@@ -153,7 +165,8 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: boo
 
     base = load_case(str(case_path))
     lattice, layout = (tiled_lattice if tile else refined_lattice)(base, n_target)
-    case = load_case(str(case_path), lattice + run_overrides(base, steps) + list(overrides))
+    case = load_case(str(case_path),
+                     lattice + run_overrides(base, steps, warmup) + list(overrides))
     with temporary_directory(comm, prefix="mpisph-bench-") as outdir:
         gc.collect()
         _release_free_memory()
@@ -168,12 +181,11 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: boo
                 sim.timers.track_cpu()
                 sim.timers.track_faults()
                 sim.run()
-                wall, seconds = sim.timers.window(WARMUP_STEPS - 1, WARMUP_STEPS + steps - 1)
-                cpu, cpu_seconds = sim.timers.cpu_window(WARMUP_STEPS - 1,
-                                                         WARMUP_STEPS + steps - 1)
-                faults, phase_faults = sim.timers.faults_window(WARMUP_STEPS - 1,
-                                                                WARMUP_STEPS + steps - 1)
-                its = sim.ksp_iterations[WARMUP_STEPS:WARMUP_STEPS + steps]
+                first, last = warmup - 1, warmup + steps - 1    # step marks: ends of steps
+                wall, seconds = sim.timers.window(first, last)
+                cpu, cpu_seconds = sim.timers.cpu_window(first, last)
+                faults, phase_faults = sim.timers.faults_window(first, last)
+                its = sim.ksp_iterations[warmup:warmup + steps]
                 n = sim.n_global
                 rebuilds = sim.neighbourhood.rebuilds
             peak = comm.allreduce(_peak_rss_bytes(), op=MPI.SUM)
@@ -192,7 +204,7 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: boo
         "particles": n,
         "ranks": comm.size,
         "steps": steps,
-        "warmup_steps": WARMUP_STEPS,
+        "warmup_steps": warmup,
         "spacing": layout["spacing"],
         "tiles_per_axis": layout["tiles"],
         "domain_upper": layout["upper"],
@@ -218,7 +230,8 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: boo
 
 
 def run_benchmark(comm, PETSc, sizes: dict[int, list[float]], steps: int, repeat: int = 1,
-                  out=sys.stdout, overrides: tuple[str, ...] = (), per_rank: bool = False) -> dict:
+                  out=sys.stdout, overrides: tuple[str, ...] = (), per_rank: bool = False,
+                  warmup: int = WARMUP_STEPS) -> dict:
     """Every (dim, size), the fastest of ``repeat`` runs each (collective); with
     ``per_rank`` a size is particles per rank (weak scaling)."""
     results = []
@@ -226,7 +239,7 @@ def run_benchmark(comm, PETSc, sizes: dict[int, list[float]], steps: int, repeat
         for size in dim_sizes:
             n_target = size * comm.size if per_rank else size
             runs = [measure(comm, PETSc, CASE_FILES[dim], n_target, steps,
-                            tile=dim != TWO_PHASE, overrides=overrides)
+                            tile=dim != TWO_PHASE, overrides=overrides, warmup=warmup)
                     for _ in range(repeat)]
             best = dict(min(runs, key=lambda r: r["seconds_per_step"]))
             best["particles_per_rank_target"] = size if per_rank else None
@@ -407,6 +420,10 @@ def parse_arguments(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
                              "(runs/rayleigh_taylor.toml refined to each size: GMRES, shifting, "
                              "level-set correction, mass redistribution; default sizes 1e4 1e5)")
     parser.add_argument("--steps", type=int, default=5, help="measured steps (default 5)")
+    parser.add_argument("--warmup", type=int, default=WARMUP_STEPS, metavar="K",
+                        help=f"steps run before the measured ones (default {WARMUP_STEPS}: "
+                             "the particles have left their initial lattice, on which the "
+                             "solve is cheaper than in the rest of a run)")
     parser.add_argument("--per-rank", action="store_true",
                         help="each size is particles per rank (weak scaling: N = size x ranks)")
     parser.add_argument("--repeat", type=int, default=1,
@@ -423,8 +440,8 @@ def parse_arguments(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     petsc_help = [w for w in argv if w == "-help"]
     args, rest = parser.parse_known_args([w for w in argv if w != "-help"])
     rest = petsc_help + rest
-    if args.steps < 1 or args.repeat < 1:
-        parser.error("--steps and --repeat must be at least 1")
+    if args.steps < 1 or args.repeat < 1 or args.warmup < 1:
+        parser.error("--steps, --warmup and --repeat must be at least 1")
     unknown = [w for w in rest if w.startswith("--")]
     if unknown:
         parser.error(f"unknown option {unknown[0]} (PETSc options take one dash)")
@@ -432,7 +449,7 @@ def parse_arguments(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
 
 
 def check_sizes(sizes: dict, steps: int, ranks: int, overrides: tuple[str, ...] = (),
-                per_rank: bool = False) -> None:
+                per_rank: bool = False, warmup: int = WARMUP_STEPS) -> None:
     """Load every case the benchmark would run (as ``measure`` does, without building
     anything): a CaseError before the first run, naming ``--set`` for the user's own
     overrides and ``--sizes`` for what the benchmark derives from a size (the spacing
@@ -442,13 +459,13 @@ def check_sizes(sizes: dict, steps: int, ranks: int, overrides: tuple[str, ...] 
     for dim, dim_sizes in sizes.items():
         base = load_case(str(CASE_FILES[dim]))
         if overrides:   # "--set: ..." is the user's; with the run's own stop, as measured
-            load_case(str(CASE_FILES[dim]), run_overrides(base, steps) + list(overrides))
+            load_case(str(CASE_FILES[dim]), run_overrides(base, steps, warmup) + list(overrides))
         for size in dim_sizes:
             lattice, _ = (tiled_lattice if dim != TWO_PHASE else refined_lattice)(
                 base, size * ranks if per_rank else size)
             try:
                 load_case(str(CASE_FILES[dim]),
-                          lattice + run_overrides(base, steps) + list(overrides))
+                          lattice + run_overrides(base, steps, warmup) + list(overrides))
             except CaseError as err:
                 reason = str(err).removeprefix("--set: ")
                 keys = " and ".join(item.partition("=")[0] for item in lattice)
@@ -498,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
     comm = mpi().COMM_WORLD
     try:
         # collective: every rank loads the same cases; rank 0 alone writes the JSON
-        check_sizes(sizes, args.steps, comm.size, tuple(args.set), args.per_rank)
+        check_sizes(sizes, args.steps, comm.size, tuple(args.set), args.per_rank, args.warmup)
         refusal = comm.bcast(json_refusal(args.json) if args.json and comm.rank == 0
                              else None, root=0)
         if refusal is not None:
@@ -506,7 +523,8 @@ def main(argv: list[str] | None = None) -> int:
         if comm.rank == 0:
             print(table_header(), flush=True)
         report = run_benchmark(comm, PETSc, sizes, args.steps, args.repeat,
-                               overrides=tuple(args.set), per_rank=args.per_rank)
+                               overrides=tuple(args.set), per_rank=args.per_rank,
+                               warmup=args.warmup)
     except MpisphError as err:
         if getattr(err, "collective", True):
             if comm.rank == 0:

@@ -24,13 +24,13 @@ RESULT_KEYS = {"particles", "ranks", "seconds_per_step", "particle_steps_per_sec
 @pytest.mark.parametrize("dim, n_target, n_expected", [(2, 400, 400), (3, 512, 512),
                                                       (bench.TWO_PHASE, 800, 800)])
 def test_benchmark_reports_every_key_and_phase_shares_sum_to_one(dim, n_target, n_expected):
-    report = bench.run_benchmark(COMM, PETSc, {dim: [n_target]}, steps=1, out=None)
+    report = bench.run_benchmark(COMM, PETSc, {dim: [n_target]}, steps=1, out=None, warmup=2)
     assert report["ranks"] == COMM.size
     (result,) = report["results"]
     assert RESULT_KEYS <= set(result)
     assert result["particles"] == n_expected
     assert result["ranks"] == COMM.size
-    assert result["steps"] == 1
+    assert result["steps"] == 1 and result["warmup_steps"] == 2
     assert set(result["phase_fractions"]) == set(PHASES) | {OTHER}
     for shares in ("phase_fractions", "phase_cpu_fractions"):
         assert set(result[shares]) == set(PHASES) | {OTHER}
@@ -47,12 +47,25 @@ def test_overrides_reach_every_run_and_time_the_viscous_solve():
     time of its own (phase viscous_solve), which the explicit run's is not."""
     shares = {}
     for scheme in ("explicit", "implicit"):
-        report = bench.run_benchmark(COMM, PETSc, {2: [400]}, steps=1, out=None,
+        report = bench.run_benchmark(COMM, PETSc, {2: [400]}, steps=1, out=None, warmup=1,
                                      overrides=(f"viscosity.scheme={scheme}",))
         shares[scheme] = report["results"][0]["phase_fractions"]["viscous_solve"]
     assert shares["explicit"] == 0.0 < shares["implicit"]
     args, _ = bench.parse_arguments(["--set", "viscosity.scheme=implicit", "--set", "a.b=1"])
     assert args.set == ["viscosity.scheme=implicit", "a.b=1"]
+
+
+def test_a_run_is_its_warm_up_and_its_measured_steps():
+    """``--warmup K --steps S`` stops the case after K + S steps, and its dt-fixed end
+    moves out of the way when K + S steps would pass it."""
+    base = load_case(str(bench.CASE_FILES[2]))
+    assert f"time.max_steps={bench.WARMUP_STEPS + 5}" in bench.run_overrides(base, 5)
+    assert "time.max_steps=5" in bench.run_overrides(base, 2, warmup=3)
+    long = bench.run_overrides(base, 10, warmup=bench.WARMUP_STEPS + 400)
+    case = load_case(str(bench.CASE_FILES[2]), long)
+    assert case.time.end > case.time.dt * (bench.WARMUP_STEPS + 410)
+    args, _ = bench.parse_arguments(["--warmup", "7"])
+    assert args.warmup == 7 and bench.parse_arguments([])[0].warmup == bench.WARMUP_STEPS
 
 
 def test_tiled_lattice_keeps_the_spacing_and_tiles_the_box():
@@ -131,11 +144,13 @@ def test_summary_has_the_time_breakdown(mpi_tmp_path):
 
 def test_per_rank_sizes_grow_with_the_rank_count():
     """--per-rank: a size is particles a rank, the lattice the nearest square to size x ranks."""
-    report = bench.run_benchmark(COMM, PETSc, {2: [200]}, steps=1, out=None, per_rank=True)
+    report = bench.run_benchmark(COMM, PETSc, {2: [200]}, steps=1, out=None, per_rank=True,
+                                 warmup=1)
     (result,) = report["results"]
     assert result["particles"] == round((200 * COMM.size) ** 0.5) ** 2
     assert result["particles_per_rank_target"] == 200
-    strong = bench.run_benchmark(COMM, PETSc, {2: [200]}, steps=1, out=None)["results"][0]
+    strong = bench.run_benchmark(COMM, PETSc, {2: [200]}, steps=1, out=None,
+                                 warmup=1)["results"][0]
     assert strong["particles"] == 196 and strong["particles_per_rank_target"] is None
 
 
@@ -207,6 +222,7 @@ def test_command_line_writes_json_and_scaling_report(tmp_path):
     assert "taylor_green" in done.stdout
     report = json.loads(out.read_text())
     assert report["results"][0]["particles"] == 400
+    assert report["results"][0]["warmup_steps"] == bench.WARMUP_STEPS > 1
     # the printed row has the JSON's faults a step, after the memory per particle
     header, row = (line.split() for line in done.stdout.splitlines()
                    if line.startswith(("case", "taylor_green")))
@@ -267,7 +283,8 @@ BAD_BENCH_ARGS = [
     (["--sizes", "1e99"], 2, "--sizes 1e+99: no taylor_green case"),
     (["--sizes", "400", "--set", "time.foo=1"], 2, "--set: unknown key 'time.foo'"),
     (["--set", "bad"], 2, "--set 'bad': expected KEY=VALUE"),
-    (["--steps", "0"], 2, "--steps and --repeat must be at least 1"),
+    (["--steps", "0"], 2, "--steps, --warmup and --repeat must be at least 1"),
+    (["--warmup", "0"], 2, "--steps, --warmup and --repeat must be at least 1"),
     (["--scaling-report", "nope.json"], 4, "nope.json: cannot read benchmark results: No such file"),
     (["--scaling-report", "NORESULTS"], 4, "cannot read benchmark results: no 'results' list"),
     (["--scaling-report", "NOTJSON"], 4, "cannot read benchmark results: not JSON"),
