@@ -442,11 +442,11 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     with timers.phase("matrix_assembly"):
         # one pass: the x* pair geometry (in the scratch arrays: dropped before the x^{n+1}
         # one is built), eq. (8)'s coefficients, the rows of A and of the preconditioner's
-        # matrix; the rows in scratch too unless a set-up may be reused (then the last
-        # step's matrix is alive while these are written)
+        # matrix, in scratch too unless the last step's matrices are still alive (a set-up
+        # of hypre's kept for reuse holds its own copy of its matrix: they are not)
         system = assemble_system(
             nb.pairs, x_all, nb.h, volume, rho, row, first_row, split, pc_cutoff, nb.scratch,
-            rows_in_scratch=solver.reuse_steps == 0,
+            rows_in_scratch=not solver.keeps_matrices,
             keep_coefficients=bool(np.any(offset)) or kappa is not None,
             velocity=None if gradient_correction else v_star_all)
     del x_all

@@ -7,12 +7,12 @@ arrays become the matrix's storage, no copy; on several they are first split
 into PETSc's diagonal and off-diagonal blocks, which PETSc then keeps as they
 are).  The KSP (hypre BoomerAMG by default) is created once per run and reused;
 a new matrix is made each step because particles move and the sparsity
-changes.  By default the preconditioner (the AMG hierarchy) is set up afresh
-every step and, with the matrix, dropped as soon as the solve is done, so that
-neither sits beside the next step's arrays (peak memory).  Opt-in
-(``PC_REUSE_STEPS``): the hierarchy of a step ago still preconditions CG well,
-as the particles move a fraction of their spacing per step, and may be reused
-for a few steps; CG itself always iterates on the current matrix to the same
+changes.  The preconditioner (the AMG hierarchy) built for one step's matrix is
+reused for up to ``PC_REUSE_STEPS`` more steps while the rows name the same
+particles (one rank between reorderings; on several ranks migrations change the
+rows of most steps, and each step sets up afresh): the hierarchy of a step ago
+still preconditions CG well, as the particles move a fraction of their spacing
+per step; CG itself always iterates on the current matrix to the same
 tolerance.
 """
 from __future__ import annotations
@@ -248,19 +248,20 @@ preconditioners than hypre's always get A."""
 
 PC_SUPPORT_OPTION = "mpisph_pc_support"
 
-PC_REUSE_STEPS = 0
-"""Steps that may reuse one preconditioner set-up after the step that built it (0, the
-default: a fresh set-up every step); the PETSc option ``-mpisph_pc_reuse N`` (or
-``[solver.options] mpisph_pc_reuse = N``) sets it.  Off by default for memory: a reused
-hierarchy, and hypre's copy of the matrix it was built for, stay alive between steps
-(2D Taylor-Green, 10^6 particles, 1 rank: peak 2.38 kB a particle with 5 against 1.81
-without, and 7.9 against 11.0 CPU s a step; 10^5: 0.69 against 1.12 s, README,
-performance); on several ranks migrations change the rows of most steps, and a fresh
-set-up follows anyway.  Since the set-up is on the near pairs (``PC_SUPPORT``) it no
-longer pays either: 10^6, 6.66 against 6.56 CPU s a step, 2.41 against 1.80 kB.  The
-accuracy moves within what round-off moves it: Taylor-Green
-to t = 1, L2 0.49% with 5 against 0.46% without, and 0.48% / 0.50% without reuse at
-``rtol`` 1e-10 / 1e-12."""
+PC_REUSE_STEPS = 2
+"""Steps that may reuse one preconditioner set-up after the step that built it (0: a
+fresh set-up every step); the PETSc option ``-mpisph_pc_reuse N`` (or ``[solver.options]
+mpisph_pc_reuse = N``) sets it.  Measured in a run's steady state (2D Taylor-Green, one
+rank, AMD kind, from step 31 on: on the initial lattice the set-up is a third as dear,
+docs/performance-history.md, fourteenth round): 10^5, 0.614-0.628 s a step with 0,
+0.518-0.631 with 1, 0.479-0.491 with 2, 0.489-0.512 with 3, 0.460-0.496 with 5 (9.5, 9.6,
+9.9, 9.9, 10.1 CG iterations); 10^6, 7.26 against 4.77 s with 2, the peak 1,899 against
+1,880 B a particle.  The solve drops its matrices as soon as it is done and keeps only the
+set-up (``_keep_only_the_setup``); before session 25 the old matrices stayed too, and
+the peak at 10^6 was 2,374 B a particle with 2 (2.41 kB with 5 in the fourth round), which
+kept the reuse off by default.  Only the preconditioner changes, the answer is CG's to
+its tolerance: Taylor-Green to t = 1, L2 0.49% with 5 against 0.46% without, and 0.48% /
+0.50% without reuse at ``rtol`` 1e-10 / 1e-12 (fourth round)."""
 
 PC_REUSE_EXTRA_ITERATIONS = 1
 """A reused set-up is dropped (the next step sets up afresh) once a solve took more
@@ -379,6 +380,7 @@ class PressureSolver:
                 inserted.append(prefix + option)
         try:
             self.reuse_steps = _reuse_steps(PETSc, db, prefix)
+            reuse_asked = db.hasName(prefix + PC_REUSE_OPTION)
             pc_support = _pc_support(PETSc, db, prefix)
             self.ksp = PETSc.KSP().create(comm=comm)
             if prefix:
@@ -405,6 +407,10 @@ class PressureSolver:
             for name in inserted:
                 db.delValue(name)
         self.pc_type = self.ksp.getPC().getType()
+        if self.pc_type != "hypre" and not reuse_asked:
+            # the default reuse was measured with hypre's, whose set-up keeps its own copy
+            # of its matrix; other preconditioners reuse a set-up only when asked
+            self.reuse_steps = 0
         # in units of h; None: the preconditioner is set up on A
         self.pc_support = (pc_support if self.pc_type == "hypre" and pc_support < SUPPORT
                            else None)
@@ -423,6 +429,7 @@ class PressureSolver:
         self._last_iterations = 0
         self._setup_ids = None       # the row ids at the last set-up
         self._prepared = False       # prepare() ran for the coming matrix
+        self._held_setup = False     # a set-up kept after its matrices were dropped
         self._broken = False         # an error inside PETSc: the KSP is unusable
         self._setup_agreed = False   # the ranks compared their first set-up (_agree)
         self.rtol = rtol
@@ -475,21 +482,41 @@ class PressureSolver:
 
     def release(self) -> None:
         """Drop the operator, hypre's copy of it and the AMG hierarchy now (collective)."""
-        if self.matrix is not None:
+        if self.matrix is not None or self._held_setup:
             self.ksp.reset()        # type and options are kept
-            self.matrix.destroy()
-            self.matrix = None
-        if self.preconditioner_matrix is not None:
-            self.preconditioner_matrix.destroy()
-            self.preconditioner_matrix = None
+            self._held_setup = False
+        self._drop_matrices()
+
+    def _drop_matrices(self) -> None:
+        """Destroy this solver's handles of A and of the preconditioner's matrix."""
+        for mat in (self.matrix, self.preconditioner_matrix):
+            if mat is not None:
+                mat.destroy()
+        self.matrix = self.preconditioner_matrix = None
+
+    @property
+    def keeps_matrices(self) -> bool:
+        """Whether a solve's matrices outlive it (a set-up the next step may reuse, of a
+        preconditioner other than hypre's, which may read them when applied): the next
+        step's rows must not then be written into the arrays that are their storage."""
+        return self.reuse_steps > 0 and self.pc_type != "hypre"
+
+    def _keep_only_the_setup(self) -> None:
+        """After a solve whose set-up the next step may reuse: let go of A and of the
+        preconditioner's PETSc matrix (the KSP's operators become none), keeping the
+        set-up, which holds its own copy of the matrix it was built on (hypre's).  The
+        old matrices then no longer live beside the next step's search, pairs and new
+        rows: 2D Taylor-Green, 10^6 particles, ``mpisph_pc_reuse = 2``, from step 31 on,
+        peak 2,374 B a particle with them held (docs/performance-history.md, fourteenth
+        round)."""
+        self.ksp.setOperators(None, None)
+        self._drop_matrices()
+        self._held_setup = True
 
     def _set_matrix(self, csr, n_global: int, first_row: int | None, preconditioner) -> None:
         PETSc = self.PETSc
         n_local = len((csr.diagonal if isinstance(csr, SplitCSR) else csr)[0]) - 1
-        for mat in (self.matrix, self.preconditioner_matrix):
-            if mat is not None:
-                mat.destroy()
-        self.preconditioner_matrix = None
+        self._drop_matrices()
         if self.comm.size > 1 and first_row is None:
             first_row = int(self.comm.exscan(n_local) or 0)
         A = self._petsc_matrix(csr, n_global, first_row)
@@ -513,6 +540,7 @@ class PressureSolver:
                 self._residual.destroy()
             self._residual = self.rhs.duplicate()
             self.setups = self._since_setup = 0    # the reset dropped the set-up
+            self._held_setup = False
         P = self.preconditioner_matrix
         self.ksp.setOperators(A, P if P is not None else A)
         self.ksp.getPC().setReusePreconditioner(self._reusing)
@@ -596,11 +624,13 @@ class PressureSolver:
             self.true_residual_max = max(self.true_residual_max, self.true_residual)
             self.true_residual_step = step
         self._solves += 1
-        if self.reuse_steps == 0 and not keep:
+        if not keep and self.reuse_steps == 0:
             # nothing of this solve serves the next: the matrix and hierarchy go
             # now, not while the rest of the step and the next one's search run
             # (2D, 10^6 particles: 0.7 kB a particle)
             self.release()
+        elif not keep and not self.keeps_matrices:
+            self._keep_only_the_setup()
         return self.solution.array.copy(), iterations
 
     def _solve(self, rhs_local: np.ndarray, guess_local: np.ndarray, step: int) -> tuple[int, int]:

@@ -45,7 +45,7 @@ STEADY_WINDOW = 1.0   # default of time.steady_window
 REORDER_EVERY = 10
 """Steps between reorderings of the owned particles into cell order (``Decomposition.
 migrate``): often enough for memory locality as particles mix, rarely enough for the
-opt-in AMG set-up reuse (``ppe.PC_REUSE_STEPS``), which needs the rows' unknowns to stay."""
+AMG set-up reuse (``ppe.PC_REUSE_STEPS``), which needs the rows' unknowns to stay."""
 
 DIAGNOSTIC_COLUMNS = ["step", "time", "dt", "ksp_iterations", "max_speed",
                       "kinetic_energy", "max_shift", "neighbour_rebuilds"]

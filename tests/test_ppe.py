@@ -156,9 +156,10 @@ def test_preconditioner_reuse_keeps_the_solution(comm, reuse):
             csr = assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
             solver.set_matrix(csr, c.n_global, row_ids=c.ids[:n])
             p, _ = solver.solve(rhs, np.zeros(n), step=1)
-            # the residual of the current matrix, not of the one the set-up saw (a
-            # solver without reuse drops its matrix after the solve: a second one holds it)
-            assert (solver.matrix is None) == (reuse == 0)
+            # the residual of the current matrix, not of the one the set-up saw (the
+            # solver drops its matrix after the solve, keeping a set-up it may reuse:
+            # a second one holds it)
+            assert solver.matrix is None and solver.preconditioner_matrix is None
             checker.set_matrix(csr, c.n_global)
             r = checker.matrix.createVecLeft()
             checker.matrix.mult(solver.solution, r)
@@ -172,6 +173,34 @@ def test_preconditioner_reuse_keeps_the_solution(comm, reuse):
         solver.set_matrix(csr, c.n_global, row_ids=c.ids[:n][::-1].copy())
         solver.solve(rhs, np.zeros(n), step=2)
         assert solver.setups == (2 if reuse else 4)
+
+
+@pytest.mark.parametrize("pc_type, asked", [("hypre", None), ("jacobi", None), ("sor", 3)])
+def test_a_set_up_is_reused_by_default_with_hypre_and_when_asked_with_others(comm, pc_type,
+                                                                            asked):
+    """Without ``mpisph_pc_reuse`` hypre's set-up is reused (``PC_REUSE_STEPS``; the solve
+    then keeps only the set-up, which holds hypre's own copy of its matrix) and other
+    preconditioners set up every step.  Asked to reuse, another (SOR reads its matrix
+    when applied) keeps the solve's matrices, and its reused solves still converge."""
+    c = periodic_cloud(comm, 2, 16, perturb=0.1)
+    n = c.n_owned
+    rhs = centred(comm, -manufactured(c.x[:n]))
+    options = {**SOLVER, "ksp_type": "gmres", "pc_type": pc_type}
+    if asked is not None:
+        options["mpisph_pc_reuse"] = asked
+    with PressureSolver(comm, PETSc, options, null_space=True) as solver:
+        reuse = ppe.PC_REUSE_STEPS if pc_type == "hypre" else asked or 0
+        assert solver.reuse_steps == reuse and ppe.PC_REUSE_STEPS > 0
+        assert solver.keeps_matrices == (pc_type != "hypre" and reuse > 0)
+        for amplitude in (0.0, 0.05, 0.1):
+            rho = 1.0 + amplitude * np.sin(TWO_PI * c.x[:, 0])
+            coefficients = ops.pressure_laplacian_coefficients(c.geometry, c.volume, rho)
+            csr = assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
+            solver.set_matrix(csr, c.n_global, row_ids=c.ids[:n])
+            _, iterations = solver.solve(rhs, np.zeros(n), step=1)
+            assert 0 < iterations < 1000
+            assert (solver.matrix is not None) == solver.keeps_matrices
+        assert solver.setups == (1 if reuse else 3)
 
 
 def test_negative_reuse_is_a_case_error(comm):
