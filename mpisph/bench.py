@@ -76,7 +76,7 @@ which BoomerAMG's hierarchy is the cheapest it will be: in 2D Taylor-Green (AMD 
 session 25) its operator complexity is 1.35 for the first 6 steps, climbs as the
 particles leave the lattice and stays at 2.0-2.2 from step 25 on (10^4, 400 steps), and
 the solve of steps 31-40 takes 1.8x that of steps 2-6 at 10^5 (9.5 CG iterations
-against 5.6); the rest of the step does not change.  One warm-up step, as before session
+against 5.6); the rest of the step changes less.  One warm-up step, as before session
 25, measured that first state instead of a run's (docs/performance-history.md,
 fourteenth round)."""
 PHASE_COLUMNS = {"neighbour_search": "nbr", "halo_exchange": "halo", "operators": "ops",
