@@ -659,7 +659,10 @@ SCHEMA: dict[str, Section] = {
         {
             "ksp_type": Key("str", "PETSc Krylov method", default="cg"),
             "pc_type": Key("str", "PETSc preconditioner", default="hypre"),
-            "rtol": Key("float", "relative residual tolerance", default=1e-8,
+            "rtol": Key("float", "relative residual tolerance: CG stops on the true residual "
+                        "||b - A p|| / ||b|| unless ksp_norm_type is set in [solver.options] "
+                        "(PETSc's default, the preconditioned one, stalls on round-off on the "
+                        "singular PPE), other methods on PETSc's default norm", default=1e-8,
                         range=Range(0.0, 1.0, low_inclusive=False, high_inclusive=False)),
             "atol": Key("float", "absolute residual tolerance", default=1e-50,
                         range=NON_NEGATIVE),

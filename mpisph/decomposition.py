@@ -26,6 +26,10 @@ Design
   keeps neighbours close in memory however the flow mixes the particles, and
   makes a neighbour search on the same cells return each row's owned
   neighbours in increasing order, which the PPE rows need (ppe.py).
+* ``within_drift`` says whether every owned particle is still within ``drift`` of
+  its rank's sub-box; the halo is ``drift`` wider than the pair search, so a step
+  may then skip the migration (the simulation does on steps that reuse the AMG
+  set-up, which needs each rank's rows to stay).
 * ``build_halo`` returns a ``Halo``: the pattern (which owned particle goes to
   which rank, with which periodic shift or wall mirror), built once per step
   and reused to refresh any field (``exchange``), the positions
@@ -269,13 +273,16 @@ class Decomposition:
     ``halo_width`` is the distance within which other ranks' particles (and
     periodic images) are copied into the halo; ``imbalance`` is the tolerated
     max/mean - 1 of the owned counts before ``needs_rebalance`` says so;
-    ``min_width`` (the lattice spacing) is the narrowest sub-box a cut may make.
-    Call ``partition`` (collective) before anything else.
+    ``min_width`` (the lattice spacing) is the narrowest sub-box a cut may make;
+    ``drift`` (part of ``halo_width``) is how far an owned particle may stray outside
+    its rank's sub-box between two migrations (``within_drift``): its neighbours are
+    still in the halo.  Call ``partition`` (collective) before anything else.
     """
 
     def __init__(self, comm, box: Box, halo_width: float, imbalance: float = 0.1,
-                 min_width: float = 0.0, walls=None):
+                 min_width: float = 0.0, walls=None, drift: float = 0.0):
         self.comm = comm
+        self.drift = float(drift)
         self.box = box
         self.walls = walls    # a walls.Walls: ghost images across wall faces (None: none)
         self._images = wall_images(box, walls)
@@ -286,6 +293,9 @@ class Decomposition:
         self.order_cell: float | None = None   # see migrate; None: owned order by id
         if self.halo_width < 0:
             raise DecompositionError(f"halo width {self.halo_width} is negative")
+        if not 0.0 <= self.drift <= self.halo_width:
+            raise DecompositionError(f"drift {self.drift} is not between 0 and the halo width "
+                                     f"{self.halo_width}")
         for a in range(box.dim):
             if box.periodic[a] and box.length[a] < 2.0 * self.halo_width:
                 raise DecompositionError(
@@ -544,6 +554,24 @@ class Decomposition:
         for axis in range(dim - 2, -1, -1):      # z, then y
             strip = strip * span[axis] + (cells[:, axis] - low[axis])
         return np.lexsort((ids, x[:, 0], strip))
+
+    def within_drift(self, x_owned: np.ndarray) -> bool:
+        """Whether every rank's owned particles lie within ``drift`` of its sub-box
+        (collective): then a step may go without a migration, the halo still holding
+        every neighbour.  Positions are not wrapped: a particle that crossed a periodic
+        face is as far outside as it went, its images are made from where it is."""
+        MPI = mpi()
+        self._require_tree()
+        me = self.comm.rank
+        x = np.asarray(x_owned, dtype=np.float64).reshape(-1, self.box.dim)
+        lower, upper = self._region_lower[me], self._region_upper[me]
+        outside = [0.0]
+        if len(x):
+            for a in range(self.box.dim):   # axis by axis: no (n, dim) temporaries
+                outside += [np.max(lower[a] - x[:, a]), np.max(x[:, a] - upper[a])]
+        # np.max keeps a NaN (a NaN position: the migration after it reports it)
+        outside = float(np.nan_to_num(np.max(outside), nan=np.inf))
+        return bool(self.comm.allreduce(outside, op=MPI.MAX) <= self.drift)
 
     def needs_rebalance(self, n_owned: int) -> bool:
         """Whether max/mean - 1 of the owned counts exceeds ``imbalance`` (collective)."""

@@ -9,11 +9,11 @@ are).  The KSP (hypre BoomerAMG by default) is created once per run and reused;
 a new matrix is made each step because particles move and the sparsity
 changes.  The preconditioner (the AMG hierarchy) built for one step's matrix is
 reused for up to ``PC_REUSE_STEPS`` more steps while the rows name the same
-particles (one rank between reorderings; on several ranks migrations change the
-rows of most steps, and each step sets up afresh): the hierarchy of a step ago
+particles (between reorderings; on several ranks the simulation does not migrate
+on such steps, ``simulation.MIGRATION_DRIFT``): the hierarchy of a step ago
 still preconditions CG well, as the particles move a fraction of their spacing
 per step; CG itself always iterates on the current matrix to the same
-tolerance.
+tolerance, by default on the true residual (``PressureSolver``).
 """
 from __future__ import annotations
 
@@ -395,6 +395,13 @@ class PressureSolver:
                 self.ksp.destroy()
                 raise _unsupported(name, section, exc.ierr, "while reading them",
                                    self.type_options) from None
+            if self.ksp.getType() == "cg" and not db.hasName(prefix + "ksp_norm_type"):
+                # CG stops on the true residual ||b - A p||, not on ||B (b - A p)||: once
+                # round-off leaves a constant in r, BoomerAMG on the singular PPE maps it
+                # far from constants and ||B r|| stalls 1e-5 above a true residual that
+                # keeps falling (2D Taylor-Green, 2.5e5, step 28: CG ran on into the
+                # round-off floor and stopped with DIVERGED_INDEFINITE_PC; now 7 its)
+                self.ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
             rtol = self.ksp.getTolerances()[0]
             if not 0.0 < rtol < 1.0:
                 # the case's rtol is checked in (0, 1); -ksp_rtol overrides it unchecked
@@ -421,7 +428,8 @@ class PressureSolver:
         self.rhs = None
         self.solution = None
         self.mallocs = 0
-        self.setups = 0              # preconditioner set-ups so far
+        self.setups = 0              # preconditioner set-ups since the last KSP reset
+        self.setups_made = 0         # preconditioner set-ups over the run
         self._reusing = False        # this step's solve reuses an earlier set-up
         self._since_setup = 0        # solves since the last set-up
         self._fresh_next = False     # the next step sets up afresh (after a checkpoint)
@@ -438,6 +446,8 @@ class PressureSolver:
         self.true_residual_step = -1     # the step of the last check
         self._solves = 0
         self._residual = None            # r = b - A p, made with b
+        self.round_off_stops = 0         # solves that met rtol and stopped on round-off
+        self._indefinite_pc = PETSc.KSP.ConvergedReason.DIVERGED_INDEFINITE_PC
 
     def set_matrix(self, csr, n_global: int, row_ids: np.ndarray | None = None,
                    first_row: int | None = None, preconditioner=None) -> None:
@@ -469,16 +479,23 @@ class PressureSolver:
         same_rows = (row_ids is not None and self._setup_ids is not None
                      and np.array_equal(row_ids, self._setup_ids))
         # the iteration counts are global, the rows are compared on every rank
-        self._reusing = (self.reuse_steps > 0 and self.setups > 0 and not self._fresh_next
-                         and self._since_setup < self.reuse_steps
-                         and self._last_iterations <= self._setup_iterations
-                         + PC_REUSE_EXTRA_ITERATIONS
+        self._reusing = (self.may_reuse_next
                          and bool(self.comm.allreduce(same_rows, op=_mpi_land())))
         self._fresh_next = False
         if not self._reusing:
             self._setup_ids = None if row_ids is None else np.array(row_ids, copy=True)
             self.release()
         self._prepared = True
+
+    @property
+    def may_reuse_next(self) -> bool:
+        """Whether the next solve reuses the current set-up if its rows name the same
+        unknowns as the set-up's (``prepare``).  Decided from global figures only (the
+        steps since the set-up, the iteration counts), the same on every rank: the
+        simulation keeps the rows in place for such a step (``Simulation._rows_stay``)."""
+        return (self.reuse_steps > 0 and self.setups > 0 and not self._fresh_next
+                and self._since_setup < self.reuse_steps
+                and self._last_iterations <= self._setup_iterations + PC_REUSE_EXTRA_ITERATIONS)
 
     def release(self) -> None:
         """Drop the operator, hypre's copy of it and the AMG hierarchy now (collective)."""
@@ -602,6 +619,13 @@ class PressureSolver:
         fresh set-up (the iterations of both are reported).  ``keep``: the matrix and
         its set-up stay for another right-hand side (``release`` drops them)."""
         reason, iterations = self._solve(rhs_local, guess_local, step)
+        if reason == self._indefinite_pc and self._true_residual() <= self.rtol:
+            # round-off's floor, not a failure: CG stops when (r, B r) turns negative,
+            # which happens once r is down to round-off, where a constant creeps in that
+            # the singular PPE's BoomerAMG maps far from constants; the iterate meets the
+            # tolerance (2D Taylor-Green, 2.5e5, step 28: ||b - A p||/||b|| 3.4e-10)
+            reason = self.PETSc.KSP.ConvergedReason.CONVERGED_RTOL
+            self.round_off_stops += 1
         if reason < 0 and self._reusing:
             self._reusing = False
             self.ksp.getPC().setReusePreconditioner(False)
@@ -611,6 +635,7 @@ class PressureSolver:
             self._since_setup += 1
         else:
             self.setups += 1
+            self.setups_made += 1
             self._since_setup = 0
             self._setup_iterations = iterations
         self._last_iterations = iterations

@@ -47,8 +47,30 @@ REORDER_EVERY = 10
 migrate``): often enough for memory locality as particles mix, rarely enough for the
 AMG set-up reuse (``ppe.PC_REUSE_STEPS``), which needs the rows' unknowns to stay."""
 
+MIGRATION_DRIFT = 0.5
+"""How far, in h, an owned particle may stray outside its rank's sub-box between two
+migrations on several ranks; the halo is that much wider than the pair search
+(``migration_drift``).  A step that may reuse the PPE's set-up (``ppe.PressureSolver.
+may_reuse_next``) keeps every particle on its rank and in its place
+(``Simulation._rows_stay``): a migration every step gave the rows other unknowns every
+step, and the set-up was never reused on several ranks.  At the default CFL 0.25 a
+particle moves at most 0.25 h a step: the two steps of ``ppe.PC_REUSE_STEPS`` fit."""
+
 DIAGNOSTIC_COLUMNS = ["step", "time", "dt", "ksp_iterations", "max_speed",
                       "kinetic_energy", "max_shift", "neighbour_rebuilds"]
+
+
+def migration_drift(box, h: float, n_ranks: int) -> float:
+    """The decomposition's drift (``MIGRATION_DRIFT`` h), 0 on one rank (nothing
+    migrates) and no more than a periodic box leaves: its length must stay at least
+    twice the halo width (case.py checks that for the pair search's width alone)."""
+    if n_ranks == 1:
+        return 0.0
+    drift = MIGRATION_DRIFT * h
+    for axis in range(box.dim):
+        if box.periodic[axis]:
+            drift = min(drift, 0.5 * float(box.length[axis]) - halo_width(h))
+    return max(drift, 0.0)
 
 
 def lattice_chunk(comm, box, spacing: float, offset: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
@@ -228,7 +250,9 @@ class Simulation:
         self.metadata = checkpoint.run_metadata(comm, PETSc, case, command_line)
 
         # as wide as the pair search (case.py refuses a periodic box narrower than twice it)
-        self.decomposition = Decomposition(comm, self.box, halo_width(self.h), walls=self.walls,
+        drift = migration_drift(self.box, self.h, comm.size)
+        self.decomposition = Decomposition(comm, self.box, halo_width(self.h) + drift,
+                                           walls=self.walls, drift=drift,
                                            imbalance=case.decomposition.imbalance,
                                            min_width=case.particles.spacing)
         check_memory(comm, case, self._max_skin())   # refuse before allocating
@@ -515,6 +539,15 @@ class Simulation:
                   f"{limit:.4g} (METHOD.md §4); the run may be inaccurate or unstable",
                   file=sys.stderr, flush=True)
 
+    def _rows_stay(self) -> bool:
+        """Whether this step goes without a migration (collective; every term is the
+        same on every rank): on several ranks, when the PPE may reuse its set-up, no
+        owned particle is more than the drift outside its sub-box
+        (``MIGRATION_DRIFT``), and the step is not one that reorders."""
+        return (self.decomposition.drift > 0.0 and self.step % REORDER_EVERY != 0
+                and self.solver.may_reuse_next
+                and self.decomposition.within_drift(self.particles["x"]))
+
     def next_dt(self, max_speed: float) -> float:
         if self.case.time.dt is not None:
             return self.case.time.dt
@@ -657,7 +690,9 @@ class Simulation:
             except SolverError as err:   # collective: the floor is decided from global figures
                 raise SolverError(f"{err}; {self.write_failure_snapshot(failing_step)}") from None
             with self.timers.phase("halo_exchange"):
-                if self.decomposition.needs_rebalance(len(self.particles)):
+                if self._rows_stay():
+                    pass      # no migration: the PPE's rows keep their unknowns
+                elif self.decomposition.needs_rebalance(len(self.particles)):
                     self.particles = self.decomposition.rebalance(self.particles)
                 else:
                     self.particles = self.decomposition.migrate(

@@ -436,3 +436,50 @@ def test_unusable_rank_count_raises_on_every_rank(comm):
     messages = raises_everywhere(comm, lambda: d.partition(same))
     assert all(m is not None and m.startswith(prefix) and "cannot be split" in m for m in messages)
     assert len(set(messages)) == 1
+
+
+@pytest.mark.mpi3
+@pytest.mark.parametrize("case", ["2d-periodic", "3d-periodic-x", "2d-perturbed"])
+def test_a_halo_without_migration_holds_the_neighbours_within_its_width_less_the_drift(
+        comm, case):
+    """Particles moved up to ``drift`` out of their rank's sub-box (across periodic faces
+    too, unwrapped) and not migrated: the halo built where they are still gives every
+    owned particle all its neighbours within halo_width - drift (kernel sums against
+    the serial reference), and ``within_drift`` says so; once one is farther out, it
+    says no on every rank."""
+    box, n, jitter, width = HALO_CASES[case]
+    x, spacing = lattice(box, n, jitter, seed=3)
+    support = width * spacing.max()
+    drift = 0.8 * spacing.max()     # the outermost planes are half a spacing inside
+    d = Decomposition(comm, box, halo_width=support + drift, min_width=spacing.min(),
+                      drift=drift)
+    p = distribute(comm, x)
+    d.partition(p["x"])
+    p = d.migrate(p)
+    assert d.within_drift(p["x"])
+    ids = p["id"]
+    direction = np.sin(np.outer(ids + 1.0, np.arange(1, box.dim + 1)))
+    direction /= np.abs(direction).max(axis=1, keepdims=True)   # no coordinate moves more
+    moved = p["x"] + 0.999 * drift * direction
+    assert d.within_drift(moved)
+    me = comm.rank
+    outside = np.any((moved < d._region_lower[me]) | (moved > d._region_upper[me]), axis=1)
+    assert comm.allreduce(int(outside.sum())) > 0    # some did leave: the test can fail
+    halo = d.build_halo(moved)
+    y = np.concatenate((moved, halo.exchange_positions(moved)))
+    density = kernel(np.linalg.norm(moved[:, None] - y[None], axis=2), support).sum(axis=1)
+    xs = gathered(comm, ids, moved)
+    r_ref = np.linalg.norm(box.minimum_image(xs[ids, None] - xs[None]), axis=2)
+    np.testing.assert_allclose(density, kernel(r_ref, support).sum(axis=1), rtol=0, atol=1e-12)
+    # x is periodic in every case: a shift of 3 drifts (2.4 spacings) takes the last
+    # plane before each sub-box's upper face (0.2-0.8 spacings in) 2 drifts out
+    assert not d.within_drift(p["x"] + np.eye(box.dim)[0] * 3.0 * drift)
+    bad = p["x"].copy()
+    if me == comm.size - 1 and len(bad):
+        bad[0, 0] = np.nan
+    assert not d.within_drift(bad)
+
+
+def test_a_drift_wider_than_the_halo_is_refused():
+    with pytest.raises(DecompositionError, match="drift"):
+        Decomposition(None, Box([0, 0], [1.0, 1.0], (True, True)), halo_width=0.1, drift=0.2)

@@ -85,3 +85,24 @@ def test_global_max_norm_is_the_longest_row_over_all_ranks(comm):
     assert global_max_norm(comm, mine) == pytest.approx(13.0, rel=1e-15)
     assert global_max_norm(comm, mine[:, :2] * 0.0) == 0.0
     assert global_max_norm(comm, np.zeros((0, 2))) == 0.0   # no rows anywhere
+
+
+@pytest.mark.mpi3
+def test_the_set_up_is_reused_on_several_ranks_as_on_one(comm, mpi_tmp_path):
+    """Between two set-ups of BoomerAMG the particles stay on their ranks and in their
+    places (the migration waits: ``MIGRATION_DRIFT``), so the PPE's rows keep their
+    unknowns and the set-up serves its ``PC_REUSE_STEPS`` more steps on several ranks as
+    on one.  A migration every step (particles cross the cuts of this case every step)
+    gave the rows other unknowns every step: 12 set-ups in 12 steps on 2 and 3 ranks."""
+    from mpisph.ppe import PC_REUSE_STEPS
+    case = load_case(CASE, ["time.max_steps=12", "output.every=0"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        assert (sim.decomposition.drift > 0) == (comm.size > 1)
+        sim.run()
+        setups, steps = sim.solver.setups_made, sim.step
+        owned = np.concatenate(comm.allgather(sim.particles["id"]))
+    assert PC_REUSE_STEPS == 2 and steps == 12
+    # set-ups at steps 1, 4, 7, 10 and 11 (a reordering), one more for each reuse an
+    # iteration rise cut short
+    assert 5 <= setups <= 6
+    assert np.array_equal(np.sort(owned), np.arange(len(owned)))   # each particle once

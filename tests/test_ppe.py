@@ -599,3 +599,85 @@ def test_density_invariance_relaxes_the_number_density_of_a_fluid_at_rest(comm, 
     else:
         assert after < before / 2.5   # measured 0.049 from 0.161 (2D), 0.036 from 0.157
         assert moved < 0.3 * dx   # as far as they were off the lattice: measured 0.16, 0.15 dx
+
+
+@pytest.mark.mpi3
+def test_a_failed_solve_on_a_reused_set_up_is_repeated_on_a_fresh_one(comm):
+    """A reused set-up that fails (here: runs out of iterations on a matrix far from
+    its own) is dropped and the solve repeated after a set-up on the current matrix,
+    which converges.  PCSetUp skips a set-up when the operator's object state is the
+    one it last set up on, and two matrices built alike share it: the repeat used to
+    reuse the failing set-up (a 2.5e5 Taylor-Green run stopped at step 28)."""
+    c = periodic_cloud(comm, 2, 32, perturb=0.1)
+    n = c.n_owned
+    rhs = centred(comm, -manufactured(c.x[:n]))
+
+    def rows(amplitude):
+        rho = 1.0 + amplitude * np.sin(TWO_PI * c.x[:, 0])
+        coefficients = ops.pressure_laplacian_coefficients(c.geometry, c.volume, rho)
+        return assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
+
+    with PressureSolver(comm, PETSc, {**SOLVER, "mpisph_pc_reuse": 0},
+                        null_space=True) as fresh:
+        fresh.set_matrix(rows(0.95), c.n_global)
+        _, fresh_iterations = fresh.solve(rhs, np.zeros(n), step=1)
+    with PressureSolver(comm, PETSc, {**SOLVER, "mpisph_pc_reuse": 2},
+                        null_space=True) as solver:
+        solver.set_matrix(rows(0.0), c.n_global, row_ids=c.ids[:n])
+        solver.solve(rhs, np.zeros(n), step=1)
+        solver.ksp.setTolerances(max_it=fresh_iterations)
+        solver.set_matrix(rows(0.95), c.n_global, row_ids=c.ids[:n])
+        # the reused set-up runs out of iterations (all ksp_max_it of them), the fresh
+        # one converges as the fresh solver did; both tries are counted
+        _, iterations = solver.solve(rhs, np.zeros(n), step=2)
+        assert solver.setups == 2
+        assert iterations == 2 * fresh_iterations
+
+
+def test_a_cg_stop_on_round_off_that_meets_the_tolerance_is_a_converged_solve(comm,
+                                                                             monkeypatch):
+    """CG's DIVERGED_INDEFINITE_PC once r is down to round-off ((r, B r) < 0): the solve
+    stands when the true residual meets rtol, and is a failure when it does not."""
+    from mpisph.errors import SolverError
+    c = periodic_cloud(comm, 2, 16, perturb=0.1)
+    n = c.n_owned
+    rhs = centred(comm, -manufactured(c.x[:n]))
+    coefficients = ops.pressure_laplacian_coefficients(c.geometry, c.volume,
+                                                       np.ones(len(c.x)))
+    csr = assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
+    indefinite = int(PETSc.KSP.ConvergedReason.DIVERGED_INDEFINITE_PC)
+    with PressureSolver(comm, PETSc, SOLVER, null_space=True) as solver:
+        solver.set_matrix(csr, c.n_global)
+        p, iterations = solver.solve(rhs, np.zeros(n), step=1)
+        assert solver.round_off_stops == 0
+        solve = solver._solve
+
+        def stops_on_round_off(*args):
+            _, its = solve(*args)     # a real solve to rtol, reported as CG's breakdown
+            return indefinite, its
+
+        monkeypatch.setattr(solver, "_solve", stops_on_round_off)
+        monkeypatch.setattr(solver, "rtol", 1e-6)     # met: the solve went to 1e-10
+        solver.set_matrix(csr, c.n_global)
+        again, _ = solver.solve(rhs, np.zeros(n), step=2)
+        assert solver.round_off_stops == 1
+        np.testing.assert_array_equal(again, p)
+        monkeypatch.setattr(solver, "rtol", 1e-30)    # the same iterate misses this one
+        solver.set_matrix(csr, c.n_global)
+        with pytest.raises(SolverError, match="step 3: KSP cg DIVERGED_INDEFINITE_PC"):
+            solver.solve(rhs, np.zeros(n), step=3)
+
+
+def test_cg_stops_on_the_true_residual_in_a_simulation(comm, mpi_tmp_path):
+    """CG stops on ||b - A p|| (``ksp_norm_type unpreconditioned``), not on ||B (b - A
+    p)||, which stalls above it once round-off puts a constant in r; a norm asked for
+    (case or command line) stands, and other Krylov methods keep PETSc's default."""
+    with PressureSolver(comm, PETSc, {**SOLVER, "ksp_type": "gmres"}, null_space=True) as solver:
+        assert solver.ksp.getNormType() == PETSc.KSP.NormType.PRECONDITIONED
+    case = load_case(os.path.join(REPO, "runs", "taylor_green.toml"), ["output.every=0"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        assert sim.solver.ksp.getNormType() == PETSc.KSP.NormType.UNPRECONDITIONED
+    case = load_case(os.path.join(REPO, "runs", "taylor_green.toml"),
+                     ["output.every=0", 'solver.options.ksp_norm_type="preconditioned"'])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        assert sim.solver.ksp.getNormType() == PETSc.KSP.NormType.PRECONDITIONED
