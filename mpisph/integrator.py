@@ -436,7 +436,9 @@ def projection_step(state, nb: Neighbourhood, solver: PressureSolver, dt: float,
     first_row = int(row[0]) if n else 0
     # on several ranks the rows come split into PETSc's blocks, in the assembly's pass
     split = n if nb.comm.size > 1 else None
-    pc_cutoff = None if solver.pc_support is None else solver.pc_support * nb.h
+    # the near pairs' rows only for a set-up: a reused one has its own copy of them
+    pc_cutoff = (None if solver.pc_support is None or solver.reusing
+                 else solver.pc_support * nb.h)
     # div v* in the assembly's pass, unless on corrected gradients (after the geometry)
     v_star_all = _with_halo_predicted(nb, v_star, unmirrored_force, dt)
     with timers.phase("matrix_assembly"):

@@ -488,6 +488,13 @@ class PressureSolver:
         self._prepared = True
 
     @property
+    def reusing(self) -> bool:
+        """Whether the coming solve reuses the current set-up (decided by ``prepare``):
+        its matrix for the preconditioner is then not needed (``set_matrix`` may get
+        none; a repeat after a failed reuse then sets up on A itself)."""
+        return self._reusing
+
+    @property
     def may_reuse_next(self) -> bool:
         """Whether the next solve reuses the current set-up if its rows name the same
         unknowns as the set-up's (``prepare``).  Decided from global figures only (the

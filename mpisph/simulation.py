@@ -32,7 +32,7 @@ from .errors import CaseError, MpisphError, OutputError, SolverError
 from .integrator import Neighbourhood, prescribed_step, projection_step, warm_up_kernels
 from .parallel import first_failure, global_count, global_max_norm, global_min, global_sum
 from .particles import ParticleSet
-from .ppe import PressureSolver, boomeramg_defaults
+from .ppe import PC_REUSE_STEPS, PressureSolver, boomeramg_defaults
 from .viscous import ImplicitViscosity
 from .resources import check_memory
 from .shifting import FICKIAN, XU, ShiftRule
@@ -42,10 +42,12 @@ from .walls import Walls, outside_walls
 
 STEADY_WINDOW = 1.0   # default of time.steady_window
 
-REORDER_EVERY = 10
+REORDER_EVERY = 3 * (PC_REUSE_STEPS + 1)
 """Steps between reorderings of the owned particles into cell order (``Decomposition.
 migrate``): often enough for memory locality as particles mix, rarely enough for the
-AMG set-up reuse (``ppe.PC_REUSE_STEPS``), which needs the rows' unknowns to stay."""
+AMG set-up reuse (``ppe.PC_REUSE_STEPS``), which needs the rows' unknowns to stay, and a
+whole number of its cycles (a set-up, then its reuses): a reordering falls on a step
+that sets up anyway.  With 10 (before session 26) every tenth step set up out of turn."""
 
 MIGRATION_DRIFT = 0.5
 """How far, in h, an owned particle may stray outside its rank's sub-box between two

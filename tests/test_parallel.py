@@ -95,6 +95,7 @@ def test_the_set_up_is_reused_on_several_ranks_as_on_one(comm, mpi_tmp_path):
     on one.  A migration every step (particles cross the cuts of this case every step)
     gave the rows other unknowns every step: 12 set-ups in 12 steps on 2 and 3 ranks."""
     from mpisph.ppe import PC_REUSE_STEPS
+    from mpisph.simulation import REORDER_EVERY
     case = load_case(CASE, ["time.max_steps=12", "output.every=0"])
     with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
         assert (sim.decomposition.drift > 0) == (comm.size > 1)
@@ -102,7 +103,8 @@ def test_the_set_up_is_reused_on_several_ranks_as_on_one(comm, mpi_tmp_path):
         setups, steps = sim.solver.setups_made, sim.step
         owned = np.concatenate(comm.allgather(sim.particles["id"]))
     assert PC_REUSE_STEPS == 2 and steps == 12
-    # set-ups at steps 1, 4, 7, 10 and 11 (a reordering), one more for each reuse an
-    # iteration rise cut short
-    assert 5 <= setups <= 6
+    # set-ups at steps 1, 4, 7 and 10 (also a reordering: REORDER_EVERY is a whole
+    # number of reuse cycles), one more for each reuse an iteration rise cut short
+    assert REORDER_EVERY == 9
+    assert 4 <= setups <= 5
     assert np.array_equal(np.sort(owned), np.arange(len(owned)))   # each particle once
