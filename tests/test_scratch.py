@@ -26,6 +26,7 @@ def test_lend_lays_arrays_in_the_held_one_or_makes_new_ones():
     when that one is too short, of another type or not there."""
     s = Scratch()
     held = s.take("f", 100)
+    held[...] = 0.0     # take's memory is uninitialised: a stray 1.0 failed a CI run
     a, b = s.lend("f", (10, 3), (5, 2, 2))
     assert a.shape == (10, 3) and b.shape == (5, 2, 2)
     assert np.shares_memory(a, held) and np.shares_memory(b, held)
