@@ -447,7 +447,6 @@ class PressureSolver:
         self._solves = 0
         self._residual = None            # r = b - A p, made with b
         self.round_off_stops = 0         # solves that met rtol and stopped on round-off
-        self._indefinite_pc = PETSc.KSP.ConvergedReason.DIVERGED_INDEFINITE_PC
 
     def set_matrix(self, csr, n_global: int, row_ids: np.ndarray | None = None,
                    first_row: int | None = None, preconditioner=None) -> None:
@@ -626,7 +625,8 @@ class PressureSolver:
         fresh set-up (the iterations of both are reported).  ``keep``: the matrix and
         its set-up stay for another right-hand side (``release`` drops them)."""
         reason, iterations = self._solve(rhs_local, guess_local, step)
-        if reason == self._indefinite_pc and self._true_residual() <= self.rtol:
+        breakdown = self.PETSc.KSP.ConvergedReason.DIVERGED_INDEFINITE_PC
+        if reason == breakdown and self._true_residual() <= self.rtol:
             # round-off's floor, not a failure: CG stops when (r, B r) turns negative,
             # which happens once r is down to round-off, where a constant creeps in that
             # the singular PPE's BoomerAMG maps far from constants; the iterate meets the

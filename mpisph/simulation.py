@@ -546,9 +546,13 @@ class Simulation:
         same on every rank): on several ranks, when the PPE may reuse its set-up, no
         owned particle is more than the drift outside its sub-box
         (``MIGRATION_DRIFT``), and the step is not one that reorders."""
-        return (self.decomposition.drift > 0.0 and self.step % REORDER_EVERY != 0
+        return (self.decomposition.drift > 0.0 and not self._reorders()
                 and self.solver.may_reuse_next
                 and self.decomposition.within_drift(self.particles["x"]))
+
+    def _reorders(self) -> bool:
+        """Whether this step's migration puts the owned particles in cell order."""
+        return self.step % REORDER_EVERY == 0
 
     def next_dt(self, max_speed: float) -> float:
         if self.case.time.dt is not None:
@@ -698,7 +702,7 @@ class Simulation:
                     self.particles = self.decomposition.rebalance(self.particles)
                 else:
                     self.particles = self.decomposition.migrate(
-                        self.particles, reorder=self.step % REORDER_EVERY == 0)
+                        self.particles, reorder=self._reorders())
             p = self.particles
             self.neighbourhood.build(p["x"], {
                 "mass": p["mass"], "rho": p["rho"], "mu": p["mu"],

@@ -37,6 +37,14 @@ def manufactured(x):
     return np.sin(TWO_PI * x[:, 0]) * np.sin(TWO_PI * x[:, 1])
 
 
+def rippled_rows(c, amplitude):
+    """The PPE rows of cloud ``c`` at density 1 + amplitude sin(2 pi x): a matrix that
+    changes with ``amplitude`` on the same rows."""
+    rho = 1.0 + amplitude * np.sin(TWO_PI * c.x[:, 0])
+    coefficients = ops.pressure_laplacian_coefficients(c.geometry, c.volume, rho)
+    return assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
+
+
 def centred(comm, a):
     from mpisph.parallel import global_count, global_sum
     return a - global_sum(comm, a.sum()) / global_count(comm, len(a))
@@ -151,9 +159,7 @@ def test_preconditioner_reuse_keeps_the_solution(comm, reuse):
             PressureSolver(comm, PETSc, SOLVER, null_space=True) as checker:
         assert solver.reuse_steps == reuse
         for amplitude in (0.0, 0.05, 0.1):
-            rho = 1.0 + amplitude * np.sin(TWO_PI * c.x[:, 0])
-            coefficients = ops.pressure_laplacian_coefficients(c.geometry, c.volume, rho)
-            csr = assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
+            csr = rippled_rows(c, amplitude)
             solver.set_matrix(csr, c.n_global, row_ids=c.ids[:n])
             p, _ = solver.solve(rhs, np.zeros(n), step=1)
             # the residual of the current matrix, not of the one the set-up saw (the
@@ -193,9 +199,7 @@ def test_a_set_up_is_reused_by_default_with_hypre_and_when_asked_with_others(com
         assert solver.reuse_steps == reuse and ppe.PC_REUSE_STEPS > 0
         assert solver.keeps_matrices == (pc_type != "hypre" and reuse > 0)
         for amplitude in (0.0, 0.05, 0.1):
-            rho = 1.0 + amplitude * np.sin(TWO_PI * c.x[:, 0])
-            coefficients = ops.pressure_laplacian_coefficients(c.geometry, c.volume, rho)
-            csr = assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
+            csr = rippled_rows(c, amplitude)
             solver.set_matrix(csr, c.n_global, row_ids=c.ids[:n])
             _, iterations = solver.solve(rhs, np.zeros(n), step=1)
             assert 0 < iterations < 1000
@@ -612,21 +616,16 @@ def test_a_failed_solve_on_a_reused_set_up_is_repeated_on_a_fresh_one(comm):
     n = c.n_owned
     rhs = centred(comm, -manufactured(c.x[:n]))
 
-    def rows(amplitude):
-        rho = 1.0 + amplitude * np.sin(TWO_PI * c.x[:, 0])
-        coefficients = ops.pressure_laplacian_coefficients(c.geometry, c.volume, rho)
-        return assemble_csr(c.geometry, coefficients, c.rows, int(c.rows[0]))
-
     with PressureSolver(comm, PETSc, {**SOLVER, "mpisph_pc_reuse": 0},
                         null_space=True) as fresh:
-        fresh.set_matrix(rows(0.95), c.n_global)
+        fresh.set_matrix(rippled_rows(c, 0.95), c.n_global)
         _, fresh_iterations = fresh.solve(rhs, np.zeros(n), step=1)
     with PressureSolver(comm, PETSc, {**SOLVER, "mpisph_pc_reuse": 2},
                         null_space=True) as solver:
-        solver.set_matrix(rows(0.0), c.n_global, row_ids=c.ids[:n])
+        solver.set_matrix(rippled_rows(c, 0.0), c.n_global, row_ids=c.ids[:n])
         solver.solve(rhs, np.zeros(n), step=1)
         solver.ksp.setTolerances(max_it=fresh_iterations)
-        solver.set_matrix(rows(0.95), c.n_global, row_ids=c.ids[:n])
+        solver.set_matrix(rippled_rows(c, 0.95), c.n_global, row_ids=c.ids[:n])
         # the reused set-up runs out of iterations (all ksp_max_it of them), the fresh
         # one converges as the fresh solver did; both tries are counted
         _, iterations = solver.solve(rhs, np.zeros(n), step=2)
