@@ -79,6 +79,11 @@ the solve of steps 31-40 takes 1.8x that of steps 2-6 at 10^5 (9.5 CG iterations
 against 5.6); the rest of the step changes less.  One warm-up step, as before session
 25, measured that first state instead of a run's (docs/performance-history.md,
 fourteenth round)."""
+MEASURED_STEPS = 18
+"""Steps measured after the warm-up (``--steps``): a whole number of the set-up cycles
+(``simulation.REORDER_EVERY``, 18: a reordering and set-up, then set-ups every up to 9
+steps), so that the window holds a run's share of AMG set-ups.  With 5, as before
+session 27, the window could fall between two set-ups and hold none."""
 PHASE_COLUMNS = {"neighbour_search": "nbr", "halo_exchange": "halo", "operators": "ops",
                  "viscous_solve": "visc", "matrix_assembly": "asm", "amg_setup": "amg", "ksp_solve": "ksp",
                  "shifting": "shift", "output": "out", OTHER: "other"}
@@ -419,7 +424,9 @@ def parse_arguments(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
                         help="also (with --dim: only that too) the two-phase Rayleigh-Taylor case "
                              "(runs/rayleigh_taylor.toml refined to each size: GMRES, shifting, "
                              "level-set correction, mass redistribution; default sizes 1e4 1e5)")
-    parser.add_argument("--steps", type=int, default=5, help="measured steps (default 5)")
+    parser.add_argument("--steps", type=int, default=MEASURED_STEPS,
+                        help=f"measured steps (default {MEASURED_STEPS}: a whole number of the "
+                             "AMG set-up cycles)")
     parser.add_argument("--warmup", type=int, default=WARMUP_STEPS, metavar="K",
                         help=f"steps run before the measured ones (default {WARMUP_STEPS}: "
                              "the particles have left their initial lattice, on which the "

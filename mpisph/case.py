@@ -682,7 +682,7 @@ SCHEMA: dict[str, Section] = {
                                  "mpisph's own: mpisph_pc_support (BoomerAMG is set up on the "
                                  "pairs closer than this many h, default 1.8; 3 or more: on the "
                                  "matrix itself) and mpisph_pc_reuse (steps that may reuse a "
-                                 "set-up, default 2)",
+                                 "set-up, default 8)",
                                  ("str", "int", "float", "bool"), _check_petsc_option_name,
                                  name_doc="letters, digits and '_' (no leading '-')"),
         }),

@@ -248,20 +248,24 @@ preconditioners than hypre's always get A."""
 
 PC_SUPPORT_OPTION = "mpisph_pc_support"
 
-PC_REUSE_STEPS = 2
+PC_REUSE_STEPS = 8
 """Steps that may reuse one preconditioner set-up after the step that built it (0: a
 fresh set-up every step); the PETSc option ``-mpisph_pc_reuse N`` (or ``[solver.options]
-mpisph_pc_reuse = N``) sets it.  Measured in a run's steady state (2D Taylor-Green, one
-rank, AMD kind, from step 31 on: on the initial lattice the set-up is a third as dear,
-docs/performance-history.md, fourteenth round): 10^5, 0.614-0.628 s a step with 0,
-0.518-0.631 with 1, 0.479-0.491 with 2, 0.489-0.512 with 3, 0.460-0.496 with 5 (9.5, 9.6,
-9.9, 9.9, 10.1 CG iterations); 10^6, 7.26 against 4.77 s with 2, the peak 1,899 against
-1,880 B a particle.  The solve drops its matrices as soon as it is done and keeps only the
-set-up (``_keep_only_the_setup``); before session 25 the old matrices stayed too, and
-the peak at 10^6 was 2,374 B a particle with 2 (2.41 kB with 5 in the fourth round), which
-kept the reuse off by default.  Only the preconditioner changes, the answer is CG's to
-its tolerance: Taylor-Green to t = 1, L2 0.49% with 5 against 0.46% without, and 0.48% /
-0.50% without reuse at ``rtol`` 1e-10 / 1e-12 (fourth round)."""
+mpisph_pc_reuse = N``) sets it.  A stale set-up is dropped early: after a solve that took
+more than ``PC_REUSE_EXTRA_ITERATIONS`` above the one after its set-up, and on several
+ranks at the first migration (``simulation.MIGRATION_DRIFT``).  Measured in a run's
+steady state (2D Taylor-Green, one rank, AMD kind, session 27, steps 31-66, the best of
+two to three rounds in turn; docs/performance-history.md, sixteenth round): with 8
+instead of 2, 10^4 0.023 against 0.025 s a step (7.8 / 7.4 CG iterations), 10^5
+0.238-0.243 against 0.251-0.258 s (8.8 / 8.3), 10^6 2.97 against 3.18 s (8.8 / 8.7);
+5 and 11 measured between.  Together with Hybrid-MIS coarsening (``BOOMERAMG_DEFAULTS``),
+whose dearer set-up the reuse spreads over more steps: 10^5 0.237-0.246 against
+0.262-0.279 s.  The solve drops its matrices as soon as it is done and keeps only the
+set-up (``_keep_only_the_setup``), so a longer reuse costs no memory: 10^6 peak 1,927
+against 1,921 B a particle (before session 25 the old matrices stayed too, and the peak
+at 10^6 was 2,374 B a particle with 2).  Only the preconditioner changes, the answer is
+CG's to its tolerance (fourth round: Taylor-Green to t = 1, L2 0.49% with 5 against
+0.46% without)."""
 
 PC_REUSE_EXTRA_ITERATIONS = 1
 """A reused set-up is dropped (the next step sets up afresh) once a solve took more
@@ -288,10 +292,21 @@ BOOMERAMG_DEFAULTS: dict[int, dict[str, object]] = {
     # instead of PETSc's symmetric sweeps both ways: half the smoothing work, KSP
     # 0.247 -> 0.150 CPU s a step at N = 1e5 (5.0 CG iterations either way), set-up
     # + KSP 4.74 -> 4.23 s at 1e6 (4.3 -> 5.0); hypre's l1 form stays convergent
-    # however the rows are split over ranks.  No coarsening or interpolation set
-    # measured better than PETSc's defaults (Falgout, classical).
+    # however the rows are split over ranks.  Hybrid-MIS coarsening with extended+i
+    # interpolation (at most 4 weights a row) since session 27: its set-up costs more
+    # than Ruge-Stueben's (one rank) or Falgout's (several) with classical
+    # interpolation, but its sparser hierarchy makes each V-cycle cheaper, which
+    # pays once a set-up serves several steps (PC_REUSE_STEPS): in the steady state
+    # at 10^5 on one rank 0.237-0.246 against 0.262-0.279 s a step (8.8 / 8.3 CG
+    # iterations), and on two ranks at 2.5e5 the solve 0.81-1.0 against 1.28-1.38
+    # times the rest of the step (this machine's speed changed 2x between those
+    # runs, the ratio within a run did not).  With a set-up every step it was slower
+    # (session 25: 0.752 against 0.713 s at 10^5).
     2: {"pc_hypre_boomeramg_relax_type_down": "l1-Gauss-Seidel",
-        "pc_hypre_boomeramg_relax_type_up": "backward-l1-Gauss-Seidel"},
+        "pc_hypre_boomeramg_relax_type_up": "backward-l1-Gauss-Seidel",
+        "pc_hypre_boomeramg_coarsen_type": "HMIS",
+        "pc_hypre_boomeramg_interp_type": "ext+i",
+        "pc_hypre_boomeramg_P_max": 4},
     # 3D Taylor-Green, N = 3e4, 1 rank (README, performance): AMG set-up + KSP
     # 1.47 -> 0.41 CPU s a step (4.3 -> 9.0 CG iterations) against PETSc's
     # defaults (Falgout, classical interpolation).
@@ -301,30 +316,14 @@ BOOMERAMG_DEFAULTS: dict[int, dict[str, object]] = {
         "pc_hypre_boomeramg_agg_nl": 1},
 }
 """BoomerAMG options by dimension, used where neither the case nor the command line sets
-them (``boomeramg_defaults``)."""
-
-BOOMERAMG_ONE_RANK: dict[int, dict[str, object]] = {
-    # Falgout coarsening is Ruge-Stueben's on each rank followed by a CLJP pass meant
-    # for the points at rank boundaries, which one rank does not have: on one rank RS
-    # alone builds the same hierarchy on the benchmark's lattice (bitwise the same
-    # answers on Taylor-Green and Rayleigh-Taylor over 30-40 steps; the rising bubble a
-    # round-off apart from its 11th step) for 15-17% less set-up (2D Taylor-Green, AMD
-    # kind, 1e5: 95.3 -> 80.3 ms, 1e6: 1.46 -> 1.29 s; the same CG iterations).  On
-    # several ranks RS, which does not treat the rank boundaries, takes 9.4 CG
-    # iterations against Falgout's 5.6 (2.5e5, 2 ranks): Falgout stays there (README,
-    # performance).
-    2: {"pc_hypre_boomeramg_coarsen_type": "Ruge-Stueben"},
-}
-"""BoomerAMG options by dimension on one rank, over ``BOOMERAMG_DEFAULTS``."""
+them (``boomeramg_defaults``).  The same on any number of ranks (from session 20 to 26
+one rank coarsened 2D by Ruge-Stueben, several by Falgout)."""
 
 
-def boomeramg_defaults(dim: int, ranks: int) -> dict[str, object]:
-    """The BoomerAMG options mpisph sets unless the case or the command line does: by
-    dimension (``BOOMERAMG_DEFAULTS``), and on one rank ``BOOMERAMG_ONE_RANK``'s too."""
-    options = dict(BOOMERAMG_DEFAULTS[dim])
-    if ranks == 1:
-        options.update(BOOMERAMG_ONE_RANK.get(dim, {}))
-    return options
+def boomeramg_defaults(dim: int) -> dict[str, object]:
+    """The BoomerAMG options mpisph sets unless the case or the command line does, by
+    dimension (``BOOMERAMG_DEFAULTS``)."""
+    return dict(BOOMERAMG_DEFAULTS[dim])
 
 
 OPTION_ERRORS = {56: "not supported", 86: "unknown type",

@@ -42,7 +42,7 @@ from .walls import Walls, outside_walls
 
 STEADY_WINDOW = 1.0   # default of time.steady_window
 
-REORDER_EVERY = 3 * (PC_REUSE_STEPS + 1)
+REORDER_EVERY = 2 * (PC_REUSE_STEPS + 1)
 """Steps between reorderings of the owned particles into cell order (``Decomposition.
 migrate``): often enough for memory locality as particles mix, rarely enough for the
 AMG set-up reuse (``ppe.PC_REUSE_STEPS``), which needs the rows' unknowns to stay, and a
@@ -56,7 +56,9 @@ migrations on several ranks; the halo is that much wider than the pair search
 may_reuse_next``) keeps every particle on its rank and in its place
 (``Simulation._rows_stay``): a migration every step gave the rows other unknowns every
 step, and the set-up was never reused on several ranks.  At the default CFL 0.25 a
-particle moves at most 0.25 h a step: the two steps of ``ppe.PC_REUSE_STEPS`` fit."""
+particle moves at most 0.25 h a step, so on several ranks a set-up serves two more
+steps there, four at Taylor-Green's 0.125, before a migration ends its reuse (one rank
+reuses it for all of ``ppe.PC_REUSE_STEPS``)."""
 
 DIAGNOSTIC_COLUMNS = ["step", "time", "dt", "ksp_iterations", "max_speed",
                       "kinetic_energy", "max_shift", "neighbour_rebuilds"]
@@ -285,7 +287,7 @@ class Simulation:
             # level makes the preconditioner indefinite at tight tolerances
             # (CG stops with DIVERGED_INDEFINITE_PC); relaxation there does not.
             solver_options.setdefault("pc_hypre_boomeramg_relax_type_coarse", "symmetric-SOR/Jacobi")
-            for name, value in boomeramg_defaults(self.dim, comm.size).items():
+            for name, value in boomeramg_defaults(self.dim).items():
                 solver_options.setdefault(name, value)
         self.solver = PressureSolver(comm, PETSc, solver_options, null_space=self._null_space(),
                                      timers=self.timers)
@@ -632,6 +634,10 @@ class Simulation:
     # -- output -----------------------------------------------------------------
     def write_snapshot(self) -> None:
         fields = {k: self.particles[k] for k in ("x", "v", "p", "rho", "mass", "id", "phase", "phi")}
+        # in the box: a step without a migration leaves a particle that crossed a
+        # periodic face where it is (``_rows_stay``); the state keeps it so, the halo's
+        # images are made from it (a checkpoint too: a restart continues bitwise)
+        fields["x"] = self.box.wrap(fields["x"])
         attrs = {"time": self.time, "step": self.step, "dim": self.dim, "case": self.case.name,
                  "run": checkpoint.snapshot_metadata(self.metadata)}
         with self.timers.phase("output"):

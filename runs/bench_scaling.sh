@@ -5,7 +5,7 @@
 #   sh runs/bench_scaling.sh [OUTDIR] [RANKS...]       (default: out/bench_scaling, 1 2)
 #
 # REPEAT (default 3) rounds, each running every rank count and case once with
-# STEPS (default 5) measured steps: interleaving the rank counts exposes them
+# STEPS (default 18, a whole number of AMG set-up cycles) measured steps: interleaving the rank counts exposes them
 # alike to other jobs on shared cores.  The table keeps the fastest round of
 # each configuration and gives the parallel efficiency T1 / (R T_R) and the
 # share of the step in halo exchange + migration.  As root, export
@@ -16,7 +16,7 @@ OUT=${1:-out/bench_scaling}
 [ $# -gt 0 ] && shift
 RANKS=${*:-1 2}
 PYTHON=${PYTHON:-.venv/bin/python}
-STEPS=${STEPS:-5}
+STEPS=${STEPS:-18}
 REPEAT=${REPEAT:-3}
 mkdir -p "$OUT"
 files=""

@@ -66,6 +66,10 @@ def test_a_run_is_its_warm_up_and_its_measured_steps():
     assert case.time.end > case.time.dt * (bench.WARMUP_STEPS + 410)
     args, _ = bench.parse_arguments(["--warmup", "7"])
     assert args.warmup == 7 and bench.parse_arguments([])[0].warmup == bench.WARMUP_STEPS
+    # the measured window holds whole set-up cycles: a reordering, then its set-ups
+    from mpisph.simulation import REORDER_EVERY
+    assert bench.parse_arguments([])[0].steps == bench.MEASURED_STEPS
+    assert bench.MEASURED_STEPS % REORDER_EVERY == 0
 
 
 def test_tiled_lattice_keeps_the_spacing_and_tiles_the_box():

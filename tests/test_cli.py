@@ -71,9 +71,10 @@ BROKEN_COMMAND_LINES = [
     (["CASE", "other.toml"], "one case file only"),
     (["CASE", "--check", "--restart", "latest"], "--restart latest: no checkpoint in"),
     # PETSc's options as in effect: the command line's foo, not the case's cg, and the type
-    # options mpisph sets (on one rank in 2D, BoomerAMG's coarsening: ppe.boomeramg_defaults)
+    # options mpisph sets (in 2D, BoomerAMG's coarsening: ppe.boomeramg_defaults)
     (["CASE", "-ksp_type", "foo"], "(error 86, unknown type, while reading them; ksp_type=foo, "
-                                   "pc_type=hypre, pc_hypre_boomeramg_coarsen_type=Ruge-Stueben)"),
+                                   "pc_type=hypre, pc_hypre_boomeramg_coarsen_type=HMIS, "
+                                   "pc_hypre_boomeramg_interp_type=ext+i)"),
     (["CASE", "-ksp_rtol", "5"], "relative tolerance in effect, 5 (-ksp_rtol or [solver] rtol)"),
 ]
 

@@ -91,9 +91,10 @@ def test_global_max_norm_is_the_longest_row_over_all_ranks(comm):
 def test_the_set_up_is_reused_on_several_ranks_as_on_one(comm, mpi_tmp_path):
     """Between two set-ups of BoomerAMG the particles stay on their ranks and in their
     places (the migration waits: ``MIGRATION_DRIFT``), so the PPE's rows keep their
-    unknowns and the set-up serves its ``PC_REUSE_STEPS`` more steps on several ranks as
-    on one.  A migration every step (particles cross the cuts of this case every step)
-    gave the rows other unknowns every step: 12 set-ups in 12 steps on 2 and 3 ranks."""
+    unknowns and the set-up serves more steps on several ranks, as on one, until a
+    particle strays too far for the halo.  A migration every step (particles cross the
+    cuts of this case every step) gave the rows other unknowns every step: 12 set-ups in
+    12 steps on 2 and 3 ranks."""
     from mpisph.ppe import PC_REUSE_STEPS
     from mpisph.simulation import REORDER_EVERY
     case = load_case(CASE, ["time.max_steps=12", "output.every=0"])
@@ -102,9 +103,29 @@ def test_the_set_up_is_reused_on_several_ranks_as_on_one(comm, mpi_tmp_path):
         sim.run()
         setups, steps = sim.solver.setups_made, sim.step
         owned = np.concatenate(comm.allgather(sim.particles["id"]))
-    assert PC_REUSE_STEPS == 2 and steps == 12
-    # set-ups at steps 1, 4, 7 and 10 (also a reordering: REORDER_EVERY is a whole
-    # number of reuse cycles), one more for each reuse an iteration rise cut short
-    assert REORDER_EVERY == 9
-    assert 4 <= setups <= 5
+    assert PC_REUSE_STEPS == 8 and REORDER_EVERY == 18 and steps == 12
+    if comm.size == 1:
+        # a set-up at step 1 serves steps 2-9 at most, the next comes at step 10 at the
+        # latest, or earlier where an iteration rise cut the reuse short (measured: 2)
+        assert 2 <= setups <= 3
+    else:
+        # particles of this case move up to 0.125 h a step: four steps after a
+        # set-up they may be 0.5 h (MIGRATION_DRIFT) outside their sub-box, so a
+        # migration, and with it a set-up, comes every 3-5 steps (it was every step;
+        # measured: 3 on 2 and on 3 ranks)
+        assert 3 <= setups <= 5
     assert np.array_equal(np.sort(owned), np.arange(len(owned)))   # each particle once
+
+
+@pytest.mark.mpi3
+def test_snapshots_hold_positions_in_the_periodic_box(comm, mpi_tmp_path):
+    """On a step without a migration a particle that crossed a periodic face stays
+    where it is (``Simulation._rows_stay``), outside the box by up to the drift; its
+    snapshot still puts it in the box, as one rank's always did."""
+    case = load_case(CASE, ["time.max_steps=8", "output.every=1"])
+    with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
+        sim.run()
+        lower, upper = sim.box.lower, sim.box.upper
+    for step in range(9):
+        x = read_snapshot(snapshot_path(str(mpi_tmp_path), step))["x"]
+        assert np.all((x >= lower) & (x < upper)), step

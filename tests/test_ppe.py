@@ -110,23 +110,31 @@ def test_boomeramg_iterations_bounded_under_refinement(comm):
 
 
 @pytest.mark.mpi3
-def test_one_rank_coarsens_by_ruge_stueben_and_several_ranks_by_falgout(comm):
-    """2D on one rank, BoomerAMG's coarsening is Ruge-Stueben's: Falgout's own first pass,
-    without its CLJP pass for rank boundaries, the same CG iterations and solution to the
-    tolerance on a disordered cloud; on several ranks PETSc's Falgout stays (RS there
-    does not treat the rank boundaries).  3D keeps HMIS on any rank count."""
-    coarsening = "pc_hypre_boomeramg_coarsen_type"
-    chosen = ppe.boomeramg_defaults(2, comm.size).get(coarsening)
-    assert chosen == ("Ruge-Stueben" if comm.size == 1 else None)
-    assert ppe.boomeramg_defaults(3, comm.size)[coarsening] == "HMIS"
+def test_the_default_hierarchy_is_hybrid_mis_on_any_rank_count(comm):
+    """BoomerAMG's defaults coarsen by Hybrid-MIS with extended+i interpolation in 2D and
+    3D, on one rank as on several (``ppe.BOOMERAMG_DEFAULTS``): the solution is the one
+    of PETSc's own defaults (Falgout, classical) to the tolerance, in a few more CG
+    iterations at most, and the iterations stay bounded under refinement."""
+    options = {"coarsen_type": "HMIS", "interp_type": "ext+i", "P_max": 4}
+    for dim in (2, 3):
+        chosen = ppe.boomeramg_defaults(dim)
+        for name, value in options.items():
+            assert chosen["pc_hypre_boomeramg_" + name] == value
 
     def rhs(c, rho):
         return -2 * TWO_PI ** 2 * manufactured(c.x[:c.n_owned])
-    c, p_rs, its_rs, _ = solve_periodic(comm, 64, rhs, options={coarsening: "Ruge-Stueben"})
-    _, p_falgout, its_falgout, _ = solve_periodic(comm, 64, rhs, options={coarsening: "Falgout"})
-    if comm.size == 1:
-        assert its_rs == its_falgout
-    assert relative_l2(comm, centred(comm, p_rs) - centred(comm, p_falgout), p_falgout) < 1e-8
+    defaults = ppe.boomeramg_defaults(2)
+    counts = []
+    for n in (32, 64, 128):
+        _, p_hmis, its_hmis, _ = solve_periodic(comm, n, rhs, options=defaults)
+        counts.append(its_hmis)
+    _, p_falgout, its_falgout, _ = solve_periodic(
+        comm, 128, rhs, options={**defaults, "pc_hypre_boomeramg_coarsen_type": "Falgout",
+                                 "pc_hypre_boomeramg_interp_type": "classical",
+                                 "pc_hypre_boomeramg_P_max": 0})
+    assert its_hmis <= its_falgout + 3, (its_hmis, its_falgout)
+    assert counts[-1] < 1.5 * counts[0], counts
+    assert relative_l2(comm, centred(comm, p_hmis) - centred(comm, p_falgout), p_falgout) < 1e-7
 
 
 @pytest.mark.mpi3

@@ -246,15 +246,19 @@ def test_cg_and_gmres_agree_once_masses_are_redistributed(comm, mpi_tmp_path):
     """Once particles change phase and masses are redistributed (eq. 25), V_j differs
     between the phases; the PPE's rows scaled by V_i are symmetric (ppe.scale_rows), so
     CG solves them as GMRES does: Rayleigh-Taylor at dx = 1/40 to t = 2 (6 particles
-    change phase) gives the same tips to 1e-7 either way (before the scaling GMRES
-    stopped on its preconditioned residual with the true one far above the tolerance,
-    tests/test_ppe.py)."""
+    change phase) gives the same tips to 1e-8 either way, both stopping on the true
+    residual (GMRES preconditioned on the right; measured: 2e-10 on 1, 2 and 3 ranks).
+    GMRES on the left, the case's, stops on ||B r||, whose ratio to ||r|| moves with the
+    preconditioner: up to 1.4e-7 from CG's tips (2 ranks, the defaults).  Before the
+    scaling GMRES stopped with the true residual far above the tolerance
+    (tests/test_ppe.py)."""
     results = {}
     for ksp in ("cg", "gmres"):
         summary = run(comm, f"{mpi_tmp_path}/{ksp}", "rayleigh_taylor.toml",
                       ["time.end=2", "particles.spacing=0.025", "output.every=0",
-                       f'solver.ksp_type="{ksp}"'])
+                       f'solver.ksp_type="{ksp}"']
+                      + (['solver.options.ksp_pc_side="right"'] if ksp == "gmres" else []))
         results[ksp] = summary["metrics"]
     assert results["cg"]["phase_changes_total"] > 0
     for key in ("bubble_tip_t2", "spike_tip_t2"):
-        assert results["cg"][key] == pytest.approx(results["gmres"][key], abs=1e-7)
+        assert results["cg"][key] == pytest.approx(results["gmres"][key], abs=1e-8)
