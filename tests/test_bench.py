@@ -219,8 +219,11 @@ def test_slurm_scaling_job_runs_every_rank_count_and_reports(tmp_path):
 @pytest.mark.serial
 def test_command_line_writes_json_and_scaling_report(tmp_path):
     out = tmp_path / "bench.json"
+    # a set-up in every measured step (none is reused): its fresh memory faults, so
+    # the faults a step below are not 0 (reused steps of 400 particles may fault none)
     done = subprocess.run([PYTHON, "-m", "mpisph.bench", "--sizes", "400", "--dim", "2",
-                           "--steps", "1", "--json", str(out)],
+                           "--steps", "3", "--json", str(out),
+                           "--set", "solver.options.mpisph_pc_reuse=0"],
                           cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert "taylor_green" in done.stdout
