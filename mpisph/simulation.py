@@ -254,6 +254,7 @@ class Simulation:
         self.metadata = checkpoint.run_metadata(comm, PETSc, case, command_line)
 
         # as wide as the pair search (case.py refuses a periodic box narrower than twice it)
+        # and, on several ranks, the drift a particle may stray between migrations
         drift = migration_drift(self.box, self.h, comm.size)
         self.decomposition = Decomposition(comm, self.box, halo_width(self.h) + drift,
                                            walls=self.walls, drift=drift,
@@ -453,8 +454,7 @@ class Simulation:
         """Collective: the state at a numerical failure, for diagnosis; returns a note on it."""
         path = os.path.join(self.outdir, "snapshots", f"failure_step_{step:07d}.h5")
         try:
-            fields = {k: self.particles[k] for k in ("x", "v", "p", "rho", "mass", "id", "phase", "phi")}
-            io.write_snapshot(self.comm, path, fields, {"time": self.time, "step": step,
+            io.write_snapshot(self.comm, path, self._snapshot_fields(), {"time": self.time, "step": step,
                                                         "dim": self.dim, "case": self.case.name})
         except Exception as exc:   # the failure report must not be lost to a second one
             return f"no failure snapshot ({type(exc).__name__})"
@@ -632,12 +632,17 @@ class Simulation:
         self.steady = self.steady_change < tolerance
 
     # -- output -----------------------------------------------------------------
-    def write_snapshot(self) -> None:
+    def _snapshot_fields(self) -> dict[str, np.ndarray]:
+        """The particles' fields a snapshot holds, positions in the box: a step without
+        a migration leaves a particle that crossed a periodic face where it is
+        (``_rows_stay``); the state keeps it so, the halo's images are made from it (a
+        checkpoint too: a restart continues bitwise)."""
         fields = {k: self.particles[k] for k in ("x", "v", "p", "rho", "mass", "id", "phase", "phi")}
-        # in the box: a step without a migration leaves a particle that crossed a
-        # periodic face where it is (``_rows_stay``); the state keeps it so, the halo's
-        # images are made from it (a checkpoint too: a restart continues bitwise)
         fields["x"] = self.box.wrap(fields["x"])
+        return fields
+
+    def write_snapshot(self) -> None:
+        fields = self._snapshot_fields()
         attrs = {"time": self.time, "step": self.step, "dim": self.dim, "case": self.case.name,
                  "run": checkpoint.snapshot_metadata(self.metadata)}
         with self.timers.phase("output"):
