@@ -134,7 +134,8 @@ def test_the_default_hierarchy_is_hybrid_mis_on_any_rank_count(comm):
                                  "pc_hypre_boomeramg_P_max": 0})
     assert its_hmis <= its_falgout + 3, (its_hmis, its_falgout)
     assert counts[-1] < 1.5 * counts[0], counts
-    assert relative_l2(comm, centred(comm, p_hmis) - centred(comm, p_falgout), p_falgout) < 1e-7
+    # measured: 1, 2, 1 more iterations and 7e-12, 8e-13, 1e-12 apart on 1, 2, 3 ranks
+    assert relative_l2(comm, centred(comm, p_hmis) - centred(comm, p_falgout), p_falgout) < 1e-8
 
 
 @pytest.mark.mpi3
