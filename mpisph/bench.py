@@ -32,7 +32,7 @@ the AMD kind's virtual machine takes 3.7 us for each).
 
 ``--two-phase`` measures the Rayleigh-Taylor case instead (or, with ``--dim``, as
 well): runs/rayleigh_taylor.toml with its spacing refined to each size (a box with
-walls and an interface cannot be tiled): GMRES + BoomerAMG, the Xu shift, the
+walls and an interface cannot be tiled): CG + BoomerAMG, the Xu shift, the
 level-set correction and the mass redistribution every step.
 
 ``--per-rank`` reads each size as particles per rank (N = size x ranks), for
@@ -422,7 +422,7 @@ def parse_arguments(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
                         help="dimension (repeatable; default: 2 and 3)")
     parser.add_argument("--two-phase", action="store_true",
                         help="also (with --dim: only that too) the two-phase Rayleigh-Taylor case "
-                             "(runs/rayleigh_taylor.toml refined to each size: GMRES, shifting, "
+                             "(runs/rayleigh_taylor.toml refined to each size: CG, shifting, "
                              "level-set correction, mass redistribution; default sizes 1e4 1e5)")
     parser.add_argument("--steps", type=int, default=MEASURED_STEPS,
                         help=f"measured steps (default {MEASURED_STEPS}: a whole number of the "

@@ -248,10 +248,10 @@ def test_cg_and_gmres_agree_once_masses_are_redistributed(comm, mpi_tmp_path):
     CG solves them as GMRES does: Rayleigh-Taylor at dx = 1/40 to t = 2 (6 particles
     change phase) gives the same tips to 1e-8 either way, both stopping on the true
     residual (GMRES preconditioned on the right; measured: 2e-10 on 1, 2 and 3 ranks).
-    GMRES on the left, the case's, stops on ||B r||, whose ratio to ||r|| moves with the
-    preconditioner: up to 1.4e-7 from CG's tips (2 ranks, the defaults).  Before the
-    scaling GMRES stopped with the true residual far above the tolerance
-    (tests/test_ppe.py)."""
+    GMRES on the left (the two-phase cases' method until session 28) stops on ||B r||,
+    whose ratio to ||r|| moves with the preconditioner: up to 1.4e-7 from CG's tips (2
+    ranks).  Before the scaling GMRES stopped with the true residual far above the
+    tolerance (tests/test_ppe.py)."""
     results = {}
     for ksp in ("cg", "gmres"):
         summary = run(comm, f"{mpi_tmp_path}/{ksp}", "rayleigh_taylor.toml",
@@ -262,3 +262,18 @@ def test_cg_and_gmres_agree_once_masses_are_redistributed(comm, mpi_tmp_path):
     assert results["cg"]["phase_changes_total"] > 0
     for key in ("bubble_tip_t2", "spike_tip_t2"):
         assert results["cg"][key] == pytest.approx(results["gmres"][key], abs=1e-8)
+
+
+@pytest.mark.parametrize("case_file", ["rising_bubble.toml", "rising_bubble_case2.toml"])
+def test_two_phase_cases_solve_the_ppe_to_their_tolerance(comm, mpi_tmp_path, case_file):
+    """The two-phase case files solve the PPE by CG, which stops on the true residual
+    ||b - A p|| / ||b|| (the rows scaled symmetric: ppe.scale_rows): at dx = 1/20 its
+    first check (step 1) is within the case's rtol (measured 1.9e-11 at 1e-10, Hysing's
+    test case 2, density ratio 1000).  GMRES preconditioned on the left, the cases'
+    method until session 28, stopped on its preconditioned residual with the true one at
+    5.5e-7, 5,500 times the tolerance (1.1e-7 at dx = 1/40; the run warned)."""
+    case = load_case(os.path.join(RUNS, case_file), [])
+    assert case.solver.ksp_type == "cg"
+    summary = run(comm, mpi_tmp_path, case_file,
+                  ["particles.spacing=0.05", "time.max_steps=2", "output.every=0"])
+    assert 0.0 < summary["ksp_true_residual_max"] <= case.solver.rtol
