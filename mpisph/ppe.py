@@ -625,7 +625,8 @@ class PressureSolver:
         its set-up stay for another right-hand side (``release`` drops them)."""
         reason, iterations = self._solve(rhs_local, guess_local, step)
         breakdown = self.PETSc.KSP.ConvergedReason.DIVERGED_INDEFINITE_PC
-        if reason == breakdown and self._true_residual() <= self.rtol:
+        stopped_at = self._true_residual() if reason == breakdown else None
+        if stopped_at is not None and stopped_at <= self.rtol:
             # round-off's floor, not a failure: CG stops when (r, B r) turns negative,
             # which happens once r is down to round-off, where a constant creeps in that
             # the singular PPE's BoomerAMG maps far from constants; the iterate meets the
@@ -646,10 +647,16 @@ class PressureSolver:
             self._setup_iterations = iterations
         self._last_iterations = iterations
         if reason < 0:
+            hint = ""
+            if reason == breakdown:
+                # CG's breakdown short of rtol is most often round-off's floor: test
+                # case 2 (densities 1000 / 1) stops at ||b - A p||/||b|| ~ 5e-11
+                hint = (f"; ||b - A p||/||b|| = {self._true_residual():.1e} against rtol "
+                        f"{self.rtol:g}: if that is near round-off, loosen the rtol")
             raise SolverError(
                 f"{self.name} solve failed at step {step}: KSP {self.ksp.getType()} "
                 f"{_reason_name(self.PETSc, reason)} after {iterations} iterations "
-                f"(residual {self.ksp.getResidualNorm():.3e})")
+                f"(residual {self.ksp.getResidualNorm():.3e}){hint}")
         if self._solves % TRUE_RESIDUAL_EVERY == 0:
             self.true_residual = self._true_residual()
             self.true_residual_max = max(self.true_residual_max, self.true_residual)

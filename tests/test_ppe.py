@@ -672,7 +672,8 @@ def test_a_cg_stop_on_round_off_that_meets_the_tolerance_is_a_converged_solve(co
         np.testing.assert_array_equal(again, p)
         monkeypatch.setattr(solver, "rtol", 1e-30)    # the same iterate misses this one
         solver.set_matrix(csr, c.n_global)
-        with pytest.raises(SolverError, match="step 3: KSP cg DIVERGED_INDEFINITE_PC"):
+        with pytest.raises(SolverError, match=r"step 3: KSP cg DIVERGED_INDEFINITE_PC .*"
+                                              r"against rtol 1e-30: if that is near round-off"):
             solver.solve(rhs, np.zeros(n), step=3)
 
 

@@ -419,20 +419,24 @@ def test_second_maximum_of_test_case_2s_rise_velocity():
 
 
 @pytest.mark.serial
-@pytest.mark.parametrize("case_file", ["rising_bubble.toml", "rising_bubble_case2.toml"])
-def test_rising_bubble_is_rank_invariant(tmp_path, case_file):
+@pytest.mark.parametrize("case_file, rtol", [("rising_bubble.toml", "1e-12"),
+                                             ("rising_bubble_case2.toml", "1e-10")])
+def test_rising_bubble_is_rank_invariant(tmp_path, case_file, rtol):
     """runs/rising_bubble.toml (test case 1, the explicit viscous step) and
     runs/rising_bubble_case2.toml (test case 2, the implicit step of the coupled whole
     stress, the PPE's density-invariance term) at dx = 1/40 for 30 steps on 1, 2 and 3
-    ranks (solvers' rtol 1e-12; the level set redistanced at steps 10, 20 and 30): the
-    centroid, rise velocity and circularity histories agree to 1e-8."""
+    ranks (solvers' rtol 1e-12, but test case 2's PPE at its case's 1e-10: by CG, at
+    densities 1000 / 1, it stops on round-off's floor at a true residual of 5e-11, with
+    DIVERGED_INDEFINITE_PC; the level set redistanced at steps 10, 20 and 30): the
+    centroid, rise velocity and circularity histories agree to 1e-8 (test case 2's
+    measured to 1.5e-13)."""
     histories = []
     for n in (1, 2, 3):
         out = tmp_path / f"n{n}"
         run = subprocess.run(
             ["mpirun", "-n", str(n), PYTHON, "-m", "mpisph", os.path.join(RUNS, case_file),
              "-o", str(out), "--set", "particles.spacing=0.025", "--set", "time.max_steps=30",
-             "--set", "solver.rtol=1e-12", "--set", "viscosity.rtol=1e-12",
+             "--set", f"solver.rtol={rtol}", "--set", "viscosity.rtol=1e-12",
              "--set", "output.every=0"],
             capture_output=True, text=True, cwd=REPO, timeout=300, env=dict(os.environ, **MPI_ENV))
         assert run.returncode == 0, run.stderr
