@@ -460,10 +460,17 @@ class Simulation:
             return f"no failure snapshot ({type(exc).__name__})"
         return f"state written to {path}"
 
-    def warn_ksp_growth(self, iterations: int) -> None:
-        """Warn once when BoomerAMG's iteration count has doubled since the first steps."""
+    def warn_ksp_growth(self, iterations: int, reused: bool = False) -> None:
+        """Warn once when BoomerAMG's iteration count has doubled since the first steps.
+
+        A solve on a reused set-up (``reused``) is not judged: its count tells how far
+        the matrix moved since the set-up, not how the particles are (test case 2,
+        1/40: 18-21 iterations on a hierarchy set up before particles changed phase,
+        against 10-11 afresh, and the warning at step 90 said the distribution was
+        degrading)."""
         history = self.ksp_iterations
-        if getattr(self, "_ksp_warned", False) or len(history) < 20 or iterations <= 10:
+        if (reused or getattr(self, "_ksp_warned", False) or len(history) < 20
+                or iterations <= 10):
             return
         early = float(np.median(history[:10]))
         if iterations > 2.0 * max(early, 1.0):
@@ -741,7 +748,7 @@ class Simulation:
                 if not err.collective:   # this rank alone: no collective snapshot
                     raise
                 raise SolverError(f"{err}; {self.write_failure_snapshot(failing_step)}") from None
-            self.warn_ksp_growth(report.ksp_iterations)
+            self.warn_ksp_growth(report.ksp_iterations, reused=self.solver.reusing)
             self.warn_true_residual()
             self.track_min_distance(report, failing_step)
             self.record_error_history(dt)

@@ -952,6 +952,8 @@ def test_growing_ksp_iterations_are_warned_once_on_rank_0(comm, mpi_tmp_path, ca
         sim.warn_ksp_growth(10)              # at most 10 iterations: never a warning
         sim.ksp_iterations.append(10)
         assert capsys.readouterr().err == ""
+        sim.warn_ksp_growth(40, reused=True)  # a reused set-up's count: not judged
+        assert capsys.readouterr().err == ""
         sim.warn_ksp_growth(11)              # more than twice the first steps' median
         sim.warn_ksp_growth(40)
     err = capsys.readouterr().err
