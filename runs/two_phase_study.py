@@ -1,7 +1,7 @@
 """Dynamic two-phase validation (issue #7): runs every case in full and prints the
 README's tables; the figures go to docs/figures/.
 
-    .venv/bin/python runs/two_phase_study.py [--ranks N] [--out DIR]    # about 20 min on 1 rank
+    .venv/bin/python runs/two_phase_study.py [--ranks N] [--out DIR]    # about 6 min on 1 rank
 
 Each run is ``mpirun -n N python -m mpisph CASE -o DIR/<label> --set ...``; its
 summary.json holds the figures and ``python -m mpisph.plot`` draws it.
