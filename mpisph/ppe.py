@@ -625,27 +625,23 @@ class PressureSolver:
         its set-up stay for another right-hand side (``release`` drops them)."""
         reason, iterations = self._solve(rhs_local, guess_local, step)
         breakdown = self.PETSc.KSP.ConvergedReason.DIVERGED_INDEFINITE_PC
-        stopped_at = self._true_residual() if reason == breakdown else None
-        if stopped_at is not None and stopped_at <= self.rtol:
-            # round-off's floor, not a failure: CG stops when (r, B r) turns negative,
-            # which happens once r is down to round-off, where a constant creeps in that
-            # the singular PPE's BoomerAMG maps far from constants; the iterate meets the
-            # tolerance (2D Taylor-Green, 2.5e5, step 28: ||b - A p||/||b|| 3.4e-10)
-            reason = self.PETSc.KSP.ConvergedReason.CONVERGED_RTOL
-            self.round_off_stops += 1
+        reason = self._round_off_stop(reason)
+        on_this_setup = iterations
         if reason < 0 and self._reusing:
             self._reusing = False
             self.ksp.getPC().setReusePreconditioner(False)
-            reason, more = self._solve(rhs_local, guess_local, step)
-            iterations += more
+            reason, on_this_setup = self._solve(rhs_local, guess_local, step)
+            reason = self._round_off_stop(reason)
+            iterations += on_this_setup
         if self._reusing:
             self._since_setup += 1
         else:
             self.setups += 1
             self.setups_made += 1
             self._since_setup = 0
-            self._setup_iterations = iterations
-        self._last_iterations = iterations
+            # the fresh set-up's own count: the reuse that failed before it is not its
+            self._setup_iterations = on_this_setup
+        self._last_iterations = on_this_setup
         if reason < 0:
             hint = ""
             if reason == breakdown:
@@ -670,6 +666,20 @@ class PressureSolver:
         elif not keep and not self.keeps_matrices:
             self._keep_only_the_setup()
         return self.solution.array.copy(), iterations
+
+    def _round_off_stop(self, reason: int) -> int:
+        """``reason``, or CONVERGED_RTOL for CG's breakdown whose iterate meets rtol.
+
+        Round-off's floor, not a failure: CG stops when (r, B r) turns negative, which
+        happens once r is down to round-off, where a constant creeps in that the
+        singular PPE's BoomerAMG maps far from constants; the iterate meets the
+        tolerance (2D Taylor-Green, 2.5e5, step 28: ||b - A p||/||b|| 3.4e-10).
+        Collective (the true residual)."""
+        if (reason == self.PETSc.KSP.ConvergedReason.DIVERGED_INDEFINITE_PC
+                and self._true_residual() <= self.rtol):
+            self.round_off_stops += 1
+            return self.PETSc.KSP.ConvergedReason.CONVERGED_RTOL
+        return reason
 
     def _solve(self, rhs_local: np.ndarray, guess_local: np.ndarray, step: int) -> tuple[int, int]:
         stage = "preconditioner set-up"

@@ -640,6 +640,10 @@ def test_a_failed_solve_on_a_reused_set_up_is_repeated_on_a_fresh_one(comm):
         _, iterations = solver.solve(rhs, np.zeros(n), step=2)
         assert solver.setups == 2
         assert iterations == 2 * fresh_iterations
+        # the fresh set-up is judged by its own count, not the pair's: the next step
+        # may reuse it (it took as many iterations as it did)
+        assert solver._setup_iterations == fresh_iterations
+        assert solver.may_reuse_next
 
 
 def test_a_cg_stop_on_round_off_that_meets_the_tolerance_is_a_converged_solve(comm,
