@@ -558,14 +558,14 @@ def test_rising_bubble_case_2_at_dx_1_40(comm, tmp_path):
     at t = 0.765 (2.2% and 4.6% off 0.2502 at 0.7317), the second 0.2432 at 1.944 (1.6%
     and 5.6% off 0.2393 at 2.06), the centroid 1.1401 (0.22% off 1.1376).  The second
     maximum lies in the late flow's scatter: GMRES, whose true residual stayed up to
-    3,400 times above rtol, gave 0.2412 (0.8%) and 0.2422 (1.2%) re-run, CG at 1/80 0.2378
-    (0.6%), and without the redistancing 0.2543 (6.3%), which the bound of 1.5 times the
-    measured 1.6% still fails (it was twice GMRES's 0.8% until the switch to CG).  The
-    other bounds about 1.5 times the measured (the centroid's the variants': 0.2-0.35%
-    with rtol 1e-8 or two ranks, before the redistancing).  Without the density-invariance
-    term and the redistancing this run broke down at t = 2.945 (a particle at 123;
-    README): the fastest particle stays below 1.5 (measured 0.78) and the bubble deforms
-    more than test case 1's (least circularity 0.73 against 0.90)."""
+    3,400 times above rtol, gave 0.2412 (0.8%) and 0.2422 (1.2%) re-run, CG at 1/80
+    0.2378 (0.6%), and without the redistancing 0.2543 (6.3%; by CG as by GMRES), which
+    the bound of 1.5 times the measured 1.6% still fails (it was twice GMRES's 0.8% until
+    the switch to CG).  The other bounds about 1.5 times the measured (the centroid's the
+    variants': 0.2-0.35% with rtol 1e-8 or two ranks, before the redistancing).  Without
+    the density-invariance term and the redistancing this run broke down at t = 2.945 (a
+    particle at 123; README): the fastest particle stays below 1.5 (measured 0.78) and the
+    bubble deforms more than test case 1's (least circularity 0.73 against 0.90)."""
     case = load_case(os.path.join(RUNS, "rising_bubble_case2.toml"),
                      ["particles.spacing=0.025", "output.every=0"])
     with Simulation(comm, case, str(tmp_path), PETSc, overwrite=True, out=io.StringIO()) as sim:
