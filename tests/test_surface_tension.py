@@ -507,7 +507,7 @@ def test_rising_bubble_against_hysing_at_dx_1_40(comm, tmp_path):
     (0.66% and 1.5% off), the greatest rise velocity 0.2528 at t = 0.911 (4.6% and 1.1%),
     the centroid at t = 3 1.0863 (0.46%; 0.8% low without the redistancing); dx = 1/80
     in the README.  The bounds are about 1.5 times those: with eq. (7) alone the
-    circularity is 4.4% off (0.8613), and the test fails."""
+    circularity is 4.4% off (0.8613; by CG 0.8616), and the test fails."""
     case = load_case(os.path.join(RUNS, "rising_bubble.toml"),
                      ["particles.spacing=0.025", "output.every=0"])
     with Simulation(comm, case, str(tmp_path), PETSc, overwrite=True, out=io.StringIO()) as sim:
