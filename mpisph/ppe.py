@@ -624,14 +624,13 @@ class PressureSolver:
         fresh set-up (the iterations of both are reported).  ``keep``: the matrix and
         its set-up stay for another right-hand side (``release`` drops them)."""
         reason, iterations = self._solve(rhs_local, guess_local, step)
-        breakdown = self.PETSc.KSP.ConvergedReason.DIVERGED_INDEFINITE_PC
-        reason = self._round_off_stop(reason)
+        reason, stopped_at = self._round_off_stop(reason)
         on_this_setup = iterations
         if reason < 0 and self._reusing:
             self._reusing = False
             self.ksp.getPC().setReusePreconditioner(False)
             reason, on_this_setup = self._solve(rhs_local, guess_local, step)
-            reason = self._round_off_stop(reason)
+            reason, stopped_at = self._round_off_stop(reason)
             iterations += on_this_setup
         if self._reusing:
             self._since_setup += 1
@@ -644,10 +643,10 @@ class PressureSolver:
         self._last_iterations = on_this_setup
         if reason < 0:
             hint = ""
-            if reason == breakdown:
+            if stopped_at is not None:
                 # CG's breakdown short of rtol is most often round-off's floor: test
                 # case 2 (densities 1000 / 1) stops at ||b - A p||/||b|| ~ 5e-11
-                hint = (f"; ||b - A p||/||b|| = {self._true_residual():.1e} against rtol "
+                hint = (f"; ||b - A p||/||b|| = {stopped_at:.1e} against rtol "
                         f"{self.rtol:g}: if that is near round-off, loosen the rtol")
             raise SolverError(
                 f"{self.name} solve failed at step {step}: KSP {self.ksp.getType()} "
@@ -667,19 +666,22 @@ class PressureSolver:
             self._keep_only_the_setup()
         return self.solution.array.copy(), iterations
 
-    def _round_off_stop(self, reason: int) -> int:
-        """``reason``, or CONVERGED_RTOL for CG's breakdown whose iterate meets rtol.
+    def _round_off_stop(self, reason: int) -> tuple[int, float | None]:
+        """(``reason``, or CONVERGED_RTOL for CG's breakdown whose iterate meets rtol;
+        the true residual of a breakdown, None for any other reason).
 
         Round-off's floor, not a failure: CG stops when (r, B r) turns negative, which
         happens once r is down to round-off, where a constant creeps in that the
         singular PPE's BoomerAMG maps far from constants; the iterate meets the
         tolerance (2D Taylor-Green, 2.5e5, step 28: ||b - A p||/||b|| 3.4e-10).
         Collective (the true residual)."""
-        if (reason == self.PETSc.KSP.ConvergedReason.DIVERGED_INDEFINITE_PC
-                and self._true_residual() <= self.rtol):
+        if reason != self.PETSc.KSP.ConvergedReason.DIVERGED_INDEFINITE_PC:
+            return reason, None
+        residual = self._true_residual()
+        if residual <= self.rtol:
             self.round_off_stops += 1
-            return self.PETSc.KSP.ConvergedReason.CONVERGED_RTOL
-        return reason
+            return self.PETSc.KSP.ConvergedReason.CONVERGED_RTOL, residual
+        return reason, residual
 
     def _solve(self, rhs_local: np.ndarray, guess_local: np.ndarray, step: int) -> tuple[int, int]:
         stage = "preconditioner set-up"
