@@ -716,29 +716,67 @@ def _inserted(pos, column, value, count, indices, values):
 
 
 @njit(cache=True, inline="always")
-def _placed_entry(column, value, start, count, indices, values):
-    """``column`` put into the sorted entries start..count of ``indices``/``values``:
-    its value added to an entry of the same column, else inserted where it sorts (found
-    from the end: the rows come nearly sorted); returns the new count."""
-    pos = count
-    while pos > start and indices[pos - 1] > column:
-        pos -= 1
-    if pos > start and indices[pos - 1] == column:
-        values[pos - 1] += value
-        return count
-    return _inserted(pos, column, value, count, indices, values)
+def _insertion_sorted(start, count, indices, values, flags):
+    """Entries start..count (uint64 positions) of ``indices``/``values`` sorted by
+    column in place, by a stable insertion that tests each entry once against the one
+    before and shifts while it searches (the rows come nearly sorted); ``flags`` (if
+    not empty: one per entry, from position ``start``) move with their entries.
+    Returns how many columns repeat.  Unsigned positions: numba then skips the
+    negative-index wraparound on every access."""
+    one = np.uint64(1)
+    flagged = len(flags) > 0
+    s = start + one
+    while s < count:
+        column = indices[s]
+        if indices[s - one] > column:
+            value = values[s]
+            flag = flags[s - start] if flagged else 0
+            t = s
+            while t > start and indices[t - one] > column:
+                indices[t] = indices[t - one]
+                values[t] = values[t - one]
+                if flagged:
+                    flags[t - start] = flags[t - one - start]
+                t -= one
+            indices[t] = column
+            values[t] = value
+            if flagged:
+                flags[t - start] = flag
+        s += one
+    repeats = 0
+    s = start + one
+    while s < count:
+        repeats += indices[s] == indices[s - one]
+        s += one
+    return repeats
 
 
 @njit(cache=True, inline="always")
-def _appended_entry(column, value, last, start, count, indices, values):
-    """``_placed_entry`` for a row built in pair order: a column above ``last`` (the
-    row's greatest so far, held by the caller) appended without a search; returns the
-    new count and last."""
-    if column > last:
-        indices[count] = column
-        values[count] = value
-        return count + 1, column
-    return _placed_entry(column, value, start, count, indices, values), last
+def _repeats_summed(start, count, indices, values):
+    """The sorted entries start..count with each repeated column's values summed in
+    their order into its first entry (a particle's own periodic image, or two images
+    of one particle: small boxes); returns the new count (int64)."""
+    one = np.uint64(1)
+    out = start
+    s = start + one
+    while s < count:
+        if indices[s] == indices[out]:
+            values[out] += values[s]
+        else:
+            out += one
+            indices[out] = indices[s]
+            values[out] = values[s]
+        s += one
+    return np.int64(out + one)
+
+
+@njit(cache=True, inline="always")
+def _sorted_entries(start, count, indices, values):
+    """Entries start..count sorted by column in place (``_insertion_sorted``), repeated
+    columns then summed in their order; returns the new count (int64)."""
+    if _insertion_sorted(start, count, indices, values, indices[:0]) == 0:   # no flags
+        return np.int64(count)
+    return _repeats_summed(start, count, indices, values)
 
 
 @njit(cache=True, inline="always")
@@ -751,42 +789,43 @@ def _assembled_row(begin, end, j, coefficients, row_of, diagonal_column, row_col
     start = count
     diagonal = 0.0
     if end - begin + 1 <= INSERTION_SORT_LIMIT:
-        # each pair's -c_ij inserted straight into the output (a quarter faster than
-        # sorting a copy); a column above the last one is appended without a search,
-        # the last column kept in a register (the search's loads wait on the stores
-        # before them), and the diagonal placed last (placed first, it sent every
-        # column below it into the search): assemble_csr, 2D, 10^5, AMD kind, 26 ->
-        # 15 ms.  The same entries in the same order, each sum taken in the same
-        # order, as before.
-        last = np.int64(-1)
+        # the pairs' -c_ij copied out in pair order with the diagonal after them, then
+        # sorted in place (_sorted_entries), rather than each entry inserted where it
+        # sorts as it comes (a search and a shift, on signed positions): assemble_csr,
+        # 2D, 10^5 after 30 steps (69% of rows out of order), AMD kind, 23 -> 18 ms.
+        # The same entries, each sum taken in the same order (a repeat's values in
+        # pair order, the diagonal's last), as before.
+        base = np.uint64(count)
         for p in range(begin, end):
-            c = row_of[_at(j, p)]
-            value = -coefficients[p]
+            e = base + np.uint64(p - begin)
+            indices[e] = row_of[_at(j, p)]
+            values[e] = -coefficients[p]
             diagonal += coefficients[p]
-            count, last = _appended_entry(c, value, last, start, count, indices, values)
-        count = _placed_entry(diagonal_column, diagonal, start, count, indices, values)
-    else:
-        m = end - begin + 1
-        row_cols[0] = diagonal_column
-        row_vals[0] = 0.0
-        for p in range(begin, end):
-            row_cols[p - begin + 1] = row_of[_at(j, p)]
-            row_vals[p - begin + 1] = -coefficients[p]
-            diagonal += coefficients[p]
-        order = np.argsort(row_cols[:m])
-        for e in range(m):
-            c = row_cols[order[e]]
-            if count > start and indices[count - 1] == c:
-                values[count - 1] += row_vals[order[e]]
-            else:
-                indices[count] = c
-                values[count] = row_vals[order[e]]
-                count += 1
-        for s in range(start, count):
-            if indices[s] == diagonal_column:
-                values[s] += diagonal
-                break
-    return count, diagonal
+        last = base + np.uint64(end - begin)
+        indices[last] = diagonal_column
+        values[last] = diagonal
+        return _sorted_entries(base, last + np.uint64(1), indices, values), diagonal
+    m = end - begin + 1
+    row_cols[0] = diagonal_column
+    row_vals[0] = 0.0
+    for p in range(begin, end):
+        row_cols[p - begin + 1] = row_of[_at(j, p)]
+        row_vals[p - begin + 1] = -coefficients[p]
+        diagonal += coefficients[p]
+    order = np.argsort(row_cols[:m])
+    for e in range(m):
+        c = row_cols[order[e]]
+        if count > start and indices[count - 1] == c:
+            values[count - 1] += row_vals[order[e]]
+        else:
+            indices[count] = c
+            values[count] = row_vals[order[e]]
+            count += 1
+    for s in range(start, count):
+        if indices[s] == diagonal_column:
+            values[s] += diagonal
+            break
+    return np.int64(count), diagonal
 
 
 @njit(cache=True)
@@ -876,6 +915,64 @@ def pairs_within(x, row_start, j, coefficients, cutoff, out_start, out_j, out_c)
     return out_start[:n_owned + 1], out_j[:count], out_c[:count]
 
 
+@njit(cache=True, inline="never")
+def _copied_row(row_j, c_row, m, row_of, diagonal_column, cols, vals, count):
+    """A's row of a row's m pairs (``_assembled_row`` for a short row) into
+    ``cols``/``vals`` from ``count`` on; returns the new count."""
+    one = np.uint64(1)
+    e = base = np.uint64(count)
+    diagonal = 0.0
+    for k in range(m):
+        cols[e] = row_of[_at(row_j, k)]
+        vals[e] = -c_row[k]
+        e += one
+        diagonal += c_row[k]
+    cols[e] = diagonal_column
+    vals[e] = diagonal
+    return _sorted_entries(base, e + one, cols, vals)
+
+
+@njit(cache=True, inline="never")
+def _copied_pair_rows(row_j, c_row, near, m, row_of, diagonal_column, lonely, cols, vals,
+                      count, flags, p_cols, p_vals, p_count):
+    """A's row (``_copied_row``) and the preconditioner's, of the ``near`` pairs, from
+    one copy of the row: A's entries are sorted with their near flags (``flags``:
+    room for m + 1), and the preconditioner's are the flagged ones in that order,
+    with its diagonal sum_near c_ij (all c_ij if ``lonely``: no near pair).  The
+    entries and sums ``_assembled_row`` gives each.  Into ``cols``/``vals`` from
+    ``count`` and ``p_cols``/``p_vals`` from ``p_count``; returns both new counts, or
+    (-1, -1) if a column repeats (A's entries then sorted but not summed: the
+    caller assembles the row another way)."""
+    one = np.uint64(1)
+    e = base = np.uint64(count)
+    diagonal = near_diagonal = 0.0
+    for k in range(m):
+        cols[e] = row_of[_at(row_j, k)]
+        vals[e] = -c_row[k]
+        flags[k] = near[k]
+        e += one
+        diagonal += c_row[k]
+        near_diagonal += c_row[k] if near[k] else 0.0
+    cols[e] = diagonal_column
+    vals[e] = diagonal
+    flags[m] = 1
+    end = e + one
+    if _insertion_sorted(base, end, cols, vals, flags) > 0:
+        return np.int64(-1), np.int64(-1)
+    if lonely:
+        near_diagonal = diagonal
+    pe = np.uint64(p_count)
+    s = base
+    while s < end:
+        # written always, kept if flagged: no branch on a coin flip
+        column = cols[s]
+        p_cols[pe] = column
+        p_vals[pe] = near_diagonal if column == diagonal_column else vals[s]
+        pe += np.uint64(flags[s - base])
+        s += one
+    return np.int64(end), np.int64(pe)
+
+
 ALL_COLUMNS = np.int64(1) << 62
 """An upper column bound no matrix reaches: rows dealt with it go whole into the
 first block (``ppe_rows`` without a split)."""
@@ -922,6 +1019,7 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
     longest = _longest_row(row_start)
     d0, d1, d2, r2, r, f, inside = _row_buffers(longest)
     near = np.empty(longest, dtype=np.int8)
+    flags = np.empty(longest, dtype=np.int8)
     volume_j, rho_j, c_row = np.empty(longest), np.empty(longest), np.empty(longest)
     row_cols = np.empty(longest, dtype=np.int64)
     row_vals = np.empty(longest)
@@ -972,44 +1070,51 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
             coefficients[first:count] = c_row[:m]
         row_j = g_j[first:count]
         if with_pc and m + 1 <= INSERTION_SORT_LIMIT:
-            # both matrices' rows in one loop over the pairs, each block's row as
-            # _assembled_row and _dealt_row build it (the same entries and sums; no
-            # gather of the near pairs first: 2D, 10^5, AMD kind, the pass 72.6 -> 65.2
-            # ms whole; split, 1.25e5, 106 -> 82 ms).  Whole rows: every column is in
-            # the first block (low = 0, high = ALL_COLUMNS), the branch always taken.
-            start_a, start_b, start_p, start_q = na, nb, npc, nq
-            last_a = last_b = last_p = last_q = np.int64(-1)
-            diagonal = near_diagonal = 0.0
-            for k in range(m):
-                c = row_of[_at(row_j, k)]
-                value = -c_row[k]
-                diagonal += c_row[k]
-                if low <= c < high:
-                    na, last_a = _appended_entry(c - low, value, last_a, start_a, na,
-                                                 a_col, a_val)
-                    if near[k]:
-                        near_diagonal += c_row[k]
-                        npc, last_p = _appended_entry(c - low, value, last_p, start_p, npc,
-                                                      p_col, p_val)
+            # both matrices' rows from one sorted copy of the row (_copied_pair_rows);
+            # its own function, as _copied_row (below), measured with it: 2D Taylor-
+            # Green at step 40, AMD kind, the pass at 10^5 whole 56.3 -> 44.7 ms for
+            # A alone, 62.8 -> 50.4 with the preconditioner's rows; split (rank 0 of
+            # 2 at 2e5) 60.3 -> 54.9 and 59.4 -> 54.9 (each entry inserted where it
+            # sorts, as it came, before)
+            if whole:
+                stop_a, stop_p = _copied_pair_rows(row_j, c_row, near, m, row_of,
+                                                   first_row + i, n_near_pairs == 0,
+                                                   a_col, a_val, na, flags, p_col, p_val,
+                                                   npc)
+            else:
+                stop_a, stop_p = _copied_pair_rows(row_j, c_row, near, m, row_of,
+                                                   first_row + i, n_near_pairs == 0,
+                                                   sorted_cols, sorted_vals, 0, flags,
+                                                   near_j, near_c, 0)
+            if stop_a >= 0:
+                if whole:
+                    na, npc = stop_a, stop_p
                 else:
-                    nb, last_b = _appended_entry(c, value, last_b, start_b, nb, b_col,
-                                                 b_val)
-                    if near[k]:
-                        near_diagonal += c_row[k]
-                        nq, last_q = _appended_entry(c, value, last_q, start_q, nq, q_col,
-                                                     q_val)
-            na = _placed_entry(first_row + i - low, diagonal, start_a, na, a_col, a_val)
-            npc = _placed_entry(first_row + i - low, near_diagonal, start_p, npc, p_col,
-                                p_val)
-            if n_near_pairs == 0:
-                p_val[start_p] = diagonal
-            a_ptr[i + 1] = na
-            b_ptr[i + 1] = nb
-            p_ptr[i + 1] = npc
-            q_ptr[i + 1] = nq
-            continue
+                    na, nb = _dealt_row(sorted_cols, sorted_vals, 0, stop_a, low, high,
+                                        a_col, a_val, na, b_col, b_val, nb)
+                    npc, nq = _dealt_row(near_j, near_c, 0, stop_p, low, high,
+                                         p_col, p_val, npc, q_col, q_val, nq)
+                a_ptr[i + 1] = na
+                b_ptr[i + 1] = nb
+                p_ptr[i + 1] = npc
+                q_ptr[i + 1] = nq
+                continue
+            # a repeated column (small periodic boxes): assembled below
         # whole rows: A's row sorted straight into its place in a_* (what dealing a
         # sorted copy of it out gives, without the copy)
+        if m + 1 <= INSERTION_SORT_LIMIT and not with_pc:
+            # A's row alone (a reused set-up), in a function of its own: inlined into
+            # this loop (as _assembled_row is, below) LLVM compiled it slower
+            if whole:
+                na = _copied_row(row_j, c_row, m, row_of, first_row + i, a_col, a_val, na)
+            else:
+                n_row = _copied_row(row_j, c_row, m, row_of, first_row + i, sorted_cols,
+                                    sorted_vals, 0)
+                na, nb = _dealt_row(sorted_cols, sorted_vals, 0, n_row, low, high,
+                                    a_col, a_val, na, b_col, b_val, nb)
+            a_ptr[i + 1] = na
+            b_ptr[i + 1] = nb
+            continue
         cols = a_col[na:] if whole else sorted_cols
         vals = a_val[na:] if whole else sorted_vals
         n_row, diagonal = _assembled_row(0, m, row_j, c_row, row_of, first_row + i,
