@@ -6,8 +6,11 @@
 Each round runs ``python -m mpisph.bench`` once per option set (an empty string: the
 defaults), one after another, so that a slow minute of a shared machine falls on every
 configuration alike (this project's virtual machines change speed by up to 1.7x within a
-minute: README, Performance); the table keeps each configuration's fastest round, wall
-seconds a step and the phases in CPU milliseconds a step.  ``OMP_NUM_THREADS=1`` is set.
+minute: README, Performance), in the given order in odd rounds and reversed in even ones:
+in session 30 the second run of a pair ran slower whichever code it was (0.36-0.38 against
+0.43-0.52 s a step with the order one way), so a fixed order favours the first set.  The
+table keeps each configuration's fastest round, wall seconds a step and the phases in CPU
+milliseconds a step.  ``OMP_NUM_THREADS=1`` is set.
 """
 from __future__ import annotations
 
@@ -61,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     for size in a.sizes:
         fastest: dict[str, dict] = {}
         for k in range(a.rounds):
-            for options in a.options:
+            # reversed every other round: the second of two runs in a row ran slower
+            for options in (a.options if k % 2 == 0 else a.options[::-1]):
                 r = bench_once(size, a.steps, a.dim, a.ranks, options)
                 label = options or "defaults"
                 print(f"round {k + 1} " + line(label, r), flush=True)

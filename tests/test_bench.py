@@ -339,8 +339,9 @@ def test_size_check_takes_the_runs_own_stop():
 
 @pytest.mark.serial
 def test_bench_ab_runs_option_sets_in_turn_and_names_a_refused_one():
-    """runs/bench_ab.py: each round runs every option set once, the table keeps each
-    set's fastest; a set the benchmark refuses ends it with one line naming that set."""
+    """runs/bench_ab.py: each round runs every option set once, every other round in
+    the reverse order, the table keeps each set's fastest; a set the benchmark refuses
+    ends it with one line naming that set."""
     script = os.path.join(REPO, "runs", "bench_ab.py")
     done = subprocess.run([PYTHON, script, "--rounds", "2", "--sizes", "400", "--steps", "1",
                            "--", "", "-pc_hypre_boomeramg_coarsen_type Falgout"],
@@ -349,7 +350,7 @@ def test_bench_ab_runs_option_sets_in_turn_and_names_a_refused_one():
     lines = done.stdout.splitlines()
     rounds = [line.split()[1:3] for line in lines if line.startswith("round ")]
     assert rounds == [["1", "defaults"], ["1", "-pc_hypre_boomeramg_coarsen_type"],
-                      ["2", "defaults"], ["2", "-pc_hypre_boomeramg_coarsen_type"]]
+                      ["2", "-pc_hypre_boomeramg_coarsen_type"], ["2", "defaults"]]
     summary = lines[lines.index("N = 400, 1 rank(s), the fastest of 2 rounds:") + 1:]
     assert [line.split()[0] for line in summary] == ["defaults", "-pc_hypre_boomeramg_coarsen_type"]
     assert all(" its " in line and " amg " in line for line in summary)
