@@ -219,8 +219,10 @@ def test_slurm_scaling_job_runs_every_rank_count_and_reports(tmp_path):
 @pytest.mark.serial
 def test_command_line_writes_json_and_scaling_report(tmp_path):
     out = tmp_path / "bench.json"
-    # a set-up in every measured step (none is reused): its fresh memory faults, so
-    # the faults a step below are not 0 (reused steps of 400 particles may fault none)
+    # a set-up in every measured step (none is reused).  Whether a step of 400 particles
+    # faults any fresh page is the allocator's accident (the step keeps its arrays
+    # mapped; session 30 measured 0 in five runs, the code before it 0-1): the counting
+    # itself is test_timers_count_the_page_faults_of_the_phase_that_touches_fresh_memory's
     done = subprocess.run([PYTHON, "-m", "mpisph.bench", "--sizes", "400", "--dim", "2",
                            "--steps", "3", "--json", str(out),
                            "--set", "solver.options.mpisph_pc_reuse=0"],
@@ -235,7 +237,8 @@ def test_command_line_writes_json_and_scaling_report(tmp_path):
                    if line.startswith(("case", "taylor_green")))
     assert header[header.index("faults/step") - 1] == "B/particle"
     faults = report["results"][0]["minor_faults_per_step"]
-    assert faults > 0 and row[8] == f"{faults:.0f}"
+    assert faults >= 0 and row[8] == f"{faults:.0f}"
+    assert set(report["results"][0]["phase_minor_faults_per_step"]) >= {"amg_setup", "ksp_solve"}
     table = subprocess.run([PYTHON, "-m", "mpisph.bench", "--scaling-report", str(out)],
                            cwd=REPO, capture_output=True, text=True, timeout=60)
     assert table.returncode == 0, table.stderr
