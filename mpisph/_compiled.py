@@ -780,6 +780,25 @@ def _sorted_entries(start, count, indices, values):
 
 
 @njit(cache=True, inline="always")
+def _copied_and_sorted(begin, end, j, coefficients, row_of, diagonal_column, indices,
+                       values, count):
+    """A short row of A = -L: the pairs' -c_ij copied out in pair order with the
+    diagonal sum_j c_ij after them, then sorted in place (``_sorted_entries``), into
+    ``indices``/``values`` from ``count`` on; returns the new count and that sum."""
+    one = np.uint64(1)
+    e = base = np.uint64(count)
+    diagonal = 0.0
+    for p in range(begin, end):
+        indices[e] = row_of[_at(j, p)]
+        values[e] = -coefficients[p]
+        e += one
+        diagonal += coefficients[p]
+    indices[e] = diagonal_column
+    values[e] = diagonal
+    return _sorted_entries(base, e + one, indices, values), diagonal
+
+
+@njit(cache=True, inline="always")
 def _assembled_row(begin, end, j, coefficients, row_of, diagonal_column, row_cols, row_vals,
                    indices, values, count):
     """The row of A = -L of pairs begin..end into ``indices``/``values`` from ``count``
@@ -795,16 +814,8 @@ def _assembled_row(begin, end, j, coefficients, row_of, diagonal_column, row_col
         # 2D, 10^5 after 30 steps (69% of rows out of order), AMD kind, 23 -> 18 ms.
         # The same entries, each sum taken in the same order (a repeat's values in
         # pair order, the diagonal's last), as before.
-        base = np.uint64(count)
-        for p in range(begin, end):
-            e = base + np.uint64(p - begin)
-            indices[e] = row_of[_at(j, p)]
-            values[e] = -coefficients[p]
-            diagonal += coefficients[p]
-        last = base + np.uint64(end - begin)
-        indices[last] = diagonal_column
-        values[last] = diagonal
-        return _sorted_entries(base, last + np.uint64(1), indices, values), diagonal
+        return _copied_and_sorted(begin, end, j, coefficients, row_of, diagonal_column,
+                                  indices, values, count)
     m = end - begin + 1
     row_cols[0] = diagonal_column
     row_vals[0] = 0.0
@@ -918,18 +929,10 @@ def pairs_within(x, row_start, j, coefficients, cutoff, out_start, out_j, out_c)
 @njit(cache=True, inline="never")
 def _copied_row(row_j, c_row, m, row_of, diagonal_column, cols, vals, count):
     """A's row of a row's m pairs (``_assembled_row`` for a short row) into
-    ``cols``/``vals`` from ``count`` on; returns the new count."""
-    one = np.uint64(1)
-    e = base = np.uint64(count)
-    diagonal = 0.0
-    for k in range(m):
-        cols[e] = row_of[_at(row_j, k)]
-        vals[e] = -c_row[k]
-        e += one
-        diagonal += c_row[k]
-    cols[e] = diagonal_column
-    vals[e] = diagonal
-    return _sorted_entries(base, e + one, cols, vals)
+    ``cols``/``vals`` from ``count`` on, in a function of its own; returns the new
+    count."""
+    return _copied_and_sorted(0, m, row_j, c_row, row_of, diagonal_column, cols, vals,
+                              count)[0]
 
 
 @njit(cache=True, inline="never")
@@ -1100,8 +1103,6 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
                 q_ptr[i + 1] = nq
                 continue
             # a repeated column (small periodic boxes): assembled below
-        # whole rows: A's row sorted straight into its place in a_* (what dealing a
-        # sorted copy of it out gives, without the copy)
         if m + 1 <= INSERTION_SORT_LIMIT and not with_pc:
             # A's row alone (a reused set-up), in a function of its own: inlined into
             # this loop (as _assembled_row is, below) LLVM compiled it slower
@@ -1115,6 +1116,8 @@ def ppe_rows(x, row_start, j, cutoff, h, a, eta2, volume, rho, row_of, first_row
             a_ptr[i + 1] = na
             b_ptr[i + 1] = nb
             continue
+        # whole rows: A's row sorted straight into its place in a_* (what dealing a
+        # sorted copy of it out gives, without the copy)
         cols = a_col[na:] if whole else sorted_cols
         vals = a_val[na:] if whole else sorted_vals
         n_row, diagonal = _assembled_row(0, m, row_j, c_row, row_of, first_row + i,
