@@ -560,6 +560,11 @@ class Decomposition:
         (collective): then a step may go without a migration, the halo still holding
         every neighbour.  Positions are not wrapped: a particle that crossed a periodic
         face is as far outside as it went, its images are made from where it is."""
+        return self.farthest_outside(x_owned) <= self.drift
+
+    def farthest_outside(self, x_owned: np.ndarray) -> float:
+        """The largest distance, along an axis, of an owned particle outside its rank's
+        sub-box, over all ranks (collective; 0 if none is outside, inf for a NaN)."""
         MPI = mpi()
         self._require_tree()
         me = self.comm.rank
@@ -571,7 +576,7 @@ class Decomposition:
                 outside += [np.max(lower[a] - x[:, a]), np.max(x[:, a] - upper[a])]
         # np.max keeps a NaN (a NaN position: the migration after it reports it)
         outside = float(np.nan_to_num(np.max(outside), nan=np.inf))
-        return bool(self.comm.allreduce(outside, op=MPI.MAX) <= self.drift)
+        return float(self.comm.allreduce(outside, op=MPI.MAX))
 
     def needs_rebalance(self, n_owned: int) -> bool:
         """Whether max/mean - 1 of the owned counts exceeds ``imbalance`` (collective)."""

@@ -32,8 +32,9 @@ class Neighbourhood:
     """The halo pattern and pair list of one step, reused by every stage.
 
     The search radius is the kernel support plus a skin, so one search serves
-    the positions x^n, x* and x^{n+1}; if particles moved so far that a pair
-    could be missed, the halo and pairs are rebuilt at the current positions.
+    the positions x^n, x* and x^{n+1}, and a step without a migration keeps the
+    last one (``refresh``); once particles moved so far that a pair could be
+    missed, the halo and pairs are rebuilt at the current positions, mid-step.
     """
 
     def __init__(self, decomposition, h: float, skin: float, timers: Timers | None = None):
@@ -42,6 +43,9 @@ class Neighbourhood:
         self.h = h
         self.skin = skin
         self.rebuilds = 0
+        # the skin the last search holds for: less than ``skin`` where a particle was
+        # more than the decomposition's drift outside its sub-box (its halo is short)
+        self.valid_skin = skin
         self.step = 0          # the step being taken, for messages
         self.halo = None
         self.ids = None        # owned particles' ids, for failure messages
@@ -70,6 +74,12 @@ class Neighbourhood:
             self.ids = ids
         with self.timers.phase("halo_exchange"):
             self.halo = self.decomposition.build_halo(x_owned)
+            # the halo holds every particle within the search radius of an owned one
+            # at most the drift outside its sub-box; one e farther out may miss the
+            # pairs in the outer e of the radius: they are in the skin, which shrinks
+            decomposition = self.decomposition
+            excess = decomposition.farthest_outside(x_owned) - decomposition.drift
+            self.valid_skin = self.skin - max(excess, 0.0)
             self.constants = {name: np.concatenate((a, self.halo.exchange(a)))
                               for name, a in constants.items()}
             self._search_x = np.concatenate((x_owned, self.halo.exchange_positions(x_owned)))
@@ -78,6 +88,14 @@ class Neighbourhood:
             self.pairs = find_pairs(self._search_x, len(x_owned), self.radius,
                                     anchor=self.decomposition.box.lower, scratch=self.scratch)
         self.n_global = global_count(self.comm, len(x_owned))
+
+    def refresh(self, constants: dict[str, np.ndarray]) -> None:
+        """Collective: the halo copies of ``constants`` (owned arrays, a subset of
+        ``build``'s) exchanged again on the halo pattern in force, for a step that keeps
+        the last search (the same owned particles, in the same order)."""
+        with self.timers.phase("halo_exchange"):
+            for name, a in constants.items():
+                self.constants[name] = np.concatenate((a, self.halo.exchange(a)))
 
     @property
     def search_positions(self) -> np.ndarray:
@@ -167,7 +185,7 @@ class Neighbourhood:
         with self.timers.phase("neighbour_search"):
             # two particles approach by at most twice the largest displacement
             largest = global_max(self.comm, ops.largest_displacement(x_all, self._search_x))
-            rebuild = 2.0 * largest >= self.skin
+            rebuild = 2.0 * largest >= self.valid_skin
         if largest > SUPPORT * self.h:
             # within one step no particle moves past its neighbours' support: the step
             # is unstable, and a search at such positions could exhaust memory

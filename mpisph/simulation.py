@@ -50,26 +50,28 @@ whole number of its cycles (a set-up, then its reuses): a reordering falls on a 
 that sets up anyway.  With 10 (before session 26) every tenth step set up out of turn."""
 
 MIGRATION_DRIFT = 0.5
-"""How far, in h, an owned particle may stray outside its rank's sub-box between two
-migrations on several ranks; the halo is that much wider than the pair search
-(``migration_drift``).  A step that may reuse the PPE's set-up (``ppe.PressureSolver.
-may_reuse_next``) keeps every particle on its rank and in its place
-(``Simulation._rows_stay``): a migration every step gave the rows other unknowns every
-step, and the set-up was never reused on several ranks.  At the default CFL 0.25 a
-particle moves at most 0.25 h a step, so on several ranks a set-up serves two more
+"""How far, in h, an owned particle may stray outside its rank's sub-box (on one rank:
+outside the periodic box) between two migrations; the halo is that much wider than the
+pair search (``migration_drift``).  A step that may reuse the PPE's set-up
+(``ppe.PressureSolver.may_reuse_next``) keeps every particle on its rank and in its
+place (``Simulation._rows_stay``): a migration every step gave the rows other unknowns
+every step, and the set-up was never reused on several ranks.  At the default CFL 0.25
+a particle moves at most 0.25 h a step, so on several ranks a set-up serves two more
 steps there, four at Taylor-Green's 0.125, before a migration ends its reuse (one rank
-reuses it for all of ``ppe.PC_REUSE_STEPS``)."""
+reuses it for all of ``ppe.PC_REUSE_STEPS``: its migration keeps the order).  Such a
+step also keeps the last pair search, until particles have moved half its skin
+(``Neighbourhood.refresh``, ``Neighbourhood.positions``): at 0.125 h a step a search
+serves two steps.  On one rank the drift is what lets a step go without wrapping the
+positions into the box, which would move a particle by L under its pairs."""
 
 DIAGNOSTIC_COLUMNS = ["step", "time", "dt", "ksp_iterations", "max_speed",
                       "kinetic_energy", "max_shift", "neighbour_rebuilds"]
 
 
 def migration_drift(box, h: float, n_ranks: int) -> float:
-    """The decomposition's drift (``MIGRATION_DRIFT`` h), 0 on one rank (nothing
-    migrates) and no more than a periodic box leaves: its length must stay at least
-    twice the halo width (case.py checks that for the pair search's width alone)."""
-    if n_ranks == 1:
-        return 0.0
+    """The decomposition's drift (``MIGRATION_DRIFT`` h), on one rank as on several,
+    and no more than a periodic box leaves: its length must stay at least twice the
+    halo width (case.py checks that for the pair search's width alone)."""
     drift = MIGRATION_DRIFT * h
     for axis in range(box.dim):
         if box.periodic[axis]:
@@ -551,9 +553,9 @@ class Simulation:
                   file=sys.stderr, flush=True)
 
     def _rows_stay(self) -> bool:
-        """Whether this step goes without a migration (collective; every term is the
-        same on every rank): on several ranks, when the PPE may reuse its set-up, no
-        owned particle is more than the drift outside its sub-box
+        """Whether this step goes without a migration, and so keeps the last pair
+        search (collective; every term is the same on every rank): when the PPE may
+        reuse its set-up, no owned particle is more than the drift outside its sub-box
         (``MIGRATION_DRIFT``), and the step is not one that reorders."""
         return (self.decomposition.drift > 0.0 and not self._reorders()
                 and self.solver.may_reuse_next
@@ -714,7 +716,8 @@ class Simulation:
             except SolverError as err:   # collective: the floor is decided from global figures
                 raise SolverError(f"{err}; {self.write_failure_snapshot(failing_step)}") from None
             with self.timers.phase("halo_exchange"):
-                if self._rows_stay():
+                rows_stay = self._rows_stay()
+                if rows_stay:
                     pass      # no migration: the PPE's rows keep their unknowns
                 elif self.decomposition.needs_rebalance(len(self.particles)):
                     self.particles = self.decomposition.rebalance(self.particles)
@@ -722,10 +725,15 @@ class Simulation:
                     self.particles = self.decomposition.migrate(
                         self.particles, reorder=self._reorders())
             p = self.particles
-            self.neighbourhood.build(p["x"], {
-                "mass": p["mass"], "rho": p["rho"], "mu": p["mu"],
-                "row": global_rows(self.comm, len(p)),
-            }, ids=p["id"])
+            constants = {"mass": p["mass"], "rho": p["rho"], "mu": p["mu"]}
+            if rows_stay:
+                # the same particles in the same places: the last search and its halo
+                # serve on until the particles have moved half the skin since it
+                # (Neighbourhood.positions searches again then, mid-step)
+                self.neighbourhood.refresh(constants)
+            else:
+                self.neighbourhood.build(p["x"], {
+                    **constants, "row": global_rows(self.comm, len(p))}, ids=p["id"])
             self._redistance_level_set()
             try:
                 if self.case.flow.prescribed:
@@ -992,11 +1000,11 @@ class Simulation:
         if not every or (self.step + 1) % every:
             return
         p, nb = self.particles, self.neighbourhood
+        x_all = nb.positions(p["x"])   # first: it may search again, with a new halo
         phi_all = nb.with_halo(p["phi"])
         with self.timers.phase("shifting"):
-            # called right after the search: its positions are x^n's, with no message
             p["phi"] = redistance.far_field_redistanced(
-                self.comm, nb.pairs, nb.search_positions, phi_all, len(p), self.h,
+                self.comm, nb.pairs, x_all, phi_all, len(p), self.h,
                 self.decomposition.box, settings.redistance_keep)
 
     def _interface_diagnostics(self, phase_changes: int) -> dict:
