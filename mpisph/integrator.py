@@ -97,12 +97,6 @@ class Neighbourhood:
             for name, a in constants.items():
                 self.constants[name] = np.concatenate((a, self.halo.exchange(a)))
 
-    @property
-    def search_positions(self) -> np.ndarray:
-        """Owned + halo positions at the last ``build``: the pairs' own positions, with
-        no message (``positions`` exchanges the halo's again, for positions since moved)."""
-        return self._search_x
-
     def _furthest(self, x_all: np.ndarray, n_owned: int) -> str:
         """Collective: ", particle id N from (...) to (...)" of the owned particle that
         moved furthest since the search, over all ranks ("" without ids)."""

@@ -68,7 +68,7 @@ DIAGNOSTIC_COLUMNS = ["step", "time", "dt", "ksp_iterations", "max_speed",
                       "kinetic_energy", "max_shift", "neighbour_rebuilds"]
 
 
-def migration_drift(box, h: float, n_ranks: int) -> float:
+def migration_drift(box, h: float) -> float:
     """The decomposition's drift (``MIGRATION_DRIFT`` h), on one rank as on several,
     and no more than a periodic box leaves: its length must stay at least twice the
     halo width (case.py checks that for the pair search's width alone)."""
@@ -256,8 +256,8 @@ class Simulation:
         self.metadata = checkpoint.run_metadata(comm, PETSc, case, command_line)
 
         # as wide as the pair search (case.py refuses a periodic box narrower than twice it)
-        # and, on several ranks, the drift a particle may stray between migrations
-        drift = migration_drift(self.box, self.h, comm.size)
+        # and the drift a particle may stray between migrations
+        drift = migration_drift(self.box, self.h)
         self.decomposition = Decomposition(comm, self.box, halo_width(self.h) + drift,
                                            walls=self.walls, drift=drift,
                                            imbalance=case.decomposition.imbalance,
