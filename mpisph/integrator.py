@@ -93,9 +93,8 @@ class Neighbourhood:
         """Collective: the halo copies of ``constants`` (owned arrays, a subset of
         ``build``'s) exchanged again on the halo pattern in force, for a step that keeps
         the last search (the same owned particles, in the same order)."""
-        with self.timers.phase("halo_exchange"):
-            for name, a in constants.items():
-                self.constants[name] = np.concatenate((a, self.halo.exchange(a)))
+        for name, a in constants.items():
+            self.constants[name] = self.with_halo(a)
 
     def _furthest(self, x_all: np.ndarray, n_owned: int) -> str:
         """Collective: ", particle id N from (...) to (...)" of the owned particle that
