@@ -60,12 +60,85 @@ def init_petsc(argv: list[str] | None = None):
     options to reach PETSc's options database.
     """
     _set_petsc_dir()
+    # before PETSc loads libgomp and perhaps OpenBLAS, which read their variables then
+    one_thread_per_rank()
     petsc4py = _require("petsc4py", "python3-petsc4py")
     if "petsc4py.PETSc" not in sys.modules:
         petsc4py.init([sys.argv[0] if sys.argv else "mpisph"] + list(argv or []))
     from petsc4py import PETSc
     release_freed_memory()
     return PETSc
+
+
+THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")
+"""The variables OpenBLAS and OpenMP read for their thread counts.  If any is set, the
+user's choice stands and ``one_thread_per_rank`` changes nothing."""
+
+OPENBLAS_SETTERS = ("openblas_set_num_threads", "openblas_set_num_threads64_",
+                    "scipy_openblas_set_num_threads64_")
+"""OpenBLAS's thread-count setter: Debian's, and the 64-bit-index builds pip's numpy
+bundles."""
+
+
+def _loaded_libraries() -> list[str]:
+    """Paths of the shared libraries mapped into this process (Linux's /proc/self/maps;
+    empty elsewhere)."""
+    try:
+        with open("/proc/self/maps") as f:
+            fields = [line.split(None, 5) for line in f]
+    except OSError:
+        return []
+    paths = {f[5].strip() for f in fields if len(f) == 6}
+    return sorted(p for p in paths if p.startswith("/") and ".so" in os.path.basename(p))
+
+
+def _openblas_libraries():
+    """(path, library) of every OpenBLAS mapped into this process (ctypes handles of the
+    already-loaded libraries), and the name of its thread-count setter."""
+    import ctypes
+    for path in _loaded_libraries():
+        if "blas" not in os.path.basename(path):
+            continue
+        try:
+            library = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in OPENBLAS_SETTERS:
+            if hasattr(library, name):
+                yield path, library, name
+                break
+
+
+def blas_threads() -> int | None:
+    """The most threads an OpenBLAS loaded in this process runs (None: none loaded or
+    not asked; the benchmark records it)."""
+    counts = [library.openblas_get_num_threads() for _, library, _ in _openblas_libraries()
+              if hasattr(library, "openblas_get_num_threads")]
+    return max(counts) if counts else None
+
+
+def one_thread_per_rank(environ=os.environ) -> list[str]:
+    """Keep BLAS and OpenMP to one thread in each process: mpisph runs one MPI rank a core.
+
+    Debian's default BLAS is OpenBLAS's pthreads build (``libblas.so.3``, numpy's and
+    PETSc's), which starts as many threads as the machine has cores and splits the
+    vector operations of PETSc's Krylov solve between them from about 10^4 entries on.
+    Its threads spin between calls, so each rank keeps a second core busy: one rank
+    at 10^5 particles used 1.6-1.7 CPU seconds per wall second (session 32, the
+    benchmark's ``cpu s`` column), and ranks filling a node's cores fight their own
+    threads for them.  Sets ``OMP_NUM_THREADS`` and ``OPENBLAS_NUM_THREADS`` to 1 (for
+    libraries loaded later, which read them as they load, and for child processes) and
+    calls OpenBLAS's setter in every OpenBLAS already loaded (numpy imported first);
+    returns those libraries' paths.  Nothing changes where the
+    user set any of ``THREAD_VARIABLES``.  Called by ``init_petsc``."""
+    if any(name in environ for name in THREAD_VARIABLES):
+        return []
+    environ["OMP_NUM_THREADS"] = environ["OPENBLAS_NUM_THREADS"] = "1"
+    limited = []
+    for path, library, setter in _openblas_libraries():
+        getattr(library, setter)(1)
+        limited.append(path)
+    return limited
 
 
 MMAP_THRESHOLD = 1 << 20

@@ -59,6 +59,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._deps import blas_threads
 from .errors import CaseError, MpisphError, OutputError
 from .parallel import temporary_directory
 from .timing import OTHER, PHASES, fractions, max_over_ranks
@@ -190,7 +191,10 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: boo
                 wall, seconds = sim.timers.window(first, last)
                 cpu, cpu_seconds = sim.timers.cpu_window(first, last)
                 faults, phase_faults = sim.timers.faults_window(first, last)
+                marks = sim.timers.step_marks[first:last + 1]
+                step_seconds = np.diff([mark[0] for mark in marks])
                 its = sim.ksp_iterations[warmup:warmup + steps]
+                setups = int(sum(sim.fresh_setups[warmup:warmup + steps]))
                 n = sim.n_global
                 rebuilds = sim.neighbourhood.rebuilds
             peak = comm.allreduce(_peak_rss_bytes(), op=MPI.SUM)
@@ -198,6 +202,7 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: boo
             gc.collect()
     wall = comm.allreduce(wall, op=MPI.MAX)
     cpu = comm.allreduce(cpu, op=MPI.MAX)
+    step_seconds = np.max(comm.allgather(step_seconds), axis=0)
     seconds = max_over_ranks(comm, seconds)
     cpu_seconds = max_over_ranks(comm, cpu_seconds)
     faults = comm.allreduce(faults, op=MPI.SUM)
@@ -214,6 +219,9 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: boo
         "tiles_per_axis": layout["tiles"],
         "domain_upper": layout["upper"],
         "seconds_per_step": wall / steps,
+        # each measured step's (the slowest rank's): the machine's speed can change
+        # within a run, and a slow spell shows as a run of slow steps (README, performance)
+        "step_seconds": [float(t) for t in step_seconds],
         "cpu_seconds_per_step": cpu / steps,
         "particle_steps_per_second_per_rank": n * steps / wall / comm.size if wall > 0 else 0.0,
         "phase_seconds_per_step": {k: v / steps for k, v in seconds.items()},
@@ -221,6 +229,8 @@ def measure(comm, PETSc, case_path: Path, n_target: float, steps: int, tile: boo
         "phase_cpu_seconds_per_step": {k: v / steps for k, v in cpu_seconds.items()},
         "phase_cpu_fractions": fractions(cpu_seconds),
         "ksp_iterations_per_step": float(np.mean(its)) if its else 0.0,
+        # the measured steps whose solve set up the AMG hierarchy afresh (ppe.PC_REUSE_STEPS)
+        "amg_setups": setups,
         # pages touched for the first time since they were mapped, summed over ranks
         "minor_faults_per_step": faults / steps,
         "phase_minor_faults_per_step": {k: float(v) / steps for k, v in phase_faults.items()},
@@ -267,6 +277,8 @@ def run_benchmark(comm, PETSc, sizes: dict[int, list[float]], steps: int, repeat
         "petsc": ".".join(str(v) for v in PETSc.Sys.getVersion()),
         # malloc's transparent huge pages (_deps.exec_with_huge_pages) on or not
         "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
+        # OpenBLAS's threads a rank (_deps.one_thread_per_rank; None: no OpenBLAS)
+        "blas_threads": blas_threads(),
         "phases": {**PHASES, OTHER: "outside every phase"},
         "results": results,
     }

@@ -681,8 +681,10 @@ SCHEMA: dict[str, Section] = {
             "options": FreeTable("extra PETSc options, fed to PETSc's options database; also "
                                  "mpisph's own: mpisph_pc_support (BoomerAMG is set up on the "
                                  "pairs closer than this many h, default 1.8; 3 or more: on the "
-                                 "matrix itself) and mpisph_pc_reuse (steps that may reuse a "
-                                 "set-up, default 8)",
+                                 "matrix itself), mpisph_pc_reuse (steps that may reuse a "
+                                 "set-up, default 8) and mpisph_pc_reuse_extra (a reused set-up "
+                                 "is dropped after a solve that took more than this many "
+                                 "iterations above the one after the set-up, default 1)",
                                  ("str", "int", "float", "bool"), _check_petsc_option_name,
                                  name_doc="letters, digits and '_' (no leading '-')"),
         }),

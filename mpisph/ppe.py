@@ -269,7 +269,10 @@ CG's to its tolerance (fourth round: Taylor-Green to t = 1, L2 0.49% with 5 agai
 
 PC_REUSE_EXTRA_ITERATIONS = 1
 """A reused set-up is dropped (the next step sets up afresh) once a solve took more
-than this many iterations above the solve that followed the set-up."""
+than this many iterations above the solve that followed the set-up; the PETSc option
+``-mpisph_pc_reuse_extra N`` (or ``[solver.options] mpisph_pc_reuse_extra = N``) sets it."""
+
+PC_REUSE_EXTRA_OPTION = "mpisph_pc_reuse_extra"
 
 TRUE_RESIDUAL_EVERY = 100
 """Solves between two checks of the true residual ||b - A p|| / ||b|| (one MatMult; the
@@ -379,6 +382,9 @@ class PressureSolver:
                 inserted.append(prefix + option)
         try:
             self.reuse_steps = _reuse_steps(PETSc, db, prefix)
+            self.reuse_extra_iterations = int(_mpisph_option(
+                PETSc, db, prefix + PC_REUSE_EXTRA_OPTION, PC_REUSE_EXTRA_ITERATIONS,
+                db.getInt, lambda extra: extra >= 0, "an integer >= 0"))
             reuse_asked = db.hasName(prefix + PC_REUSE_OPTION)
             pc_support = _pc_support(PETSc, db, prefix)
             self.ksp = PETSc.KSP().create(comm=comm)
@@ -500,7 +506,8 @@ class PressureSolver:
         simulation keeps the rows in place for such a step (``Simulation._rows_stay``)."""
         return (self.reuse_steps > 0 and self.setups > 0 and not self._fresh_next
                 and self._since_setup < self.reuse_steps
-                and self._last_iterations <= self._setup_iterations + PC_REUSE_EXTRA_ITERATIONS)
+                and self._last_iterations <= self._setup_iterations
+                + self.reuse_extra_iterations)
 
     def release(self) -> None:
         """Drop the operator, hypre's copy of it and the AMG hierarchy now (collective)."""

@@ -247,6 +247,7 @@ class Simulation:
         self.history_time: list[float] = []
         self.history_ke: list[float] = []
         self.ksp_iterations: list[int] = []
+        self.fresh_setups: list[bool] = []   # each step's: its solve set up the AMG afresh
         self._dt_reference: float | None = None   # the first adaptive step (time.dt_min)
         self._stepping = False       # the step loop has begun: a failure is numerical
         self.min_distance = float("inf")     # the closest pair over the run (clustering)
@@ -762,6 +763,7 @@ class Simulation:
             self.record_error_history(dt)
             interface_row = self._interface_diagnostics(report.phase_changes)
             self.ksp_iterations.append(report.ksp_iterations)
+            self.fresh_setups.append(not self.solver.reusing)
             ke = self.kinetic_energy()
             self._check_steady(ke, dt)
             self.history_time.append(self.time)

@@ -24,13 +24,18 @@ RESULT_KEYS = {"particles", "ranks", "seconds_per_step", "particle_steps_per_sec
 @pytest.mark.parametrize("dim, n_target, n_expected", [(2, 400, 400), (3, 512, 512),
                                                       (bench.TWO_PHASE, 800, 800)])
 def test_benchmark_reports_every_key_and_phase_shares_sum_to_one(dim, n_target, n_expected):
-    report = bench.run_benchmark(COMM, PETSc, {dim: [n_target]}, steps=1, out=None, warmup=2)
+    report = bench.run_benchmark(COMM, PETSc, {dim: [n_target]}, steps=2, out=None, warmup=2)
     assert report["ranks"] == COMM.size
+    assert report["blas_threads"] in (None, 1)   # _deps.one_thread_per_rank
     (result,) = report["results"]
     assert RESULT_KEYS <= set(result)
     assert result["particles"] == n_expected
     assert result["ranks"] == COMM.size
-    assert result["steps"] == 1 and result["warmup_steps"] == 2
+    assert result["steps"] == 2 and result["warmup_steps"] == 2
+    # each measured step's time: they add up to the run's (the slowest rank's, each)
+    assert len(result["step_seconds"]) == 2 and min(result["step_seconds"]) > 0
+    assert 0 <= result["amg_setups"] <= 2
+    assert sum(result["step_seconds"]) >= 2 * result["seconds_per_step"] * (1 - 1e-12)
     assert set(result["phase_fractions"]) == set(PHASES) | {OTHER}
     for shares in ("phase_fractions", "phase_cpu_fractions"):
         assert set(result[shares]) == set(PHASES) | {OTHER}

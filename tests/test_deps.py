@@ -1,4 +1,5 @@
 """mpisph._deps: the Debian stack imports however the process got its environment."""
+import json
 import os
 import subprocess
 
@@ -79,3 +80,52 @@ def test_the_entry_point_reexecutes_itself_with_the_tunable_and_its_command_line
     starts = 1 if expected is None else 2
     assert run.stdout.splitlines() == ["start"] * starts + [f"an-argument {tunables}"]
     assert (expected is None) == opt_out or thp is None or "[madvise]" not in thp
+
+
+THREAD_PROBE = """
+import ctypes, json, os, sys
+if sys.argv[1] == "numpy-first":
+    import numpy
+from mpisph._deps import _loaded_libraries, init_petsc
+init_petsc([])
+counts = [ctypes.CDLL(p).openblas_get_num_threads() for p in _loaded_libraries()
+          if hasattr(ctypes.CDLL(p), "openblas_get_num_threads")]
+print(json.dumps([counts, os.environ.get("OMP_NUM_THREADS")]))
+"""
+
+
+@pytest.mark.serial
+@pytest.mark.parametrize("order", ["numpy-first", "petsc-first"])
+@pytest.mark.parametrize("users", [None, "cores"])
+def test_openblas_keeps_to_one_thread_a_rank_unless_the_user_set_it(order, users):
+    """Debian's OpenBLAS (pthreads) starts a thread a core, which then spin beside every
+    rank: after init_petsc each OpenBLAS loaded runs one thread, whether numpy loaded
+    it first or PETSc did, and OMP_NUM_THREADS is 1; a user's OPENBLAS_NUM_THREADS stands."""
+    from mpisph._deps import THREAD_VARIABLES
+    env = {k: v for k, v in os.environ.items() if k not in THREAD_VARIABLES}
+    if users is not None:   # OpenBLAS runs at most a thread a core
+        if os.cpu_count() < 2:
+            pytest.skip("one core: a user's count cannot differ from mpisph's")
+        users = str(os.cpu_count())
+        env["OPENBLAS_NUM_THREADS"] = users
+    run = subprocess.run([PYTHON, "-c", THREAD_PROBE, order], capture_output=True,
+                         text=True, cwd=REPO, env=env, timeout=120)
+    assert run.returncode == 0, run.stderr
+    counts, omp = json.loads(run.stdout)
+    if not counts:
+        pytest.skip("no OpenBLAS loaded (another BLAS is Debian's libblas.so.3 here)")
+    if users is None:
+        assert counts == [1] * len(counts) and omp == "1"
+    else:
+        assert counts == [int(users)] * len(counts) and omp is None
+
+
+def test_thread_variables_the_user_set_are_left_alone():
+    from mpisph._deps import one_thread_per_rank
+    for name in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS"):
+        environ = {name: "4"}
+        assert one_thread_per_rank(environ) == []
+        assert environ == {name: "4"}
+    environ = {}
+    one_thread_per_rank(environ)
+    assert environ == {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}

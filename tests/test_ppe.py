@@ -694,3 +694,29 @@ def test_cg_stops_on_the_true_residual_in_a_simulation(comm, mpi_tmp_path):
                      ["output.every=0", 'solver.options.ksp_norm_type="preconditioned"'])
     with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
         assert sim.solver.ksp.getNormType() == PETSc.KSP.NormType.PRECONDITIONED
+
+
+@pytest.mark.parametrize("extra", [0, 3])
+def test_a_set_up_is_kept_until_a_solve_takes_more_than_the_allowed_extra_iterations(comm,
+                                                                                     extra):
+    """``mpisph_pc_reuse_extra`` (default ``PC_REUSE_EXTRA_ITERATIONS``): a reused set-up
+    serves the next step while the last solve took at most that many iterations more
+    than the one after the set-up, and is dropped after one that took more."""
+    c = periodic_cloud(comm, 2, 16, perturb=0.1)
+    n = c.n_owned
+    rhs = centred(comm, -manufactured(c.x[:n]))
+    with PressureSolver(comm, PETSc, SOLVER, null_space=True) as default:
+        assert default.reuse_extra_iterations == ppe.PC_REUSE_EXTRA_ITERATIONS
+    with PressureSolver(comm, PETSc, {**SOLVER, "mpisph_pc_reuse_extra": extra},
+                        null_space=True) as solver:
+        assert solver.reuse_extra_iterations == extra
+        solver.set_matrix(rippled_rows(c, 0.0), c.n_global, row_ids=c.ids[:n])
+        _, fresh = solver.solve(rhs, np.zeros(n), step=1)
+        assert solver.may_reuse_next
+        solver._last_iterations = fresh + extra      # as a later, harder solve leaves it
+        assert solver.may_reuse_next
+        solver._last_iterations = fresh + extra + 1
+        assert not solver.may_reuse_next
+    from mpisph.errors import CaseError
+    with pytest.raises(CaseError, match="mpisph_pc_reuse_extra must be an integer >= 0"):
+        PressureSolver(comm, PETSc, {**SOLVER, "mpisph_pc_reuse_extra": -1}, null_space=True)
