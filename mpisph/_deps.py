@@ -121,12 +121,13 @@ def one_thread_per_rank(environ=os.environ) -> list[str]:
     """Keep BLAS and OpenMP to one thread in each process: mpisph runs one MPI rank a core.
 
     Debian's default BLAS is OpenBLAS's pthreads build (``libblas.so.3``, numpy's and
-    PETSc's), which starts as many threads as the machine has cores and splits the
-    vector operations of PETSc's Krylov solve between them from about 10^4 entries on.
-    Its threads spin between calls, so each rank keeps a second core busy: one rank
-    at 10^5 particles used 1.6-1.7 CPU seconds per wall second (session 32, the
-    benchmark's ``cpu s`` column), and ranks filling a node's cores fight their own
-    threads for them.  Sets ``OMP_NUM_THREADS`` and ``OPENBLAS_NUM_THREADS`` to 1 (for
+    PETSc's), which starts a thread for every core the process may run on and splits
+    the vector operations of PETSc's Krylov solve between them from about 10^4 entries
+    on; its threads spin between calls.  Open MPI binds a rank to one core only up to
+    two ranks (from three on to a socket; to nothing with ``--bind-to none``): 3 ranks
+    on this 2-core machine had two threads each, 64 on a two-socket node would have 32.
+    One process outside mpirun at 10^5 particles used 1.6-1.7 CPU seconds per wall
+    second (session 32, the benchmark's ``cpu s`` column).  Sets ``OMP_NUM_THREADS`` and ``OPENBLAS_NUM_THREADS`` to 1 (for
     libraries loaded later, which read them as they load, and for child processes) and
     calls OpenBLAS's setter in every OpenBLAS already loaded (numpy imported first);
     returns those libraries' paths.  Nothing changes where the

@@ -49,20 +49,23 @@ AMG set-up reuse (``ppe.PC_REUSE_STEPS``), which needs the rows' unknowns to sta
 whole number of its cycles (a set-up, then its reuses): a reordering falls on a step
 that sets up anyway.  With 10 (before session 26) every tenth step set up out of turn."""
 
-MIGRATION_DRIFT = 0.5
+MIGRATION_DRIFT = 1.0
 """How far, in h, an owned particle may stray outside its rank's sub-box (on one rank:
 outside the periodic box) between two migrations; the halo is that much wider than the
 pair search (``migration_drift``).  A step that may reuse the PPE's set-up
 (``ppe.PressureSolver.may_reuse_next``) keeps every particle on its rank and in its
 place (``Simulation._rows_stay``): a migration every step gave the rows other unknowns
 every step, and the set-up was never reused on several ranks.  At the default CFL 0.25
-a particle moves at most 0.25 h a step, so on several ranks a set-up serves two more
-steps there, four at Taylor-Green's 0.125, before a migration ends its reuse (one rank
-reuses it for all of ``ppe.PC_REUSE_STEPS``: its migration keeps the order).  Such a
-step also keeps the last pair search, until particles have moved half its skin
-(``Neighbourhood.refresh``, ``Neighbourhood.positions``): at 0.125 h a step a search
-serves two steps.  On one rank the drift is what lets a step go without wrapping the
-positions into the box, which would move a particle by L under its pairs."""
+a particle moves at most 0.25 h a step, so on several ranks a set-up serves four more
+steps there, and at Taylor-Green's 0.125 all eight of ``ppe.PC_REUSE_STEPS``, before a
+migration ends its reuse, as on one rank (its migration keeps the order).  With 0.5
+(sessions 26-31) half as many: 2D Taylor-Green on 2 ranks at 2.5e5 set up 5 times in 18
+steps against one rank's 3, the set-up 88-108 against 52-69 ms a step with 1.0 (session
+32, README, performance); the halo is 4.5 h wide instead of 4.  Such a step also keeps the
+last pair search, until particles have moved half its skin (``Neighbourhood.refresh``,
+``Neighbourhood.positions``): at 0.125 h a step a search serves two steps.  On one rank
+the drift is what lets a step go without wrapping the positions into the box, which
+would move a particle by L under its pairs."""
 
 DIAGNOSTIC_COLUMNS = ["step", "time", "dt", "ksp_iterations", "max_speed",
                       "kinetic_energy", "max_shift", "neighbour_rebuilds"]

@@ -92,29 +92,26 @@ def test_the_set_up_is_reused_on_several_ranks_as_on_one(comm, mpi_tmp_path):
     """Between two set-ups of BoomerAMG the particles stay on their ranks and in their
     places (the migration waits: ``MIGRATION_DRIFT``, on one rank too since session 31,
     where it keeps the search), so the PPE's rows keep their unknowns and the set-up
-    serves more steps on several ranks, as on one, until a particle strays too far for
-    the halo.  A migration every step (particles cross the
-    cuts of this case every step) gave the rows other unknowns every step: 12 set-ups in
-    12 steps on 2 and 3 ranks."""
+    serves as many steps on several ranks as on one, until a particle strays too far
+    for the halo.  A migration every step (particles cross the cuts of this case every
+    step) gave the rows other unknowns every step."""
     from mpisph.ppe import PC_REUSE_STEPS
     from mpisph.simulation import REORDER_EVERY
-    case = load_case(CASE, ["time.max_steps=12", "output.every=0"])
+    case = load_case(CASE, ["time.max_steps=26", "output.every=0"])
     with Simulation(comm, case, mpi_tmp_path, PETSc, overwrite=True, out=io.StringIO()) as sim:
         assert sim.decomposition.drift > 0
         sim.run()
         setups, steps = sim.solver.setups_made, sim.step
         owned = np.concatenate(comm.allgather(sim.particles["id"]))
-    assert PC_REUSE_STEPS == 8 and REORDER_EVERY == 18 and steps == 12
-    if comm.size == 1:
-        # a set-up at step 1 serves steps 2-9 at most, the next comes at step 10 at the
-        # latest, or earlier where an iteration rise cut the reuse short (measured: 2)
-        assert 2 <= setups <= 3
-    else:
-        # particles of this case move up to 0.125 h a step: four steps after a
-        # set-up they may be 0.5 h (MIGRATION_DRIFT) outside their sub-box, so a
-        # migration, and with it a set-up, comes every 3-5 steps (it was every step;
-        # measured: 3 on 2 and on 3 ranks)
-        assert 3 <= setups <= 5
+    assert PC_REUSE_STEPS == 8 and REORDER_EVERY == 18 and steps == 26
+    # a set-up at step 1 serves steps 2-9 at most, the next comes at step 10 at the
+    # latest (or earlier where an iteration rise cut the reuse short), the reordering
+    # sets up at step 19: 3 at least.  On several ranks as on one: particles of this case
+    # move up to 0.125 h a step, eight steps after a set-up at most 1 h
+    # (MIGRATION_DRIFT) outside their sub-box (measured: 4 on 1, 2 and 3 ranks; with
+    # 0.5 h until session 31 a migration, and with it a set-up, came every 5-6 steps on
+    # several ranks: 6 on 2 and on 3; before session 26 every step)
+    assert 3 <= setups <= 4
     assert np.array_equal(np.sort(owned), np.arange(len(owned)))   # each particle once
 
 
