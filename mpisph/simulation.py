@@ -50,32 +50,38 @@ whole number of its cycles (a set-up, then its reuses): a reordering falls on a 
 that sets up anyway.  With 10 (before session 26) every tenth step set up out of turn."""
 
 MIGRATION_DRIFT = 1.0
-"""How far, in h, an owned particle may stray outside its rank's sub-box (on one rank:
-outside the periodic box) between two migrations; the halo is that much wider than the
-pair search (``migration_drift``).  A step that may reuse the PPE's set-up
+"""How far, in h, an owned particle may stray outside its rank's sub-box between two
+migrations on several ranks; the halo is that much wider than the pair search
+(``migration_drift``).  A step that may reuse the PPE's set-up
 (``ppe.PressureSolver.may_reuse_next``) keeps every particle on its rank and in its
 place (``Simulation._rows_stay``): a migration every step gave the rows other unknowns
 every step, and the set-up was never reused on several ranks.  At the default CFL 0.25
 a particle moves at most 0.25 h a step, so on several ranks a set-up serves four more
 steps there, and at Taylor-Green's 0.125 all eight of ``ppe.PC_REUSE_STEPS``, before a
-migration ends its reuse, as on one rank (its migration keeps the order).  With 0.5
-(sessions 26-31) half as many: 2D Taylor-Green on 2 ranks at 2.5e5 set up 5 times in 18
-steps against one rank's 3, the set-up 88-108 against 52-69 ms a step with 1.0 (session
-32, README, performance); the halo is 4.5 h wide instead of 4.  Such a step also keeps the
-last pair search, until particles have moved half its skin (``Neighbourhood.refresh``,
-``Neighbourhood.positions``): at 0.125 h a step a search serves two steps.  On one rank
-the drift is what lets a step go without wrapping the positions into the box, which
-would move a particle by L under its pairs."""
+migration ends its reuse, as on one rank.  With 0.5 (sessions 26-31) half as many: 2D
+Taylor-Green on 2 ranks at 2.5e5 set up 5 times in 18 steps against one rank's 3, the
+set-up 110-118 against 53-70 ms a step with 1.0 (session 32, README, performance); the
+halo is 4.5 h wide instead of 4.  Such a step also keeps the last pair search, until
+particles have moved half its skin (``Neighbourhood.refresh``,
+``Neighbourhood.positions``): at 0.125 h a step a search serves two steps."""
+
+ONE_RANK_DRIFT = 0.5
+"""The drift, in h, on one rank: how far a particle may be outside the periodic box before
+the positions are wrapped into it (a wrap moves a particle by L under its pairs, and ends a
+kept search).  One rank's migration keeps the order, so its set-up reuse does not wait for
+the drift; a wider halo would only add images.  (1 h here too changed one rank's round-off
+and made right-preconditioned GMRES stagnate at 3.7e-7 on Rayleigh-Taylor at dx = 1/40,
+step 86, where it had converged: tests/test_two_phase.py, session 32.)"""
 
 DIAGNOSTIC_COLUMNS = ["step", "time", "dt", "ksp_iterations", "max_speed",
                       "kinetic_energy", "max_shift", "neighbour_rebuilds"]
 
 
-def migration_drift(box, h: float) -> float:
-    """The decomposition's drift (``MIGRATION_DRIFT`` h), on one rank as on several,
-    and no more than a periodic box leaves: its length must stay at least twice the
-    halo width (case.py checks that for the pair search's width alone)."""
-    drift = MIGRATION_DRIFT * h
+def migration_drift(box, h: float, ranks: int) -> float:
+    """The decomposition's drift (``MIGRATION_DRIFT`` h on several ranks, ``ONE_RANK_DRIFT``
+    h on one), and no more than a periodic box leaves: its length must stay at least twice
+    the halo width (case.py checks that for the pair search's width alone)."""
+    drift = (MIGRATION_DRIFT if ranks > 1 else ONE_RANK_DRIFT) * h
     for axis in range(box.dim):
         if box.periodic[axis]:
             drift = min(drift, 0.5 * float(box.length[axis]) - halo_width(h))
@@ -261,7 +267,7 @@ class Simulation:
 
         # as wide as the pair search (case.py refuses a periodic box narrower than twice it)
         # and the drift a particle may stray between migrations
-        drift = migration_drift(self.box, self.h)
+        drift = migration_drift(self.box, self.h, self.comm.size)
         self.decomposition = Decomposition(comm, self.box, halo_width(self.h) + drift,
                                            walls=self.walls, drift=drift,
                                            imbalance=case.decomposition.imbalance,
