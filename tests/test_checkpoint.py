@@ -325,8 +325,11 @@ def test_sbatch_template_stops_on_usr1_resubmits_and_finishes(tmp_path):
     outdir = str(tmp_path / "run")
     env = {"PATH": f"{bin_dir}:{os.environ['PATH']}", "SLURM_JOB_ID": "101",
            "SLURM_SUBMIT_DIR": REPO, "MPISPH_PYTHON": PYTHON}
+    # long enough that USR1 lands mid-run: 60 steps of 100 particles took 0.1 s and once
+    # ended before the signal came (session 32); 2,000 take a few seconds
     argv = ["bash", SBATCH, TAYLOR_GREEN, outdir, "--set", "particles.spacing=0.1",
-            "--set", "time.max_steps=60"]
+            "--set", "time.max_steps=2000", "--set", "time.end=5",
+            "--set", "output.every=0"]
     job = start(argv, env)
     wait_for_rows(job, f"{outdir}/diagnostics.csv", 3)
     code, out, err = stop_and_read(job, signal.SIGUSR1)
@@ -338,7 +341,8 @@ def test_sbatch_template_stops_on_usr1_resubmits_and_finishes(tmp_path):
                             env=environment({**env, "MPISPH_JOB_NUMBER": "2"}))
     assert second.returncode == 0, second.stdout + second.stderr
     assert "--restart latest" in second.stdout and "the case is finished" in second.stdout
-    assert diagnostics_steps(outdir) == list(range(1, 61))
+    assert 3 <= step < 2000                        # stopped mid-run, then finished
+    assert diagnostics_steps(outdir) == list(range(1, 2001))
     assert len(open(tmp_path / "submitted").read().splitlines()) == 1   # no resubmission
 
 
