@@ -59,14 +59,17 @@ def test_migration_keeps_particles_and_rebalances(comm, mpi_tmp_path):
         rebalances = sim.decomposition.rebalance_count
         x = sim.particles["x"]
         owners = sim.decomposition.owner_of(sim.box.wrap(x))
+        outside, drift = sim.decomposition.farthest_outside(x), sim.decomposition.drift
         v = sim.particles["v"]
         balanced = sim.decomposition.rebalance(sim.particles)
         counts = comm.allgather(len(balanced))
     assert np.array_equal(ids_before, ids_after)
     assert global_count(comm, len(x)) == len(ids_before)
-    # every particle is on the rank that owns its (wrapped) position, bar those that
-    # moved during the last step (migration happens at the start of a step)
-    assert np.mean(owners == comm.rank) > 0.8
+    # every particle is on the rank that owns its (wrapped) position, bar those that a
+    # step without a migration left within the drift outside its sub-box (checked at the
+    # start of a step: the last step's move, 0.01 * |(1, 0.5)|, may come on top)
+    assert drift > 0 and outside <= drift + 0.01 * np.hypot(1.0, 0.5) * (1 + 1e-9)
+    assert np.mean(owners == comm.rank) > 0.5
     # the drift keeps the velocity exactly uniform: no pressure, no deformation
     assert np.abs(v - np.array([1.0, 0.5])).max() < 1e-9
     if comm.size > 1:
