@@ -93,8 +93,8 @@ def _loaded_libraries() -> list[str]:
 
 
 def _openblas_libraries():
-    """(path, library) of every OpenBLAS mapped into this process (ctypes handles of the
-    already-loaded libraries), and the name of its thread-count setter."""
+    """(path, ctypes handle, the name of its thread-count setter) of every OpenBLAS
+    mapped into this process (dlopen of a loaded library returns it, loads nothing)."""
     import ctypes
     for path in _loaded_libraries():
         if "blas" not in os.path.basename(path):
@@ -127,11 +127,13 @@ def one_thread_per_rank(environ=os.environ) -> list[str]:
     two ranks (from three on to a socket; to nothing with ``--bind-to none``): 3 ranks
     on this 2-core machine had two threads each, 64 on a two-socket node would have 32.
     One process outside mpirun at 10^5 particles used 1.6-1.7 CPU seconds per wall
-    second (session 32, the benchmark's ``cpu s`` column).  Sets ``OMP_NUM_THREADS`` and ``OPENBLAS_NUM_THREADS`` to 1 (for
-    libraries loaded later, which read them as they load, and for child processes) and
-    calls OpenBLAS's setter in every OpenBLAS already loaded (numpy imported first);
-    returns those libraries' paths.  Nothing changes where the
-    user set any of ``THREAD_VARIABLES``.  Called by ``init_petsc``."""
+    second (session 32, the benchmark's ``cpu s`` column).
+
+    Sets ``OMP_NUM_THREADS`` and ``OPENBLAS_NUM_THREADS`` to 1 (for libraries loaded
+    later, which read them as they load, and for child processes) and calls OpenBLAS's
+    setter in every OpenBLAS already loaded (numpy imported first); returns those
+    libraries' paths.  Nothing changes where the user set any of ``THREAD_VARIABLES``.
+    Called by ``init_petsc``."""
     if any(name in environ for name in THREAD_VARIABLES):
         return []
     environ["OMP_NUM_THREADS"] = environ["OPENBLAS_NUM_THREADS"] = "1"
