@@ -304,11 +304,19 @@ BOOMERAMG_DEFAULTS: dict[int, dict[str, object]] = {
     # iterations), and on two ranks at 2.5e5 the solve 0.81-1.0 against 1.28-1.38
     # times the rest of the step (this machine's speed changed 2x between those
     # runs, the ratio within a run did not).  With a set-up every step it was slower
-    # (session 25: 0.752 against 0.713 s at 10^5).
+    # (session 25: 0.752 against 0.713 s at 10^5).  Since session 33 the extended+e
+    # interpolation built from matrix-matrix products (hypre's type 18, "ext+e-mm")
+    # instead of ext+i (type 6): set up faster, in as many CG iterations (8.06 -> 8.03
+    # at 10^4, 9.44 -> 9.17 at 10^5, 8.72 -> 8.89 at 10^6).  The AMG set-up over the
+    # x* pass of the same run (runs/bench_ab.py, rounds in turn, the machine's speed
+    # varying 1.5x): 0.51-0.63 -> 0.36-0.38 at 10^4, 0.72-0.96 -> 0.61-0.73 at 10^5,
+    # 0.58 -> 0.47-0.50 at 10^6, on 2 ranks at 2.5e5 0.49 -> 0.43 (KSP 1.83 -> 1.69);
+    # the peak at 10^6 1,896 -> 1,970 B a particle.  In 3D (below, aggressive
+    # coarsening on the first level) it gained nothing: 0.16 -> 0.18.
     2: {"pc_hypre_boomeramg_relax_type_down": "l1-Gauss-Seidel",
         "pc_hypre_boomeramg_relax_type_up": "backward-l1-Gauss-Seidel",
         "pc_hypre_boomeramg_coarsen_type": "HMIS",
-        "pc_hypre_boomeramg_interp_type": "ext+i",
+        "pc_hypre_boomeramg_interp_type": "ext+e-mm",
         "pc_hypre_boomeramg_P_max": 4},
     # 3D Taylor-Green, N = 3e4, 1 rank (README, performance): AMG set-up + KSP
     # 1.47 -> 0.41 CPU s a step (4.3 -> 9.0 CG iterations) against PETSc's

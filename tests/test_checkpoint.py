@@ -138,6 +138,9 @@ def test_restart_continues_exactly_and_on_other_rank_counts(tmp_path):
     assert [s["time"] for s in read_series(f"{half}/particles.xdmf")] == \
         [read_snapshot(snapshot_path(half, k))["attrs"]["time"] for k in (0, 10, 20, 30, 40)]
 
+    domain = load_case(TAYLOR_GREEN).domain
+    assert all(domain.periodic)
+    box_length = np.asarray(domain.upper, dtype=float) - np.asarray(domain.lower, dtype=float)
     for ranks, outdir in copies.items():
         # --restart FILE without -o: the run continues in the checkpoint's own directory
         # (one rank: plain python, a singleton MPI process)
@@ -148,7 +151,12 @@ def test_restart_continues_exactly_and_on_other_rank_counts(tmp_path):
         other = by_id(read_snapshot(snapshot_path(outdir, 40)))
         assert np.array_equal(other["id"], reference["id"])
         for name in ("x", "v", "p"):
-            np.testing.assert_allclose(other[name], reference[name], rtol=0, atol=1e-8,
+            difference = other[name] - reference[name]
+            if name == "x":
+                # across a periodic face: a particle within round-off of it sits at one
+                # end of the box in one run and at the other in the other
+                difference -= np.round(difference / box_length) * box_length
+            np.testing.assert_allclose(difference, 0.0, rtol=0, atol=1e-8,
                                        err_msg=f"{ranks} ranks: {name}")
         assert diagnostics_steps(outdir) == list(range(1, 41))
 

@@ -74,7 +74,7 @@ BROKEN_COMMAND_LINES = [
     # options mpisph sets (in 2D, BoomerAMG's coarsening: ppe.boomeramg_defaults)
     (["CASE", "-ksp_type", "foo"], "(error 86, unknown type, while reading them; ksp_type=foo, "
                                    "pc_type=hypre, pc_hypre_boomeramg_coarsen_type=HMIS, "
-                                   "pc_hypre_boomeramg_interp_type=ext+i)"),
+                                   "pc_hypre_boomeramg_interp_type=ext+e-mm)"),
     (["CASE", "-ksp_rtol", "5"], "relative tolerance in effect, 5 (-ksp_rtol or [solver] rtol)"),
 ]
 

@@ -111,10 +111,12 @@ def test_the_set_up_is_reused_on_several_ranks_as_on_one(comm, mpi_tmp_path):
     # latest (or earlier where an iteration rise cut the reuse short), the reordering
     # sets up at step 19: 3 at least.  On several ranks as on one: particles of this case
     # move up to 0.125 h a step, eight steps after a set-up at most 1 h
-    # (MIGRATION_DRIFT) outside their sub-box (measured: 4 on 1, 2 and 3 ranks; with
-    # 0.5 h until session 31 a migration, and with it a set-up, came every 5-6 steps on
-    # several ranks: 6 on 2 and on 3; before session 26 every step)
-    assert 3 <= setups <= 4
+    # (MIGRATION_DRIFT) outside their sub-box.  Measured since session 33's interpolation
+    # (ppe.BOOMERAMG_DEFAULTS): 4 on 2 and 3 ranks (steps 1, 7 or 8, 15 or 16, 19), 5 on
+    # one, whose last reuse an iteration rise cut at step 25 (1, 8, 16, 19, 26; 4 before).
+    # With 0.5 h (until session 31) a migration, and with it a set-up, came every 5-6
+    # steps on several ranks: 6 on 2 and on 3; before session 26 every step.
+    assert 3 <= setups <= 5
     assert np.array_equal(np.sort(owned), np.arange(len(owned)))   # each particle once
 
 

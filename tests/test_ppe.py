@@ -111,12 +111,13 @@ def test_boomeramg_iterations_bounded_under_refinement(comm):
 
 @pytest.mark.mpi3
 def test_the_default_hierarchy_is_hybrid_mis_on_any_rank_count(comm):
-    """BoomerAMG's defaults coarsen by Hybrid-MIS with extended+i interpolation in 2D and
-    3D, on one rank as on several (``ppe.BOOMERAMG_DEFAULTS``): the solution is the one
-    of PETSc's own defaults (Falgout, classical) to the tolerance, in a few more CG
-    iterations at most, and the iterations stay bounded under refinement."""
-    options = {"coarsen_type": "HMIS", "interp_type": "ext+i", "P_max": 4}
-    for dim in (2, 3):
+    """BoomerAMG's defaults coarsen by Hybrid-MIS with extended interpolation (+e from
+    matrix products in 2D, +i in 3D), on one rank as on several
+    (``ppe.BOOMERAMG_DEFAULTS``): the solution is the one of PETSc's own defaults
+    (Falgout, classical) to the tolerance, in a few more CG iterations at most, and the
+    iterations stay bounded under refinement."""
+    for dim, interpolation in ((2, "ext+e-mm"), (3, "ext+i")):
+        options = {"coarsen_type": "HMIS", "interp_type": interpolation, "P_max": 4}
         chosen = ppe.boomeramg_defaults(dim)
         for name, value in options.items():
             assert chosen["pc_hypre_boomeramg_" + name] == value
