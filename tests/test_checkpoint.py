@@ -138,9 +138,8 @@ def test_restart_continues_exactly_and_on_other_rank_counts(tmp_path):
     assert [s["time"] for s in read_series(f"{half}/particles.xdmf")] == \
         [read_snapshot(snapshot_path(half, k))["attrs"]["time"] for k in (0, 10, 20, 30, 40)]
 
-    domain = load_case(TAYLOR_GREEN).domain
-    assert all(domain.periodic)
-    box_length = np.asarray(domain.upper, dtype=float) - np.asarray(domain.lower, dtype=float)
+    box = load_case(TAYLOR_GREEN).box
+    assert all(box.periodic)
     for ranks, outdir in copies.items():
         # --restart FILE without -o: the run continues in the checkpoint's own directory
         # (one rank: plain python, a singleton MPI process)
@@ -155,7 +154,7 @@ def test_restart_continues_exactly_and_on_other_rank_counts(tmp_path):
             if name == "x":
                 # across a periodic face: a particle within round-off of it sits at one
                 # end of the box in one run and at the other in the other
-                difference -= np.round(difference / box_length) * box_length
+                difference = box.minimum_image(difference)
             np.testing.assert_allclose(difference, 0.0, rtol=0, atol=1e-8,
                                        err_msg=f"{ranks} ranks: {name}")
         assert diagnostics_steps(outdir) == list(range(1, 41))

@@ -376,7 +376,7 @@ def test_phase_counts_and_fields_agree_on_one_two_and_three_ranks(tmp_path):
         assert np.array_equal(fields["phase"], fields1["phase"])
         # the unit box is periodic: x = 0 and x = 1 are one position (round-off may put a
         # particle on a face at one end in one run and at the other in another)
-        moved = fields["x"] - fields1["x"]
-        np.testing.assert_allclose(moved - np.rint(moved), 0.0, rtol=0, atol=1e-10)
+        moved = load_case(CASE).box.minimum_image(fields["x"] - fields1["x"])
+        np.testing.assert_allclose(moved, 0.0, rtol=0, atol=1e-10)
         np.testing.assert_allclose(fields["phi"], fields1["phi"], rtol=0, atol=1e-10)
         np.testing.assert_allclose(fields["mass"], fields1["mass"], rtol=1e-12)

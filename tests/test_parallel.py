@@ -34,13 +34,14 @@ def test_taylor_green_is_rank_invariant(tmp_path):
         assert run.returncode == 0, run.stderr
         results.append(by_id(read_snapshot(snapshot_path(str(out), 40))))
     reference = results[0]
+    box = load_case(CASE).box
     for other in results[1:]:
         assert np.array_equal(other["id"], reference["id"])
         for k in ("x", "v", "p"):
             scale = np.abs(reference[k]).max()
             difference = other[k] - reference[k]
-            if k == "x":   # the unit box is periodic: x = 0 and x = 1 are one position
-                difference -= np.rint(difference)
+            if k == "x":   # the box is periodic: x = 0 and x = 1 are one position
+                difference = box.minimum_image(difference)
             assert np.abs(difference).max() < 1e-8 * scale, k
 
 
