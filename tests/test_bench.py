@@ -368,3 +368,51 @@ def test_bench_ab_runs_option_sets_in_turn_and_names_a_refused_one():
     assert refused.returncode != 0
     (line,) = refused.stderr.strip().splitlines()
     assert line.startswith("bench_ab: -ksp_type nosuchtype: mpisph.bench: error:"), line
+
+
+FAKE_PYSPH = """#!/bin/sh
+# a stand-in for PySPH's pysph command: its lines that runs/pysph_comparison.py reads
+case "$*" in
+  *"--scheme isph"*) echo "Taylor green vortex problem :: nfluid = 10000, dt = 0.00125";
+                     echo "Run took: 20.0 secs" ;;
+  *"--scheme wcsph"*) echo "Taylor green vortex problem :: nfluid = 10000, dt = 0.000227";
+                      echo "Run took: 10.0 secs" ;;
+esac
+"""
+
+
+@pytest.mark.serial
+def test_pysph_comparison_times_mpisph_past_its_warm_up_and_names_a_failed_pysph(tmp_path):
+    """runs/pysph_comparison.py: PySPH's seconds a step from its "Run took" over its
+    steps, mpisph's from the benchmark's measured steps (past the warm-up); the table's
+    ratios are those of simulated time a second.  A PySPH that fails ends it with one
+    line naming the scheme and the size."""
+    fake = tmp_path / "pysph"
+    fake.write_text(FAKE_PYSPH)
+    fake.chmod(0o755)
+    script = os.path.join(REPO, "runs", "pysph_comparison.py")
+    done = subprocess.run([PYTHON, script, "--pysph", str(fake), "--sizes", "1e4",
+                           "--rounds", "1", "--warmup", "2", "--steps", "2"],
+                          capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert done.returncode == 0, done.stderr
+    rows = {line.strip("| ").split(" | ")[1]: line.strip("| ").split(" | ")
+            for line in done.stdout.splitlines()
+            if line.startswith("| 10,000 |")}
+    assert set(rows) == {"PySPH `isph`", "PySPH `wcsph`", "mpisph, explicit (the paper's)",
+                         "mpisph, implicit viscosity"}
+    isph, wcsph = rows["PySPH `isph`"], rows["PySPH `wcsph`"]
+    assert isph[3] == "0.1" and wcsph[3] == "0.02"          # 20 s / 200 steps, 10 s / 500
+    assert isph[6] == "1.00" and wcsph[7] == "1.00"
+    # simulated time a second: 0.00125 / 0.1 against 0.000227 / 0.02
+    assert float(isph[7]) == pytest.approx(0.0125 / 0.01135, abs=0.006)
+    explicit = rows["mpisph, explicit (the paper's)"]
+    assert explicit[2] == "0.125" and 0.0 < float(explicit[3]) < 10.0
+    failing = tmp_path / "failing"
+    failing.write_text("#!/bin/sh\necho 'ImportError: no compyle' >&2\nexit 1\n")
+    failing.chmod(0o755)
+    failed = subprocess.run([PYTHON, script, "--pysph", str(failing), "--sizes", "1e4",
+                             "--rounds", "1"], capture_output=True, text=True, cwd=REPO,
+                            timeout=60)
+    assert failed.returncode != 0
+    (line,) = failed.stderr.strip().splitlines()
+    assert line == ("pysph_comparison: PySPH isph at nx = 100 failed: ImportError: no compyle"), line
