@@ -16,12 +16,11 @@ own unit box at PySPH's dx, ``--warmup`` steps and then ``--steps`` measured one
 whole number of the AMG set-up cycles, 18 steps, as the benchmark's), their mean: the
 first steps from the lattice (fewer CG iterations, the first AMG set-ups) are left out.
 Not the median: a set-up, a pair search and a reordering come every few steps, and the
-median step would leave them out.  mpisph's explicit step takes PySPH's ISPH time step
-(the viscous limit 0.125 h^2 / nu where it is the shorter, as in both ISPH codes); the
-opt-in implicit
-viscous step (not in the paper) takes dt = 0.125 dx.  Prints a markdown table: seconds
-a step, particle-steps a second, simulated time a second, and that against each PySPH
-scheme's, each over the rounds (min-max).
+median step would leave them out.  mpisph's explicit step takes PySPH's ISPH time step,
+min(0.125 dx, 0.125 h^2 / nu) as in both ISPH codes (the viscous limit from 10^5 on); the
+opt-in implicit viscous step (not in the paper) takes dt = 0.125 dx.  Prints a markdown
+table: seconds a step, particle-steps a second, simulated time a second, and that against
+each PySPH scheme's, each over the rounds (min-max).
 """
 import argparse
 import os
@@ -118,7 +117,6 @@ def main(argv=None) -> int:
                 for scheme in ("isph", "wcsph"):
                     results.setdefault(f"PySPH `{scheme}`", []).append(
                         pysph_run(args.pysph, scheme, nx, PYSPH_STEPS[(n, scheme)], workdir))
-                isph_dt = results["PySPH `isph`"][-1][1]
                 for implicit in (False, True):
                     dt = 0.125 * dx if implicit else min(0.125 * dx, 0.125 * dx * dx / NU)
                     label = ("mpisph, implicit viscosity" if implicit
@@ -128,7 +126,6 @@ def main(argv=None) -> int:
                 print(f"# N = {n}, round {r + 1}: " + ", ".join(
                     f"{k} {v[-1][0]:.4g} s a step (dt {v[-1][1]:.4g})" for k, v in results.items()),
                     flush=True)
-            del isph_dt
             rate = {k: [dt / s for s, dt in v] for k, v in results.items()}
             for code, runs in results.items():
                 rows.append((n, code, runs[0][1] / dx,
