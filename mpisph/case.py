@@ -657,7 +657,9 @@ SCHEMA: dict[str, Section] = {
     "solver": Section(
         "The pressure Poisson solve (PETSc KSP).",
         {
-            "ksp_type": Key("str", "PETSc Krylov method", default="cg"),
+            "ksp_type": Key("str", "PETSc Krylov method (gmres: classical Gram-Schmidt "
+                            "refined where needed unless [solver.options] chooses, "
+                            "ppe.GMRES_REFINEMENT)", default="cg"),
             "pc_type": Key("str", "PETSc preconditioner", default="hypre"),
             "rtol": Key("float", "relative residual tolerance: CG stops on the true residual "
                         "||b - A p|| / ||b|| unless ksp_norm_type is set in [solver.options] "

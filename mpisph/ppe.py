@@ -331,6 +331,23 @@ them (``boomeramg_defaults``).  The same on any number of ranks (from session 20
 one rank coarsened 2D by Ruge-Stueben, several by Falgout)."""
 
 
+GMRES_REFINEMENT = "refine_ifneeded"
+"""GMRES's classical Gram-Schmidt with a second pass where the first lost orthogonality
+(``-ksp_gmres_cgs_refinement_type``), set unless the case or the command line chooses an
+orthogonalisation (``GMRES_ORTHOGONALISATION``).  PETSc's default, no second pass, lost
+orthogonality on the singular PPE, whose BoomerAMG maps vectors to large constants:
+Rayleigh-Taylor at dx = 1/40, GMRES preconditioned on the right, step 67 stalled at a
+true residual of 5e-6 ||b|| and took 67 iterations where CG took 8 (session 35;
+session 32 met the same stall as a failure at step 86).  With the refinement: 8, every
+step within CG's count, the same tips (tests/test_two_phase.py).  Modified
+Gram-Schmidt broke down on that step (DIVERGED_BREAKDOWN at 90 iterations); FGMRES
+stalled with or without the refinement."""
+
+GMRES_ORTHOGONALISATION = ("ksp_gmres_cgs_refinement_type", "ksp_gmres_modifiedgramschmidt",
+                           "ksp_gmres_classicalgramschmidt")
+"""The options by which a case or the command line chooses GMRES's orthogonalisation."""
+
+
 def boomeramg_defaults(dim: int) -> dict[str, object]:
     """The BoomerAMG options mpisph sets unless the case or the command line does, by
     dimension (``BOOMERAMG_DEFAULTS``)."""
@@ -395,6 +412,12 @@ class PressureSolver:
                 db.getInt, lambda extra: extra >= 0, "an integer >= 0"))
             reuse_asked = db.hasName(prefix + PC_REUSE_OPTION)
             pc_support = _pc_support(PETSc, db, prefix)
+            if (db.getString(prefix + "ksp_type", "gmres") == "gmres"
+                    and not any(db.hasName(prefix + name) for name in GMRES_ORTHOGONALISATION)):
+                # GMRES_REFINEMENT: classical Gram-Schmidt loses orthogonality on the
+                # singular PPE, whose BoomerAMG returns large constants
+                db.setValue(prefix + GMRES_ORTHOGONALISATION[0], GMRES_REFINEMENT)
+                inserted.append(prefix + GMRES_ORTHOGONALISATION[0])
             self.ksp = PETSc.KSP().create(comm=comm)
             if prefix:
                 self.ksp.setOptionsPrefix(prefix)

@@ -697,6 +697,31 @@ def test_cg_stops_on_the_true_residual_in_a_simulation(comm, mpi_tmp_path):
         assert sim.solver.ksp.getNormType() == PETSc.KSP.NormType.PRECONDITIONED
 
 
+def _orthogonalisation(comm, directory, options: dict) -> str:
+    """GMRES's orthogonalisation as KSPView names it (lower case), of a pressure solver
+    made with ``options``; the options database holds none of it afterwards."""
+    path = os.path.join(str(directory), "ksp_view.txt")
+    with PressureSolver(comm, PETSc, {**SOLVER, **options}, null_space=True) as solver:
+        viewer = PETSc.Viewer().createASCII(path, comm=comm)
+        solver.ksp.view(viewer)
+        viewer.destroy()
+    assert not any(PETSc.Options().hasName(name) for name in ppe.GMRES_ORTHOGONALISATION)
+    comm.barrier()
+    return next(line for line in open(path) if "Gram-Schmidt" in line).strip().lower()
+
+
+def test_gmres_refines_its_gram_schmidt_unless_told_otherwise(comm, mpi_tmp_path):
+    """GMRES gets classical Gram-Schmidt with a second pass where needed
+    (``ppe.GMRES_REFINEMENT``: without it GMRES stalled on a Rayleigh-Taylor step,
+    tests/test_two_phase.py); an orthogonalisation the case asks for stands."""
+    default = _orthogonalisation(comm, mpi_tmp_path, {"ksp_type": "gmres"})
+    assert "classical" in default and "refinement when needed" in default
+    assert "no iterative refinement" in _orthogonalisation(
+        comm, mpi_tmp_path, {"ksp_type": "gmres", "ksp_gmres_cgs_refinement_type": "refine_never"})
+    assert "modified gram-schmidt" in _orthogonalisation(
+        comm, mpi_tmp_path, {"ksp_type": "gmres", "ksp_gmres_modifiedgramschmidt": True})
+
+
 @pytest.mark.parametrize("extra", [0, 3])
 def test_a_set_up_is_kept_until_a_solve_takes_more_than_the_allowed_extra_iterations(comm,
                                                                                      extra):

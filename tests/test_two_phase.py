@@ -258,10 +258,14 @@ def test_cg_and_gmres_agree_once_masses_are_redistributed(comm, mpi_tmp_path):
                       ["time.end=2", "particles.spacing=0.025", "output.every=0",
                        f'solver.ksp_type="{ksp}"']
                       + (['solver.options.ksp_pc_side="right"'] if ksp == "gmres" else []))
-        results[ksp] = summary["metrics"]
-    assert results["cg"]["phase_changes_total"] > 0
+        results[ksp] = summary
+    assert results["cg"]["metrics"]["phase_changes_total"] > 0
     for key in ("bubble_tip_t2", "spike_tip_t2"):
-        assert results["cg"][key] == pytest.approx(results["gmres"][key], abs=1e-8)
+        assert results["cg"]["metrics"][key] == pytest.approx(results["gmres"]["metrics"][key],
+                                                         abs=1e-8)
+    # with the Gram-Schmidt refinement (ppe.GMRES_REFINEMENT) no GMRES solve stalls:
+    # without it step 67 took 67 iterations (one rank; CG's most: 11)
+    assert results["gmres"]["ksp_iterations_max"] <= results["cg"]["ksp_iterations_max"] + 2
 
 
 @pytest.mark.parametrize("case_file", ["rising_bubble.toml", "rising_bubble_case2.toml"])
