@@ -17,7 +17,8 @@ whole number of the AMG set-up cycles, 18 steps, as the benchmark's), their mean
 first steps from the lattice (fewer CG iterations, the first AMG set-ups) are left out.
 Not the median: a set-up, a pair search and a reordering come every few steps, and the
 median step would leave them out.  mpisph's explicit step takes PySPH's ISPH time step,
-min(0.125 dx, 0.125 h^2 / nu) as in both ISPH codes (the viscous limit from 10^5 on); the
+min(0.125 dx, 0.125 h^2 / nu) as in both ISPH codes (the viscous limit from 10^5 on; nu,
+h and the factor read from runs/taylor_green.toml, ``explicit_dt``); the
 opt-in implicit viscous step (not in the paper) takes dt = 0.125 dx.  Prints a markdown
 table: seconds a step, particle-steps a second, simulated time a second, and that against
 each PySPH scheme's, each over the rounds (min-max).
@@ -37,7 +38,19 @@ PYSPH_STEPS = {  # steps of PySPH's run per size and scheme: about a minute or l
     (100_000, "isph"): 20, (100_000, "wcsph"): 50,
     (1_000_000, "isph"): 3, (1_000_000, "wcsph"): 20,
 }
-NU = 0.01
+CASE = os.path.join(HERE, "taylor_green.toml")
+
+
+def explicit_dt(dx: float) -> float:
+    """mpisph's explicit step at spacing ``dx``: PySPH's CFL step 0.125 h / U (U = 1, h =
+    dx in both) or the viscous limit time.viscous_factor h^2 / nu of ``CASE`` (METHOD.md
+    §4, ``Simulation.dt_limits``), the smaller: PySPH's ISPH takes the same (``main``
+    says so where the two differ)."""
+    from mpisph.case import load_case
+    case = load_case(CASE)
+    fluid = case.phases[0]
+    h = case.particles.h_over_dx * dx
+    return min(0.125 * dx, case.time.viscous_factor * h * h * fluid.density / fluid.viscosity)
 
 
 def pysph_run(pysph: str, scheme: str, nx: int, steps: int, workdir: str) -> tuple[float, float]:
@@ -117,8 +130,13 @@ def main(argv=None) -> int:
                 for scheme in ("isph", "wcsph"):
                     results.setdefault(f"PySPH `{scheme}`", []).append(
                         pysph_run(args.pysph, scheme, nx, PYSPH_STEPS[(n, scheme)], workdir))
+                isph_dt = results["PySPH `isph`"][-1][1]
+                if abs(isph_dt - explicit_dt(dx)) > 1e-3 * explicit_dt(dx):
+                    print(f"# N = {n}: PySPH's ISPH dt {isph_dt:.4g} is not mpisph's explicit "
+                          f"{explicit_dt(dx):.4g} (a case or PySPH changed its viscosity)",
+                          flush=True)
                 for implicit in (False, True):
-                    dt = 0.125 * dx if implicit else min(0.125 * dx, 0.125 * dx * dx / NU)
+                    dt = 0.125 * dx if implicit else explicit_dt(dx)
                     label = ("mpisph, implicit viscosity" if implicit
                              else "mpisph, explicit (the paper's)")
                     results.setdefault(label, []).append(

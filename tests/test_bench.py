@@ -385,8 +385,9 @@ esac
 def test_pysph_comparison_times_mpisph_past_its_warm_up_and_names_a_failed_pysph(tmp_path):
     """runs/pysph_comparison.py: PySPH's seconds a step from its "Run took" over its
     steps, mpisph's from the benchmark's measured steps (past the warm-up); the table's
-    ratios are those of simulated time a second.  A PySPH that fails ends it with one
-    line naming the scheme and the size."""
+    ratios are those of simulated time a second; the explicit step's dt is PySPH ISPH's,
+    and the output says where it is not.  A PySPH that fails ends it with one line naming
+    the scheme and the size."""
     fake = tmp_path / "pysph"
     fake.write_text(FAKE_PYSPH)
     fake.chmod(0o755)
@@ -407,6 +408,16 @@ def test_pysph_comparison_times_mpisph_past_its_warm_up_and_names_a_failed_pysph
     assert float(isph[7]) == pytest.approx(0.0125 / 0.01135, abs=0.006)
     explicit = rows["mpisph, explicit (the paper's)"]
     assert explicit[2] == "0.125" and 0.0 < float(explicit[3]) < 10.0
+    # the explicit step is PySPH's ISPH one (from the case's nu), said where it is not
+    assert "is not mpisph's explicit" not in done.stdout
+    other = tmp_path / "other"
+    other.write_text(FAKE_PYSPH.replace("dt = 0.00125", "dt = 0.001"))
+    other.chmod(0o755)
+    differing = subprocess.run([PYTHON, script, "--pysph", str(other), "--sizes", "1e4",
+                                "--rounds", "1", "--warmup", "2", "--steps", "2"],
+                               capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert ("# N = 10000: PySPH's ISPH dt 0.001 is not mpisph's explicit 0.00125"
+            in differing.stdout), differing.stdout
     failing = tmp_path / "failing"
     failing.write_text("#!/bin/sh\necho 'ImportError: no compyle' >&2\nexit 1\n")
     failing.chmod(0o755)
