@@ -337,9 +337,9 @@ GMRES_REFINEMENT = "refine_ifneeded"
 orthogonalisation (``GMRES_ORTHOGONALISATION``).  PETSc's default, no second pass, lost
 orthogonality on the singular PPE, whose BoomerAMG maps vectors to large constants:
 Rayleigh-Taylor at dx = 1/40, GMRES preconditioned on the right, step 67 stalled at a
-true residual of 5e-6 ||b|| and took 67 iterations where CG took 8 (session 35;
-session 32 met the same stall as a failure at step 86).  With the refinement: 8, every
-step within CG's count, the same tips (tests/test_two_phase.py).  Modified
+true residual of 5e-6 ||b|| and took 67 iterations where CG took 8 (session 35; session
+32 met a stall of the same look at step 86, on other round-off, not re-run).  With the
+refinement: 8, every step within CG's count, the same tips (tests/test_two_phase.py).  Modified
 Gram-Schmidt broke down on that step (DIVERGED_BREAKDOWN at 90 iterations); FGMRES
 stalled with or without the refinement."""
 

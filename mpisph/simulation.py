@@ -71,9 +71,9 @@ the positions are wrapped into it (a wrap moves a particle by L under its pairs,
 kept search).  One rank's migration keeps the order, so its set-up reuse does not wait for
 the drift; a wider halo would only add images.  (1 h here too changed one rank's round-off
 and made right-preconditioned GMRES stagnate at 3.7e-7 on Rayleigh-Taylor at dx = 1/40,
-step 86, where it had converged: tests/test_two_phase.py, session 32.  That stall was
-classical Gram-Schmidt losing orthogonality, refined since session 35:
-ppe.GMRES_REFINEMENT.)"""
+step 86, where it had converged: tests/test_two_phase.py, session 32.  A stall of the
+same look, at step 67 with 0.5 h in session 35, was classical Gram-Schmidt losing
+orthogonality, refined since: ppe.GMRES_REFINEMENT.)"""
 
 DIAGNOSTIC_COLUMNS = ["step", "time", "dt", "ksp_iterations", "max_speed",
                       "kinetic_energy", "max_shift", "neighbour_rebuilds"]
