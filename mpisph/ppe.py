@@ -341,7 +341,9 @@ true residual of 5e-6 ||b|| and took 67 iterations where CG took 8 (session 35; 
 32 met a stall of the same look at step 86, on other round-off, not re-run).  With the
 refinement: 8, every step within CG's count, the same tips (tests/test_two_phase.py).  Modified
 Gram-Schmidt broke down on that step (DIVERGED_BREAKDOWN at 90 iterations); FGMRES
-stalled with or without the refinement."""
+stalled with or without the refinement.  No measurable cost where nothing stalls: 2D
+Taylor-Green at 10^5, right-preconditioned GMRES, KSP 117-120 against 125-138 ms a step
+without it, 9.22 iterations either way (runs/bench_ab.py, two rounds in turn, session 35)."""
 
 GMRES_ORTHOGONALISATION = ("ksp_gmres_cgs_refinement_type", "ksp_gmres_modifiedgramschmidt",
                            "ksp_gmres_classicalgramschmidt")
