@@ -125,18 +125,18 @@ def main(argv=None) -> int:
         for n in args.sizes:
             nx = NX[n]
             dx = 1.0 / nx
+            explicit = explicit_dt(dx)
             results = {}   # code -> list of (seconds a step, dt)
             for r in range(args.rounds):
                 for scheme in ("isph", "wcsph"):
                     results.setdefault(f"PySPH `{scheme}`", []).append(
                         pysph_run(args.pysph, scheme, nx, PYSPH_STEPS[(n, scheme)], workdir))
                 isph_dt = results["PySPH `isph`"][-1][1]
-                if abs(isph_dt - explicit_dt(dx)) > 1e-3 * explicit_dt(dx):
+                if abs(isph_dt - explicit) > 1e-3 * explicit:
                     print(f"# N = {n}: PySPH's ISPH dt {isph_dt:.4g} is not mpisph's explicit "
-                          f"{explicit_dt(dx):.4g} (a case or PySPH changed its viscosity)",
-                          flush=True)
+                          f"{explicit:.4g} (a case or PySPH changed its viscosity)", flush=True)
                 for implicit in (False, True):
-                    dt = 0.125 * dx if implicit else explicit_dt(dx)
+                    dt = 0.125 * dx if implicit else explicit
                     label = ("mpisph, implicit viscosity" if implicit
                              else "mpisph, explicit (the paper's)")
                     results.setdefault(label, []).append(
