@@ -92,7 +92,7 @@ def mpisph_side(n: int, dt: float, warmup: int, steps: int, implicit: bool) -> N
     from mpisph._deps import init_petsc, mpi
     PETSc = init_petsc([])
     overrides = [f"time.dt={dt!r}"] + (["viscosity.scheme=implicit"] if implicit else [])
-    result = bench.measure(mpi().COMM_WORLD, PETSc, Path(HERE) / "taylor_green.toml", n, steps,
+    result = bench.measure(mpi().COMM_WORLD, PETSc, Path(CASE), n, steps,
                            tile=False, overrides=tuple(overrides), warmup=warmup)
     print(float(result["seconds_per_step"]))
 
